@@ -1,0 +1,73 @@
+"""Shared fixtures: tiny D4RL-format HDF5 files written from real gymnasium MuJoCo rollouts, a tiny DWM."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def write_d4rl_file(path: Path, env_id: str, num_steps: int, max_episode_steps: int, seed: int) -> dict:
+    """Roll out Hopper-style envs and write the keys, dtypes and terminal/timeout semantics of D4RL v2.
+
+    Episodes alternate between uniform random actions (hopper falls: a true terminal) and small actions
+    (it stays up until the time limit: a timeout). D4RL marks a timeout on the last step of a truncated
+    episode and a terminal where the env said `terminated`.
+    """
+    env = gym.make(env_id, max_episode_steps=max_episode_steps)
+    rng = np.random.default_rng(seed)
+    columns = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+    obs, _ = env.reset(seed=seed)
+    episode = 0
+    for _ in range(num_steps):
+        scale = 1.0 if episode % 2 == 0 else 0.05
+        action = (scale * rng.uniform(-1, 1, env.action_space.shape)).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        for key, value in zip(columns, (obs, action, reward, next_obs, terminated, truncated and not terminated)):
+            columns[key].append(value)
+        obs = next_obs
+        if terminated or truncated:
+            episode += 1
+            obs, _ = env.reset(seed=seed + episode)
+    env.close()
+    dtypes = {"terminals": bool, "timeouts": bool}
+    with h5py.File(path, "w") as file:
+        for key, values in columns.items():
+            file.create_dataset(key, data=np.asarray(values, dtype=dtypes.get(key, np.float32)))
+        file.create_dataset("infos/qpos", data=np.zeros((num_steps, 6), np.float32))
+    return {key: np.asarray(values) for key, values in columns.items()}
+
+
+@pytest.fixture(scope="session")
+def hopper_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "hopper-tiny-v2.hdf5"
+    write_d4rl_file(path, "Hopper-v4", num_steps=1500, max_episode_steps=60, seed=0)
+    return path
+
+
+def run_script(script: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run one of the project's scripts as a user would, returning its output."""
+    return subprocess.run(
+        [sys.executable, str(ROOT / script), *map(str, args)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+    )
+
+
+@pytest.fixture(scope="session")
+def dwm_checkpoint(hopper_file, tmp_path_factory) -> Path:
+    """A tiny DWM trained for a few iterations by the real CLI (small preset)."""
+    output_dir = tmp_path_factory.mktemp("dwm_runs")
+    result = run_script(
+        "train_dwm.py", "--dataset-path", hopper_file, "--eval-env", "Hopper-v4", "--output-dir", output_dir,
+        "--preset", "small", "--num-iterations", "30", "--log-every", "10", "--holdout-fraction", "0.2",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    return output_dir / "dwm" / "hopper-tiny-v2.pt"

@@ -1,0 +1,797 @@
+"""Train the Diffusion World Model (DWM) on a D4RL dataset and write the checkpoint the RL scripts load.
+
+The DWM is a conditional diffusion model over a length-T window of the future,
+p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 4.1, Alg. 1, App. A).
+
+    python train_dwm.py --env hopper-medium-v2
+    python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE on held-out windows
+"""
+
+import itertools
+import json
+import math
+import os
+import pickle
+import random
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+from torch import nn
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    # --- experiment ---
+    exp_name: str = "train_dwm"
+    """name of this experiment (part of the run directory's name)"""
+    seed: int = 1
+    """seed of the experiment; the same seed on the same machine repeats the run"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where to train: `auto` takes CUDA when it is available"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "dwm"
+    """the wandb project name"""
+    output_dir: str = "runs"
+    """root folder of run directories and DWM checkpoints"""
+    checkpoint: str | None = None
+    """DWM checkpoint to write (or read with --prediction-error); default {output-dir}/dwm/{dataset}.pt"""
+    resume: bool = False
+    """continue an interrupted run from the training state saved beside the checkpoint"""
+    checkpoint_every: int = 10_000
+    """write the checkpoint and the training state every this many iterations"""
+    log_every: int = 1_000
+    """print progress and log scalars every this many iterations"""
+
+    # --- data ---
+    env: str = "hopper-medium-v2"
+    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and reward scale"""
+    dataset_path: str | None = None
+    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    data_dir: str = "~/.d4rl/datasets"
+    """where D4RL files are found or downloaded to (D4RL's own cache)"""
+    eval_env: str | None = None
+    """gymnasium environment of the data (default from --env: Hopper-v4, Walker2d-v4, HalfCheetah-v4)"""
+    holdout_fraction: float = 0.05
+    """fraction of episodes kept out of training for --prediction-error (decision; the paper is silent)"""
+
+    # --- DWM (paper Appendix A) ---
+    sequence_length: int = 8
+    """T, length of the modelled window (paper: 8)"""
+    diffusion_steps: int = 5
+    """K, diffusion steps of training (paper: 5)"""
+    preset: Literal["paper", "small"] = "paper"
+    """U-Net size: `paper` (dim 128, multipliers 1,4,8, as Decision Diffuser) or `small` (dim 32, 1,2,4) for CPU"""
+    p_uncond: float = 0.25
+    """probability of the null RTG condition in training, for classifier-free guidance (paper: 0.25)"""
+    gamma: float = 0.99
+    """discount of the return-to-go (paper: 0.99)"""
+    batch_size: int = 64
+    """windows per training batch (paper: 64)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate (paper: 1e-4)"""
+    num_iterations: int = 2_000_000
+    """training iterations (paper: 2e6)"""
+    ema_every: int = 10
+    """update the EMA weights every this many iterations (paper: 10)"""
+    ema_decay: float = 0.995
+    """EMA decay (paper: 0.995)"""
+    ema_start: int = 2_000
+    """the EMA copies the weights until this iteration (Decision Diffuser's step_start_ema; paper silent)"""
+
+    # --- world-model quality (paper App. E, prediction error analysis) ---
+    prediction_error: bool = False
+    """instead of training: per-step observation and reward MSE of DWM samples on held-out windows"""
+    prediction_windows: int = 100
+    """held-out windows to sample for --prediction-error (paper: 100 sequences per model)"""
+    guidance: float = 1.2
+    """classifier-free guidance weight w for --prediction-error (Decision Diffuser's 1.2)"""
+    sampling_steps: int = 3
+    """N, stride-sampling steps for --prediction-error (paper: 3)"""
+    temperature: float = 0.5
+    """noise temperature alpha of sampling (paper: 0.5)"""
+
+
+# --- copied block: d4rl-data (keep identical in every script) ---
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
+# returns for the normalized score, and the RTG reward scale of the paper (Appendix A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "reward_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "reward_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "reward_scale": 1200.0},
+}
+D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
+D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+class Dataset(NamedTuple):
+    name: str  # D4RL name, or the file's stem for --dataset-path
+    task: str  # hopper, walker2d or halfcheetah
+    eval_env: str
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    rewards: np.ndarray  # (N,) float32
+    next_observations: np.ndarray  # (N, obs_dim) float32
+    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
+    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+
+
+def download_d4rl(name: str, path: Path) -> None:
+    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
+    url = D4RL_URL.format(file=path.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    print(f"downloading {url} to {path}")
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    try:
+        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
+            total, done = int(response.headers.get("Content-Length", 0)), 0
+            while chunk := response.read(1 << 20):
+                out.write(chunk)
+                done += len(chunk)
+                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+        print()
+        os.replace(tmp, path)
+    except (urllib.error.URLError, OSError) as error:
+        Path(tmp).unlink(missing_ok=True)
+        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+
+
+def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
+    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+    if dataset_path is None:
+        if env not in D4RL_NAMES:
+            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
+        name, task = env, env.split("-")[0]
+        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        if not path.exists():
+            download_d4rl(env, path)
+    else:
+        name, path = Path(dataset_path).stem, Path(dataset_path)
+        if not path.exists():
+            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
+        task = env.split("-")[0]
+    if eval_env is not None:
+        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
+        if not task:
+            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
+    if task not in TASKS:
+        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
+    eval_env = eval_env or TASKS[task]["eval_env"]
+    try:
+        with h5py.File(path, "r") as file:
+            missing = [key for key in D4RL_KEYS if key not in file]
+            if missing:
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no key {missing[0]!r}")
+            arrays = {key: file[key][()] for key in D4RL_KEYS}
+    except OSError as error:
+        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    n = len(arrays["observations"])
+    for key in D4RL_KEYS:
+        arrays[key] = (
+            arrays[key].reshape(n, -1)
+            if key in ("observations", "actions", "next_observations")
+            else arrays[key].reshape(-1)
+        )
+        if len(arrays[key]) != n:
+            sys.exit(f"error: {path}: {key} has {len(arrays[key])} rows but observations has {n}")
+        if arrays[key].dtype.kind == "f" and not np.isfinite(arrays[key]).all():
+            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    if arrays["observations"].shape != arrays["next_observations"].shape:
+        sys.exit(f"error: {path}: next_observations and observations have different shapes")
+    probe = gym.make(eval_env)
+    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+    probe.close()
+    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
+    if env_dims != data_dims:
+        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them);
+    # a file that stops mid-episode ends its last episode there.
+    ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    if len(ends) == 0 or ends[-1] != n:
+        ends = np.append(ends, n)
+    return Dataset(
+        name=name,
+        task=task,
+        eval_env=eval_env,
+        observations=arrays["observations"].astype(np.float32),
+        actions=arrays["actions"].astype(np.float32),
+        rewards=arrays["rewards"].astype(np.float32),
+        next_observations=arrays["next_observations"].astype(np.float32),
+        terminals=arrays["terminals"].astype(bool),
+        episode_ends=ends,
+    )
+
+
+def normalized_score(task: str, episode_return: float) -> float:
+    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
+    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+
+
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-network (keep identical in every script) ---
+def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
+    """alpha_bar_k for k = 0..K of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas clipped at 0.999."""
+    k = torch.arange(diffusion_steps + 1, dtype=torch.float64)
+    f = torch.cos((k / diffusion_steps + s) / (1 + s) * math.pi / 2) ** 2
+    betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
+    return torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1 - betas, 0)])
+
+
+def interpolate(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    """Piecewise-linear interpolation per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
+    xt = x.T.contiguous()  # (D, N)
+    i = torch.searchsorted(xp, xt).clamp(1, xp.shape[1] - 1)
+    x0, x1, f0, f1 = xp.gather(1, i - 1), xp.gather(1, i), fp.gather(1, i - 1), fp.gather(1, i)
+    step = torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))
+    weight = ((xt - x0) / step).clamp(0, 1)
+    return (f0 + weight * (f1 - f0)).T
+
+
+class SinusoidalEmbedding(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        frequencies = torch.exp(-math.log(10000) * torch.arange(self.dim // 2, device=k.device) / (self.dim // 2 - 1))
+        angles = k.float()[:, None] * frequencies[None]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class ConvBlock(nn.Module):
+    """Temporal convolution, GroupNorm, Mish (Diffuser's Conv1dBlock)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5):
+        super().__init__()
+        self.conv = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
+        self.norm = nn.GroupNorm(8, out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mish(self.norm(self.conv(x)))
+
+
+class ResidualBlock(nn.Module):
+    """Two temporal convolutions with the condition embedding added between them (paper App. A)."""
+
+    def __init__(self, in_channels: int, out_channels: int, embed_dim: int):
+        super().__init__()
+        self.block1 = ConvBlock(in_channels, out_channels)
+        self.block2 = ConvBlock(out_channels, out_channels)
+        self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, out_channels))
+        self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+
+    def forward(self, x: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x) + self.embed(embedding)[:, :, None]
+        return self.block2(h) + self.skip(x)
+
+
+class TemporalUnet(nn.Module):
+    """Noise predictor eps_theta(x_k, k, g, a_t): temporal U-Net of Diffuser / Decision Diffuser (paper App. A).
+
+    The diffusion step goes through a sinusoidal embedding and a 2-layer MLP, the RTG and the initial action
+    through 3-layer MLPs; the three embeddings are concatenated. The null condition of classifier-free
+    guidance zeroes the RTG embedding (as Decision Diffuser does); s_t and a_t are always given.
+    """
+
+    def __init__(self, transition_dim: int, act_dim: int, dim: int, dim_mults: tuple[int, ...]):
+        super().__init__()
+        self.step_mlp = nn.Sequential(
+            SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        self.rtg_mlp = nn.Sequential(
+            nn.Linear(1, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        self.action_mlp = nn.Sequential(
+            nn.Linear(act_dim, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        embed_dim = 3 * dim
+        channels = [transition_dim] + [dim * m for m in dim_mults]
+        levels = list(itertools.pairwise(channels))
+        self.downs = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(levels):
+            last = i == len(levels) - 1
+            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+            self.downs.append(
+                nn.ModuleList([ResidualBlock(c_in, c_out, embed_dim), ResidualBlock(c_out, c_out, embed_dim), resample])
+            )
+        self.mids = nn.ModuleList([ResidualBlock(channels[-1], channels[-1], embed_dim) for _ in range(2)])
+        self.ups = nn.ModuleList()
+        for c_in, c_out in reversed(levels[1:]):
+            upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
+            self.ups.append(
+                nn.ModuleList(
+                    [ResidualBlock(2 * c_out, c_in, embed_dim), ResidualBlock(c_in, c_in, embed_dim), upsample]
+                )
+            )
+        self.final = nn.Sequential(ConvBlock(dim, dim), nn.Conv1d(dim, transition_dim, 1))
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, rtg: torch.Tensor, action: torch.Tensor, use_rtg: torch.Tensor):
+        # x: (batch, T, transition_dim); k: (batch,); rtg: (batch, 1); action: (batch, act_dim); use_rtg: (batch, 1)
+        embedding = torch.cat([self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], dim=-1)
+        h, skips = x.transpose(1, 2), []  # (batch, channels, T)
+        for block1, block2, downsample in self.downs:
+            h = block2(block1(h, embedding), embedding)
+            skips.append(h)
+            h = downsample(h)
+        for block in self.mids:
+            h = block(h, embedding)
+        for block1, block2, upsample in self.ups:
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = upsample(block2(block1(h, embedding), embedding))
+        return self.final(h).transpose(1, 2)
+
+
+class DiffusionWorldModel(nn.Module):
+    """Noise predictor, noise schedule and data normalizers in one module (so `.to(device)` moves all).
+
+    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
+    a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping, METHOD.md 4).
+    In the model's space states are CDF-normalized to [-1, 1], rewards min-max to [-1, 1], d is -1 or 1.
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.transition_dim = obs_dim + act_dim + 2
+        self.unet = TemporalUnet(self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
+        self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
+        # Entries given at sampling (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
+        known = torch.zeros(horizon, self.transition_dim, dtype=torch.bool)
+        known[0, : obs_dim + act_dim] = True
+        known[1:, obs_dim : obs_dim + act_dim] = True
+        self.register_buffer("known", known)
+        num_quantiles = config["num_quantiles"]
+        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
+        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        self.register_buffer("reward_range", torch.zeros(2))
+
+    # State CDF normalization and reward min-max normalization (METHOD.md 2, decision from SynthER).
+    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
+            states.shape
+        )
+
+    def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        return interpolate(states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles).reshape(
+            states.shape
+        )
+
+    def normalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        low, high = self.reward_range
+        return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
+
+    def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        low, high = self.reward_range
+        return (rewards + 1) / 2 * (high - low) + low
+
+    def known_values(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """(batch, T, transition_dim) holding normalized s_t and a_t at step 0 and zeros elsewhere."""
+        values = states.new_zeros(len(states), self.horizon, self.transition_dim)
+        values[:, 0, : self.obs_dim] = self.normalize_states(states)
+        values[:, 0, self.obs_dim : self.obs_dim + self.act_dim] = actions
+        return values
+
+    def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
+        return torch.where(self.known, known_values, x)
+
+
+def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
+    """Load the EMA DWM that train_dwm.py wrote, refusing one made for another dataset or other dimensions."""
+    if not path.exists():
+        sys.exit(
+            f"error: no DWM checkpoint at {path}; make it with `python train_dwm.py --env {dataset.name}` (same --output-dir)"
+        )
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except (OSError, RuntimeError, KeyError, TypeError, pickle.UnpicklingError) as error:
+        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
+    if config["dataset"] != dataset.name:
+        sys.exit(
+            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
+        )
+    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    if (config["obs_dim"], config["act_dim"]) != dims:
+        sys.exit(
+            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}; retrain it"
+        )
+    model = DiffusionWorldModel(config).to(device)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval().requires_grad_(False)
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-sampler (keep identical in every script) ---
+class Futures(NamedTuple):
+    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}, dataset units
+    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}, dataset units
+    terminals: torch.Tensor  # (batch, T) bool: the episode has terminated at or before step t+h
+
+
+def stride_schedule(alpha_bar: torch.Tensor, sampling_steps: int) -> tuple[list[int], torch.Tensor]:
+    """N of the K steps, equally spaced with tau_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
+
+    Returns the steps tau_N > ... > tau_1 and alpha_bar at the step each one goes to (tau_{i-1}; 1 for tau_1).
+    """
+    taus = torch.linspace(len(alpha_bar) - 1, 1, sampling_steps).round().long().tolist()  # K, ..., 1
+    return taus, alpha_bar[taus[1:] + [0]]
+
+
+@torch.no_grad()
+def sample_futures(
+    model: DiffusionWorldModel,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    rtg: torch.Tensor,
+    guidance: float,
+    sampling_steps: int = 3,
+    temperature: float = 0.5,
+) -> Futures:
+    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. A.2).
+
+    states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
+    the reward scale. One network call per sampling step gives the conditional and the null-RTG predictions.
+    """
+    batch = len(states)
+    known_values = model.known_values(states, actions)
+    x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I), (s_t, a_t) inpainted
+    actions2 = actions.repeat(2, 1)
+    rtg2 = rtg.reshape(-1, 1).repeat(2, 1)
+    use_rtg = torch.cat([torch.ones(batch, 1, device=states.device), torch.zeros(batch, 1, device=states.device)])
+    taus, alpha_bar_previous = stride_schedule(model.alpha_bar, sampling_steps)
+    for tau, alpha_bar_prev in zip(taus, alpha_bar_previous):
+        alpha_bar = model.alpha_bar[tau]
+        k = torch.full((2 * batch,), tau, device=states.device)
+        eps_conditional, eps_null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
+        eps = guidance * eps_conditional + (1 - guidance) * eps_null  # classifier-free guidance
+        # x0 estimate, clipped to the data's [-1, 1] range (Decision Diffuser's clip_denoised)
+        x0 = ((x - (1 - alpha_bar).sqrt() * eps) / alpha_bar.sqrt()).clamp(-1, 1)
+        # DDPM posterior q(x_{k-1} | x_k, x0) over the strided step (paper App. A, Eq. A.1)
+        beta = 1 - alpha_bar / alpha_bar_prev
+        mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x) / (1 - alpha_bar)
+        std = (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
+        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
+    states_hat = model.unnormalize_states(x[..., : model.obs_dim])
+    rewards_hat = model.unnormalize_rewards(x[..., -2])
+    terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
+    return Futures(states_hat, rewards_hat, terminated)
+
+
+# --- end copied block ---
+
+
+class Windows(NamedTuple):
+    """Length-T training windows of a dataset, as rows of a padded step table."""
+
+    starts: np.ndarray  # (num_windows,) first row of each window in the tables below
+    episodes: np.ndarray  # (num_windows,) episode index of each window
+    inside: np.ndarray  # (num_windows,) bool: all T steps are real (no padding after a terminal)
+    states: np.ndarray  # (rows, obs_dim)
+    actions: np.ndarray  # (rows, act_dim)
+    rewards: np.ndarray  # (rows,)
+    terminated: np.ndarray  # (rows,) bool
+    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the reward scale
+
+
+def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
+    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
+
+    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
+    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
+    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
+    windows that fit inside them are used.
+    """
+    scale = TASKS[dataset.task]["reward_scale"]
+    starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
+    for episode, end in enumerate(dataset.episode_ends):
+        length = end - begin
+        terminal = bool(dataset.terminals[end - 1])
+        pad = horizon - 1 if terminal else 0
+        states = np.concatenate(
+            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+        )
+        rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
+        terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
+        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        rtg = np.zeros(length + pad, np.float64)
+        running = 0.0
+        for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
+            running = dataset.rewards[begin + t] + gamma * running
+            rtg[t] = running
+        count = length if terminal else max(length - horizon + 1, 0)
+        starts.append(row + np.arange(count))
+        episodes.append(np.full(count, episode))
+        inside.append(np.arange(count) + horizon <= length)
+        tables.append((states, actions, rewards, terminated, rtg / scale))
+        row += length + pad
+        begin = end
+    columns = [np.concatenate(column) for column in zip(*tables)]
+    return Windows(
+        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), columns[0], columns[1],
+        columns[2], columns[3], columns[4].astype(np.float32),
+    )  # fmt: skip
+
+
+def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
+    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
+    count = round(fraction * num_episodes) if num_episodes > 1 else 0
+    return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
+
+
+def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
+    """Per-dimension state quantiles (the CDF normalizer) and the reward range, from the training data."""
+    levels = np.linspace(0, 1, model.state_quantiles.shape[1])
+    model.state_quantiles.copy_(torch.as_tensor(np.quantile(windows.states, levels, axis=0).T))
+    model.reward_range.copy_(torch.tensor([windows.rewards.min(), windows.rewards.max()]))
+
+
+def window_tensors(
+    model: DiffusionWorldModel, windows: Windows, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The whole step table in the model's space, (rows, transition_dim), and the RTG per row."""
+    states = torch.as_tensor(windows.states, device=device)
+    rows = torch.cat(
+        [
+            model.normalize_states(states),
+            torch.as_tensor(windows.actions, device=device),
+            model.normalize_rewards(torch.as_tensor(windows.rewards, device=device))[:, None],
+            torch.as_tensor(windows.terminated, device=device).float()[:, None] * 2 - 1,
+        ],
+        dim=1,
+    )
+    return rows, torch.as_tensor(windows.rtg, device=device)
+
+
+def diffusion_loss(model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float) -> torch.Tensor:
+    """Noise-prediction loss with classifier-free guidance (paper Eq. 1, Alg. 1).
+
+    Decision (the paper is silent): the known entries (s_t, a_t, zero future actions) of x_k are clean, as
+    at sampling, and left out of the loss: their noise is not in the input, so it cannot be predicted.
+    """
+    batch = len(x0)
+    k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
+    alpha_bar = model.alpha_bar[k][:, None, None]
+    noise = torch.randn_like(x0)
+    x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, x0)
+    use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p_uncond)
+    eps = model.unet(x_k, k, rtg[:, None], x0[:, 0, model.obs_dim : model.obs_dim + model.act_dim], use_rtg)
+    modelled = ~model.known
+    return ((eps - noise) ** 2)[:, modelled].mean()
+
+
+def save_atomically(payload: dict, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_json_atomically(payload: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(handle, "w") as out:
+        json.dump(payload, out, indent=2)
+    os.replace(tmp, path)
+
+
+def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, device: torch.device) -> dict:
+    """Per-step MSE of DWM samples against held-out windows, in dataset units (paper App. E, Table E.1).
+
+    As in the paper: a window (s_t, ..., s_{t+T-1}) lying inside one held-out episode; the DWM is given s_t,
+    the true a_t and the window's true RTG; step 1 is s_t itself (error 0) and r_t.
+    """
+    heldout = np.flatnonzero(np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside)
+    if len(heldout) == 0:
+        sys.exit("error: no held-out windows in this checkpoint; train it with --holdout-fraction above 0")
+    chosen = np.random.default_rng(args.seed).choice(heldout, min(args.prediction_windows, len(heldout)), replace=False)
+    rows = windows.starts[chosen][:, None] + np.arange(model.horizon)  # (windows, T)
+    true_states = torch.as_tensor(windows.states[rows], device=device)
+    true_rewards = torch.as_tensor(windows.rewards[rows], device=device)
+    futures = sample_futures(
+        model,
+        true_states[:, 0],
+        torch.as_tensor(windows.actions[rows[:, 0]], device=device),
+        torch.as_tensor(windows.rtg[rows[:, 0]], device=device),
+        args.guidance,
+        args.sampling_steps,
+        args.temperature,
+    )
+    observation_mse = ((futures.states - true_states) ** 2).mean(dim=2)  # (windows, T)
+    reward_mse = (futures.rewards - true_rewards) ** 2
+    return {
+        "dataset": model.config["dataset"],
+        "windows": len(chosen),
+        "guidance": args.guidance,
+        "sampling_steps": args.sampling_steps,
+        "temperature": args.temperature,
+        "units": "dataset units (raw observations and rewards)",
+        "steps": list(range(1, model.horizon + 1)),
+        "observation_mse": observation_mse.mean(0).tolist(),
+        "observation_mse_std": observation_mse.std(0).tolist(),
+        "reward_mse": reward_mse.mean(0).tolist(),
+        "reward_mse_std": reward_mse.std(0).tolist(),
+    }
+
+
+def resolve_device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    device = resolve_device(args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if not 0 <= args.holdout_fraction < 1:
+        sys.exit("error: --holdout-fraction must be in [0, 1)")
+    if not 1 <= args.sampling_steps <= args.diffusion_steps:
+        sys.exit(f"error: --sampling-steps must be between 1 and --diffusion-steps ({args.diffusion_steps})")
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    checkpoint_path = (
+        Path(args.checkpoint) if args.checkpoint else default_checkpoint_path(args.output_dir, dataset.name)
+    )
+    if args.prediction_error:
+        model = load_dwm_checkpoint(checkpoint_path, dataset, device)
+        windows = build_windows(dataset, model.horizon, model.config["gamma"])
+        report = prediction_error(model, windows, args, device)
+        report_path = checkpoint_path.with_suffix(".prediction_error.json")
+        write_json_atomically(report, report_path)
+        print(f"DWM prediction error on {report['windows']} held-out windows of {dataset.name} ({report['units']})")
+        print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
+        for step, obs_mse, reward_mse in zip(report["steps"], report["observation_mse"], report["reward_mse"]):
+            print(f"{step:>4} {obs_mse:>16.4f} {reward_mse:>12.6f}")
+        print(f"mean {np.mean(report['observation_mse']):>16.4f} {np.mean(report['reward_mse']):>12.6f}")
+        print(f"wrote {report_path}")
+        sys.exit(0)
+
+    windows = build_windows(dataset, args.sequence_length, args.gamma)
+    heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+    train_windows = np.flatnonzero(~np.isin(windows.episodes, heldout))
+    if len(train_windows) == 0:
+        sys.exit(
+            f"error: {dataset.name} has no episode of {args.sequence_length} steps to train on; lower --sequence-length"
+        )
+    dim, dim_mults = {"paper": (128, (1, 4, 8)), "small": (32, (1, 2, 4))}[args.preset]
+    config = {
+        "dataset": dataset.name,
+        "task": dataset.task,
+        "eval_env": dataset.eval_env,
+        "obs_dim": dataset.observations.shape[1],
+        "act_dim": dataset.actions.shape[1],
+        "sequence_length": args.sequence_length,
+        "diffusion_steps": args.diffusion_steps,
+        "dim": dim,
+        "dim_mults": list(dim_mults),
+        "num_quantiles": 1001,
+        "gamma": args.gamma,
+        "reward_scale": TASKS[dataset.task]["reward_scale"],
+        "heldout_episodes": heldout.tolist(),
+    }
+    model = DiffusionWorldModel(config).to(device)
+    fit_normalizers(model, windows)
+    ema = DiffusionWorldModel(config).to(device).requires_grad_(False)
+    ema.load_state_dict(model.state_dict())
+    optimizer = torch.optim.Adam(model.unet.parameters(), lr=args.learning_rate)
+    rows, rtg_rows = window_tensors(model, windows, device)
+    starts = torch.as_tensor(windows.starts[train_windows], device=device)
+    offsets = torch.arange(args.sequence_length, device=device)
+
+    state_path = checkpoint_path.with_suffix(".resume.pt")
+    start_iteration = 0
+    if args.resume:
+        if not state_path.exists():
+            sys.exit(f"error: --resume but no training state at {state_path}; start without --resume")
+        state = torch.load(state_path, map_location=device, weights_only=True)
+        if state["config"] != config:
+            sys.exit(f"error: {state_path} was made with other data or settings; rerun without --resume")
+        model.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        if device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"])
+        start_iteration = state["iteration"]
+        print(f"resuming from iteration {start_iteration} of {state_path}")
+
+    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(f"{args.output_dir}/{run_name}")
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
+    num_parameters = sum(p.numel() for p in model.unet.parameters())
+    print(f"DWM on {dataset.name}: {len(train_windows)} training windows, {len(heldout)} held-out episodes, "
+          f"{num_parameters / 1e6:.2f}M parameters ({args.preset} preset), device {device}")  # fmt: skip
+
+    def save(iteration: int) -> None:
+        save_atomically({"config": config, "model": ema.state_dict(), "iteration": iteration}, checkpoint_path)
+        training_state = {
+            "config": config,
+            "model": model.state_dict(),
+            "ema": ema.state_dict(),
+            "iteration": iteration,
+        }
+        training_state |= {"optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state()}
+        if device.type == "cuda":
+            training_state["cuda_rng"] = torch.cuda.get_rng_state()
+        save_atomically(training_state, state_path)
+
+    if start_iteration >= args.num_iterations:
+        sys.exit(f"error: {state_path} is already at iteration {start_iteration}; raise --num-iterations to continue")
+    start_time, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
+    for iteration in range(start_iteration + 1, args.num_iterations + 1):
+        batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
+        x0 = rows[batch[:, None] + offsets]  # (batch, T, transition_dim)
+        loss = diffusion_loss(model, x0, rtg_rows[batch], args.p_uncond)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        loss_sum += loss.detach()
+        loss_count += 1
+
+        if iteration % args.ema_every == 0:  # EMA of the weights (paper App. A)
+            with torch.no_grad():
+                decay = 0.0 if iteration < args.ema_start else args.ema_decay
+                for ema_param, param in zip(ema.unet.parameters(), model.unet.parameters()):
+                    ema_param.lerp_(param, 1 - decay)
+
+        if iteration % args.log_every == 0 or iteration == args.num_iterations:
+            mean_loss = loss_sum.item() / loss_count
+            if not math.isfinite(mean_loss):
+                sys.exit(
+                    f"error: diffusion loss is {mean_loss} at iteration {iteration}; lower --learning-rate or check the data"
+                )
+            speed = (iteration - start_iteration) / (time.time() - start_time)
+            writer.add_scalar("losses/diffusion", mean_loss, iteration)
+            writer.add_scalar("charts/iterations_per_second", speed, iteration)
+            if args.track:
+                wandb.log({"losses/diffusion": mean_loss, "charts/iterations_per_second": speed}, step=iteration)
+            eta = (args.num_iterations - iteration) / speed
+            print(
+                f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | loss {mean_loss:.4f} | eta {eta / 60:.0f} min"
+            )
+            loss_sum.zero_()
+            loss_count = 0
+        if iteration % args.checkpoint_every == 0 or iteration == args.num_iterations:
+            save(iteration)
+
+    writer.close()
+    print(f"wrote {checkpoint_path}")
