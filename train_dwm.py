@@ -11,7 +11,6 @@ import itertools
 import json
 import math
 import os
-import pickle
 import random
 import sys
 import tempfile
@@ -408,7 +407,7 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
-    except (OSError, RuntimeError, KeyError, TypeError, pickle.UnpicklingError) as error:
+    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
         sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
     if config["dataset"] != dataset.name:
         sys.exit(
@@ -443,7 +442,44 @@ def stride_schedule(alpha_bar: torch.Tensor, sampling_steps: int) -> tuple[list[
     return taus, alpha_bar[taus[1:] + [0]]
 
 
+def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
+    """Mean and std of q(x_{k-1} | x_k, x0) over one (strided) step (paper App. A, Eq. A.1; Ho et al. eq. 7)."""
+    beta = 1 - alpha_bar / alpha_bar_prev
+    mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k) / (1 - alpha_bar)
+    return mean, (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
+
+
 @torch.no_grad()
+def denoise(
+    model: DiffusionWorldModel,
+    known_values: torch.Tensor,
+    actions: torch.Tensor,
+    rtg: torch.Tensor,
+    guidance: float,
+    sampling_steps: int,
+    temperature: float,
+) -> torch.Tensor:
+    """Guided reverse process with (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
+
+    One network call per step gives the conditional and the null-RTG predictions, batched together.
+    """
+    batch = len(known_values)
+    x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
+    actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
+    use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
+    taus, alpha_bar_previous = stride_schedule(model.alpha_bar, sampling_steps)
+    for tau, alpha_bar_prev in zip(taus, alpha_bar_previous):
+        alpha_bar = model.alpha_bar[tau]
+        k = torch.full((2 * batch,), tau, device=x.device)
+        eps_conditional, eps_null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
+        eps = guidance * eps_conditional + (1 - guidance) * eps_null  # classifier-free guidance
+        # x0 estimate, clipped to the data's [-1, 1] range (Decision Diffuser's clip_denoised)
+        x0 = ((x - (1 - alpha_bar).sqrt() * eps) / alpha_bar.sqrt()).clamp(-1, 1)
+        mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
+        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
+    return x
+
+
 def sample_futures(
     model: DiffusionWorldModel,
     states: torch.Tensor,
@@ -453,34 +489,15 @@ def sample_futures(
     sampling_steps: int = 3,
     temperature: float = 0.5,
 ) -> Futures:
-    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. A.2).
+    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
 
     states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
-    the reward scale. One network call per sampling step gives the conditional and the null-RTG predictions.
+    the reward scale. Returns dataset units.
     """
-    batch = len(states)
-    known_values = model.known_values(states, actions)
-    x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I), (s_t, a_t) inpainted
-    actions2 = actions.repeat(2, 1)
-    rtg2 = rtg.reshape(-1, 1).repeat(2, 1)
-    use_rtg = torch.cat([torch.ones(batch, 1, device=states.device), torch.zeros(batch, 1, device=states.device)])
-    taus, alpha_bar_previous = stride_schedule(model.alpha_bar, sampling_steps)
-    for tau, alpha_bar_prev in zip(taus, alpha_bar_previous):
-        alpha_bar = model.alpha_bar[tau]
-        k = torch.full((2 * batch,), tau, device=states.device)
-        eps_conditional, eps_null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
-        eps = guidance * eps_conditional + (1 - guidance) * eps_null  # classifier-free guidance
-        # x0 estimate, clipped to the data's [-1, 1] range (Decision Diffuser's clip_denoised)
-        x0 = ((x - (1 - alpha_bar).sqrt() * eps) / alpha_bar.sqrt()).clamp(-1, 1)
-        # DDPM posterior q(x_{k-1} | x_k, x0) over the strided step (paper App. A, Eq. A.1)
-        beta = 1 - alpha_bar / alpha_bar_prev
-        mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x) / (1 - alpha_bar)
-        std = (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
-        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
-    states_hat = model.unnormalize_states(x[..., : model.obs_dim])
-    rewards_hat = model.unnormalize_rewards(x[..., -2])
+    x = denoise(model, model.known_values(states, actions), actions, rtg, guidance, sampling_steps, temperature)
+    future_states = model.unnormalize_states(x[:, 1:, : model.obs_dim])
     terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
-    return Futures(states_hat, rewards_hat, terminated)
+    return Futures(torch.cat([states[:, None], future_states], 1), model.unnormalize_rewards(x[..., -2]), terminated)
 
 
 # --- end copied block ---

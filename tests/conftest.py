@@ -54,6 +54,7 @@ def run_script(script: str, *args: str, timeout: float = 300) -> subprocess.Comp
     """Run one of the project's scripts as a user would, returning its output."""
     return subprocess.run(
         [sys.executable, str(ROOT / script), *map(str, args)],
+        check=False,
         capture_output=True,
         text=True,
         timeout=timeout,
