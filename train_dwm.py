@@ -503,6 +503,36 @@ def sample_futures(
 # --- end copied block ---
 
 
+# --- copied block: run-utilities (keep identical in every script) ---
+def resolve_device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def save_atomically(payload: dict, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_json_atomically(payload: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(handle, "w") as out:
+        json.dump(payload, out, indent=2)
+    os.replace(tmp, path)
+
+
+# --- end copied block ---
+
+
 class Windows(NamedTuple):
     """Length-T training windows of a dataset, as rows of a padded step table."""
 
@@ -602,26 +632,6 @@ def diffusion_loss(model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tens
     return ((eps - noise) ** 2)[:, modelled].mean()
 
 
-def save_atomically(payload: dict, path: Path) -> None:
-    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(handle)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-
-
-def write_json_atomically(payload: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(handle, "w") as out:
-        json.dump(payload, out, indent=2)
-    os.replace(tmp, path)
-
-
 def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, device: torch.device) -> dict:
     """Per-step MSE of DWM samples against held-out windows, in dataset units (paper App. E, Table E.1).
 
@@ -659,12 +669,6 @@ def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, d
         "reward_mse": reward_mse.mean(0).tolist(),
         "reward_mse_std": reward_mse.std(0).tolist(),
     }
-
-
-def resolve_device(choice: str) -> torch.device:
-    if choice == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
 
 
 if __name__ == "__main__":
