@@ -727,14 +727,14 @@ if __name__ == "__main__":
                 "losses/actor": actor_loss.item(),
                 "values/target": target.mean().item(),
             }
-            for name, value in losses.items():
-                if not math.isfinite(value):
+            for name, number in losses.items():
+                if not math.isfinite(number):
                     sys.exit(
-                        f"error: {name} is {value} at iteration {iteration}; lower --learning-rate or check the data"
+                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
                     )
             speed = iteration / (train_time + time.time() - tick)
-            for name, value in losses.items() | {"charts/iterations_per_second": speed}.items():
-                writer.add_scalar(name, value, iteration)
+            for name, number in losses.items() | {"charts/iterations_per_second": speed}.items():
+                writer.add_scalar(name, number, iteration)
             if args.track:
                 wandb.log(losses | {"charts/iterations_per_second": speed}, step=iteration)
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
