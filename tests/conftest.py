@@ -1,5 +1,7 @@
 """Shared fixtures: tiny D4RL-format HDF5 files written from real gymnasium MuJoCo rollouts, a tiny DWM."""
 
+import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -72,3 +74,22 @@ def dwm_checkpoint(hopper_file, tmp_path_factory) -> Path:
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     return output_dir / "dwm" / "hopper-tiny-v2.pt"
+
+
+def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) -> dict:
+    """Run an RL script end to end with a tiny budget; return its results.json after checking its form."""
+    result = run_script(
+        script, "--dataset-path", hopper_file, "--output-dir", output_dir, "--eval-episodes", "2", "--log-every", "50",
+        *args,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (results_path,) = output_dir.glob("*/results.json")
+    results = json.loads(results_path.read_text())
+    assert (results_path.parent / "policy.pt").exists()
+    assert {"config", "evaluations", "iterations_per_second", "wall_time_s", "dwm_checkpoint"} <= results.keys()
+    for evaluation in results["evaluations"]:
+        assert set(evaluation) == {"iteration", "return_mean", "return_std", "normalized_mean", "normalized_std"}
+        assert all(math.isfinite(value) for value in evaluation.values())
+    assert results["iterations_per_second"] > 0 and results["wall_time_s"] > 0
+    assert "normalized score" in result.stdout and "it/s" in result.stdout
+    return results

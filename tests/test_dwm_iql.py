@@ -1,0 +1,61 @@
+"""dwm_iql.py: the lambda-return, the expectile loss, the Tanh-Normal policy, the CLI in both modes."""
+
+import math
+
+import torch
+from conftest import run_rl_script
+
+import dwm_iql
+import dwm_td3bc
+
+
+def test_lambda_return_at_one_is_plain_diffusion_mve():
+    torch.manual_seed(0)
+    rewards, values = torch.randn(6, 5), torch.randn(6, 5)
+    continues = torch.tensor([[1.0] * 5, [1, 1, 0, 1, 1], [0, 1, 1, 1, 1], [1] * 5, [1, 1, 1, 1, 0], [1] * 5])
+    lam_one = dwm_iql.lambda_return(rewards, continues, values, gamma=0.9, lam=1.0)
+    plain = dwm_td3bc.diffusion_mve_target(rewards, continues, values[:, -1], gamma=0.9)
+    assert torch.allclose(lam_one, plain)
+
+
+def test_lambda_return_at_one_half_on_hand_computed_numbers():
+    rewards, values = torch.tensor([[1.0, 2.0]]), torch.tensor([[10.0, 20.0]])  # V(s_{t+1}) = 10, V(s_{t+2}) = 20
+    # Q_2 = 20; Q_1 = 2 + 0.9 (0.5 * 20 + 0.5 * 20) = 20; Q_0 = 1 + 0.9 (0.5 * 10 + 0.5 * 20) = 14.5
+    target = dwm_iql.lambda_return(rewards, torch.ones(1, 2), values, gamma=0.9, lam=0.5)
+    assert math.isclose(target.item(), 14.5, rel_tol=1e-6)
+    # a terminal at step t: nothing after r_t counts
+    assert dwm_iql.lambda_return(rewards, torch.tensor([[0.0, 1.0]]), values, gamma=0.9, lam=0.5).item() == 1.0
+
+
+def test_expectile_loss():
+    difference = torch.tensor([2.0, -2.0])
+    assert math.isclose(dwm_iql.expectile_loss(difference, 0.7).item(), (0.7 * 4 + 0.3 * 4) / 2, rel_tol=1e-6)
+    assert math.isclose(dwm_iql.expectile_loss(torch.tensor([1.0]), 0.9).item(), 0.9, rel_tol=1e-6)
+
+
+def test_tanh_normal_log_prob_matches_torch_distributions():
+    torch.manual_seed(0)
+    actor = dwm_iql.Actor(4, 3)
+    with torch.no_grad():
+        actor.log_std.copy_(torch.tensor([-0.5, 0.0, 0.3]))
+    obs, actions = torch.randn(7, 4), torch.rand(7, 3) * 1.8 - 0.9
+    reference = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(actor.net(obs), actor.log_std.exp()), [torch.distributions.TanhTransform()]
+    )
+    assert torch.allclose(actor.log_prob(obs, actions), reference.log_prob(actions).sum(-1), atol=1e-4)
+    assert torch.allclose(actor(obs), torch.tanh(actor.net(obs)))  # evaluation takes the mean action
+
+
+def test_dwm_iql_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
+    results = run_rl_script(
+        "dwm_iql.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "3",
+        "--num-iterations", "200", "--eval-every", "200", "--batch-size", "64",
+    )  # fmt: skip
+    assert results["algorithm"] == "DWM-IQL" and results["config"]["lambda_return"] is True
+    assert results["config"]["lam"] == 0.95
+
+
+def test_model_free_iql_end_to_end(hopper_file, tmp_path):
+    results = run_rl_script("dwm_iql.py", hopper_file, tmp_path, "--world-model", "none", "--num-iterations", "300",
+                            "--eval-every", "300")  # fmt: skip
+    assert results["algorithm"] == "IQL" and len(results["evaluations"]) == 1

@@ -1,0 +1,69 @@
+"""dwm_td3bc.py: the Diff-MVE target, the CLI in both world-model modes, its errors."""
+
+import pytest
+import torch
+from conftest import run_rl_script, run_script
+
+import dwm_td3bc
+
+
+def test_diffusion_mve_target_on_hand_computed_numbers():
+    rewards = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
+    continues = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0]])  # the second future terminates at step t+1
+    bootstrap = torch.tensor([10.0, 10.0])
+    target = dwm_td3bc.diffusion_mve_target(rewards, continues, bootstrap, gamma=0.5)
+    # 1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 10 = 4.0; after the terminal at t+1 nothing more: 1 + 0.5 * 2 = 2.0
+    assert torch.allclose(target, torch.tensor([4.0, 2.0]))
+    # H = 1 on data is the one-step TD target r + gamma (1 - d) Q(s')
+    one_step = dwm_td3bc.diffusion_mve_target(torch.tensor([[1.0]]), torch.tensor([[0.0]]), torch.tensor([5.0]), 0.9)
+    assert one_step.item() == 1.0
+
+
+def test_dwm_td3bc_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
+    results = run_rl_script(
+        "dwm_td3bc.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "5",
+        "--num-iterations", "200", "--eval-every", "100", "--batch-size", "64",
+    )  # fmt: skip
+    assert results["algorithm"] == "DWM-TD3BC" and results["dwm_checkpoint"] == str(dwm_checkpoint)
+    assert [e["iteration"] for e in results["evaluations"]] == [100, 200]
+    assert results["config"]["horizon"] == 5 and results["config"]["rtg"] == 0.7
+
+
+def test_model_free_td3bc_end_to_end(hopper_file, tmp_path):
+    results = run_rl_script("dwm_td3bc.py", hopper_file, tmp_path, "--world-model", "none", "--num-iterations", "300",
+                            "--eval-every", "300")  # fmt: skip
+    assert results["algorithm"] == "TD3+BC" and results["dwm_checkpoint"] is None
+
+
+@pytest.mark.parametrize("horizon", ["0", "8"])
+def test_horizon_must_be_below_t(dwm_checkpoint, hopper_file, horizon):
+    result = run_script(
+        "dwm_td3bc.py", "--dataset-path", hopper_file, "--checkpoint", dwm_checkpoint, "--horizon", horizon
+    )
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert f"error: --horizon {horizon} must be in [1, T) with T = 8" in result.stderr.strip().splitlines()[-1]
+
+
+def test_missing_checkpoint_names_the_command_that_makes_it(hopper_file, tmp_path):
+    result = run_script("dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path)
+    last_line = result.stderr.strip().splitlines()[-1]
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert (
+        last_line.startswith("error: no DWM checkpoint at") and "python train_dwm.py --env hopper-tiny-v2" in last_line
+    )
+
+
+def test_checkpoint_of_another_dataset_is_refused(dwm_checkpoint, hopper_file, tmp_path):
+    other = tmp_path / "walker-tiny-v2.hdf5"
+    other.write_bytes(hopper_file.read_bytes())
+    result = run_script("dwm_td3bc.py", "--dataset-path", other, "--checkpoint", dwm_checkpoint)
+    assert "was trained on 'hopper-tiny-v2', not 'walker-tiny-v2'" in result.stderr.strip().splitlines()[-1]
+
+
+def test_nan_loss_stops_the_run(hopper_file, tmp_path):
+    result = run_script(
+        "dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path, "--world-model", "none",
+        "--num-iterations", "200", "--log-every", "20", "--learning-rate", "1e30",
+    )  # fmt: skip
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert "at iteration" in result.stderr.strip().splitlines()[-1] and " is nan" in result.stderr
