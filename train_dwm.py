@@ -533,6 +533,7 @@ def write_json_atomically(payload: dict, path: Path) -> None:
 # --- end copied block ---
 
 
+# --- copied block: dwm-windows (keep identical in every script) ---
 class Windows(NamedTuple):
     """Length-T training windows of a dataset, as rows of a padded step table."""
 
@@ -589,6 +590,9 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
     """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
     count = round(fraction * num_episodes) if num_episodes > 1 else 0
     return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
+
+
+# --- end copied block ---
 
 
 def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:

@@ -1,0 +1,1121 @@
+"""OneStep-TD3BC / -IQL / -PQL: the one-step Gaussian dynamics baseline with standard MVE, and the compounding-error study.
+
+The dynamics model of the paper's Appendix B is trained (or loaded from disk); the imagined trajectory then
+alternates it and the current policy from the dataset's (s_t, a_t) (App. C, end), and the critic regresses to
+the H-step MVE target (Feinberg et al. 2018). `--study` compares its per-step prediction error with a DWM's
+on the same held-out windows (paper App. E, prediction error analysis).
+
+    python onestep_mve.py --env hopper-medium-v2 --algo iql --horizon 3
+    python onestep_mve.py --env hopper-medium-v2 --study      # needs the DWM checkpoint of train_dwm.py
+"""
+
+import copy
+import itertools
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+from torch import nn
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    # --- experiment ---
+    exp_name: str = "onestep_mve"
+    """name of this experiment (part of the run directory's name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where to train: `auto` takes CUDA when it is available"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "dwm"
+    """the wandb project name"""
+    output_dir: str = "runs"
+    """root folder of run directories; dynamics checkpoints go to {output-dir}/onestep"""
+
+    # --- data ---
+    env: str = "hopper-medium-v2"
+    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and reward scale"""
+    dataset_path: str | None = None
+    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    data_dir: str = "~/.d4rl/datasets"
+    """where D4RL files are found or downloaded to (D4RL's own cache)"""
+    eval_env: str | None = None
+    """gymnasium environment of the data (default from --env: Hopper-v4, Walker2d-v4, HalfCheetah-v4)"""
+    holdout_fraction: float = 0.05
+    """fraction of episodes the dynamics model does not train on, the same ones as train_dwm.py's"""
+
+    # --- one-step dynamics model (paper App. B) ---
+    model_checkpoint: str | None = None
+    """one-step model checkpoint, trained here when missing (default {output-dir}/onestep/{dataset}.pt)"""
+    model_iterations: int = 1_000_000
+    """training iterations of the dynamics model (paper: 1e6)"""
+    model_batch_size: int = 256
+    """transitions per dynamics-model batch (paper: not given)"""
+    model_learning_rate: float = 1e-4
+    """Adam learning rate of the dynamics model (paper: 1e-4)"""
+
+    # --- offline RL with MVE (paper App. C end, D.3) ---
+    algo: Literal["td3bc", "iql", "pql"] = "iql"
+    """OneStep-TD3BC, OneStep-IQL or OneStep-PQL"""
+    horizon: int = 3
+    """H, imagined steps in the MVE target (paper: 1 to 5 for one-step models)"""
+    num_iterations: int = 200_000
+    """RL iterations (paper: 2e5 for one-step methods)"""
+    batch_size: int = 128
+    """dataset pairs per iteration (paper: 128)"""
+    gamma: float = 0.99
+    """discount (paper: 0.99)"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of actor, critics and value network (paper: 3e-4)"""
+    tau: float = 0.005
+    """target network EMA weight w (paper: 0.005)"""
+    policy_noise: float = 0.2
+    """TD3+BC: std of the target policy smoothing noise (paper: 0.2)"""
+    noise_clip: float = 0.5
+    """TD3+BC: clip C of the target policy smoothing noise (paper: 0.5)"""
+    policy_frequency: int = 2
+    """TD3+BC: actor and target updates every this many iterations (paper: 2)"""
+    alpha: float = 2.5
+    """TD3+BC: alpha, lambda = alpha / mean |Q| (paper: 2.5)"""
+    expectile: float = 0.7
+    """IQL: expectile tau of the value loss (paper: 0.7); PQL uses an MSE value loss"""
+    beta: float = 3.0
+    """IQL and PQL: inverse temperature of the advantage weights (paper: 3.0)"""
+    max_weight: float = 100.0
+    """IQL and PQL: clip of the advantage weights (paper: 100)"""
+    kappa: float = 0.1
+    """PQL: pessimism coefficient of the uncertainty penalty (paper searches 0.01, 0.1, 1.0)"""
+
+    # --- evaluation and logging ---
+    eval_every: int = 5_000
+    """evaluate the policy every this many iterations"""
+    eval_episodes: int = 10
+    """episodes per evaluation (paper: 10)"""
+    log_every: int = 1_000
+    """print progress and log scalars every this many iterations"""
+
+    # --- the compounding-error study (paper App. E) ---
+    study: bool = False
+    """instead of RL: per-step MSE of the one-step model and the DWM on the same held-out windows"""
+    dwm_checkpoint: str | None = None
+    """DWM checkpoint for --study (default {output-dir}/dwm/{dataset}.pt)"""
+    prediction_windows: int = 100
+    """held-out windows for --study (paper: 100 sequences per model)"""
+    guidance: float = 1.2
+    """DWM guidance weight w for --study"""
+    sampling_steps: int = 3
+    """DWM stride-sampling steps N for --study (paper: 3)"""
+    temperature: float = 0.5
+    """DWM sampling temperature for --study (paper: 0.5)"""
+
+
+# --- copied block: d4rl-data (keep identical in every script) ---
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
+# returns for the normalized score, and the RTG reward scale of the paper (Appendix A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "reward_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "reward_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "reward_scale": 1200.0},
+}
+D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
+D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+class Dataset(NamedTuple):
+    name: str  # D4RL name, or the file's stem for --dataset-path
+    task: str  # hopper, walker2d or halfcheetah
+    eval_env: str
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    rewards: np.ndarray  # (N,) float32
+    next_observations: np.ndarray  # (N, obs_dim) float32
+    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
+    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+
+
+def download_d4rl(name: str, path: Path) -> None:
+    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
+    url = D4RL_URL.format(file=path.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    print(f"downloading {url} to {path}")
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    try:
+        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
+            total, done = int(response.headers.get("Content-Length", 0)), 0
+            while chunk := response.read(1 << 20):
+                out.write(chunk)
+                done += len(chunk)
+                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+        print()
+        os.replace(tmp, path)
+    except (urllib.error.URLError, OSError) as error:
+        Path(tmp).unlink(missing_ok=True)
+        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+
+
+def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
+    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+    if dataset_path is None:
+        if env not in D4RL_NAMES:
+            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
+        name, task = env, env.split("-")[0]
+        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        if not path.exists():
+            download_d4rl(env, path)
+    else:
+        name, path = Path(dataset_path).stem, Path(dataset_path)
+        if not path.exists():
+            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
+        task = env.split("-")[0]
+    if eval_env is not None:
+        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
+        if not task:
+            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
+    if task not in TASKS:
+        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
+    eval_env = eval_env or TASKS[task]["eval_env"]
+    try:
+        with h5py.File(path, "r") as file:
+            missing = [key for key in D4RL_KEYS if key not in file]
+            if missing:
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no key {missing[0]!r}")
+            arrays = {key: file[key][()] for key in D4RL_KEYS}
+    except OSError as error:
+        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    n = len(arrays["observations"])
+    for key in D4RL_KEYS:
+        arrays[key] = (
+            arrays[key].reshape(n, -1)
+            if key in ("observations", "actions", "next_observations")
+            else arrays[key].reshape(-1)
+        )
+        if len(arrays[key]) != n:
+            sys.exit(f"error: {path}: {key} has {len(arrays[key])} rows but observations has {n}")
+        if arrays[key].dtype.kind == "f" and not np.isfinite(arrays[key]).all():
+            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    if arrays["observations"].shape != arrays["next_observations"].shape:
+        sys.exit(f"error: {path}: next_observations and observations have different shapes")
+    probe = gym.make(eval_env)
+    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+    probe.close()
+    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
+    if env_dims != data_dims:
+        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them);
+    # a file that stops mid-episode ends its last episode there.
+    ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    if len(ends) == 0 or ends[-1] != n:
+        ends = np.append(ends, n)
+    return Dataset(
+        name=name,
+        task=task,
+        eval_env=eval_env,
+        observations=arrays["observations"].astype(np.float32),
+        actions=arrays["actions"].astype(np.float32),
+        rewards=arrays["rewards"].astype(np.float32),
+        next_observations=arrays["next_observations"].astype(np.float32),
+        terminals=arrays["terminals"].astype(bool),
+        episode_ends=ends,
+    )
+
+
+def normalized_score(task: str, episode_return: float) -> float:
+    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
+    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+
+
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-network (keep identical in every script) ---
+def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
+    """alpha_bar_k for k = 0..K of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas clipped at 0.999."""
+    k = torch.arange(diffusion_steps + 1, dtype=torch.float64)
+    f = torch.cos((k / diffusion_steps + s) / (1 + s) * math.pi / 2) ** 2
+    betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
+    return torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1 - betas, 0)])
+
+
+def interpolate(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    """Piecewise-linear interpolation per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
+    xt = x.T.contiguous()  # (D, N)
+    i = torch.searchsorted(xp, xt).clamp(1, xp.shape[1] - 1)
+    x0, x1, f0, f1 = xp.gather(1, i - 1), xp.gather(1, i), fp.gather(1, i - 1), fp.gather(1, i)
+    step = torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))
+    weight = ((xt - x0) / step).clamp(0, 1)
+    return (f0 + weight * (f1 - f0)).T
+
+
+class SinusoidalEmbedding(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        frequencies = torch.exp(-math.log(10000) * torch.arange(self.dim // 2, device=k.device) / (self.dim // 2 - 1))
+        angles = k.float()[:, None] * frequencies[None]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class ConvBlock(nn.Module):
+    """Temporal convolution, GroupNorm, Mish (Diffuser's Conv1dBlock)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5):
+        super().__init__()
+        self.conv = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
+        self.norm = nn.GroupNorm(8, out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mish(self.norm(self.conv(x)))
+
+
+class ResidualBlock(nn.Module):
+    """Two temporal convolutions with the condition embedding added between them (paper App. A)."""
+
+    def __init__(self, in_channels: int, out_channels: int, embed_dim: int):
+        super().__init__()
+        self.block1 = ConvBlock(in_channels, out_channels)
+        self.block2 = ConvBlock(out_channels, out_channels)
+        self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, out_channels))
+        self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+
+    def forward(self, x: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x) + self.embed(embedding)[:, :, None]
+        return self.block2(h) + self.skip(x)
+
+
+class TemporalUnet(nn.Module):
+    """Noise predictor eps_theta(x_k, k, g, a_t): temporal U-Net of Diffuser / Decision Diffuser (paper App. A).
+
+    The diffusion step goes through a sinusoidal embedding and a 2-layer MLP, the RTG and the initial action
+    through 3-layer MLPs; the three embeddings are concatenated. The null condition of classifier-free
+    guidance zeroes the RTG embedding (as Decision Diffuser does); s_t and a_t are always given.
+    """
+
+    def __init__(self, transition_dim: int, act_dim: int, dim: int, dim_mults: tuple[int, ...]):
+        super().__init__()
+        self.step_mlp = nn.Sequential(
+            SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        self.rtg_mlp = nn.Sequential(
+            nn.Linear(1, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        self.action_mlp = nn.Sequential(
+            nn.Linear(act_dim, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        embed_dim = 3 * dim
+        channels = [transition_dim] + [dim * m for m in dim_mults]
+        levels = list(itertools.pairwise(channels))
+        self.downs = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(levels):
+            last = i == len(levels) - 1
+            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+            self.downs.append(
+                nn.ModuleList([ResidualBlock(c_in, c_out, embed_dim), ResidualBlock(c_out, c_out, embed_dim), resample])
+            )
+        self.mids = nn.ModuleList([ResidualBlock(channels[-1], channels[-1], embed_dim) for _ in range(2)])
+        self.ups = nn.ModuleList()
+        for c_in, c_out in reversed(levels[1:]):
+            upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
+            self.ups.append(
+                nn.ModuleList(
+                    [ResidualBlock(2 * c_out, c_in, embed_dim), ResidualBlock(c_in, c_in, embed_dim), upsample]
+                )
+            )
+        self.final = nn.Sequential(ConvBlock(dim, dim), nn.Conv1d(dim, transition_dim, 1))
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, rtg: torch.Tensor, action: torch.Tensor, use_rtg: torch.Tensor):
+        # x: (batch, T, transition_dim); k: (batch,); rtg: (batch, 1); action: (batch, act_dim); use_rtg: (batch, 1)
+        embedding = torch.cat([self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], dim=-1)
+        h, skips = x.transpose(1, 2), []  # (batch, channels, T)
+        for block1, block2, downsample in self.downs:
+            h = block2(block1(h, embedding), embedding)
+            skips.append(h)
+            h = downsample(h)
+        for block in self.mids:
+            h = block(h, embedding)
+        for block1, block2, upsample in self.ups:
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = upsample(block2(block1(h, embedding), embedding))
+        return self.final(h).transpose(1, 2)
+
+
+class DiffusionWorldModel(nn.Module):
+    """Noise predictor, noise schedule and data normalizers in one module (so `.to(device)` moves all).
+
+    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
+    a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping, METHOD.md 4).
+    In the model's space states are CDF-normalized to [-1, 1], rewards min-max to [-1, 1], d is -1 or 1.
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.transition_dim = obs_dim + act_dim + 2
+        self.unet = TemporalUnet(self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
+        self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
+        # Entries given at sampling (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
+        known = torch.zeros(horizon, self.transition_dim, dtype=torch.bool)
+        known[0, : obs_dim + act_dim] = True
+        known[1:, obs_dim : obs_dim + act_dim] = True
+        self.register_buffer("known", known)
+        num_quantiles = config["num_quantiles"]
+        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
+        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        self.register_buffer("reward_range", torch.zeros(2))
+
+    # State CDF normalization and reward min-max normalization (METHOD.md 2, decision from SynthER).
+    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
+            states.shape
+        )
+
+    def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        return interpolate(states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles).reshape(
+            states.shape
+        )
+
+    def normalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        low, high = self.reward_range
+        return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
+
+    def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        low, high = self.reward_range
+        return (rewards + 1) / 2 * (high - low) + low
+
+    def known_values(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """(batch, T, transition_dim) holding normalized s_t and a_t at step 0 and zeros elsewhere."""
+        values = states.new_zeros(len(states), self.horizon, self.transition_dim)
+        values[:, 0, : self.obs_dim] = self.normalize_states(states)
+        values[:, 0, self.obs_dim : self.obs_dim + self.act_dim] = actions
+        return values
+
+    def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
+        return torch.where(self.known, known_values, x)
+
+
+def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
+    """Load the EMA DWM that train_dwm.py wrote, refusing one made for another dataset or other dimensions."""
+    if not path.exists():
+        sys.exit(
+            f"error: no DWM checkpoint at {path}; make it with `python train_dwm.py --env {dataset.name}` (same --output-dir)"
+        )
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
+        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
+    if config["dataset"] != dataset.name:
+        sys.exit(
+            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
+        )
+    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    if (config["obs_dim"], config["act_dim"]) != dims:
+        sys.exit(
+            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}; retrain it"
+        )
+    model = DiffusionWorldModel(config).to(device)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval().requires_grad_(False)
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-sampler (keep identical in every script) ---
+class Futures(NamedTuple):
+    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}, dataset units
+    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}, dataset units
+    terminals: torch.Tensor  # (batch, T) bool: the episode has terminated at or before step t+h
+
+
+def stride_schedule(alpha_bar: torch.Tensor, sampling_steps: int) -> tuple[list[int], torch.Tensor]:
+    """N of the K steps, equally spaced with tau_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
+
+    Returns the steps tau_N > ... > tau_1 and alpha_bar at the step each one goes to (tau_{i-1}; 1 for tau_1).
+    """
+    taus = torch.linspace(len(alpha_bar) - 1, 1, sampling_steps).round().long().tolist()  # K, ..., 1
+    return taus, alpha_bar[taus[1:] + [0]]
+
+
+def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
+    """Mean and std of q(x_{k-1} | x_k, x0) over one (strided) step (paper App. A, Eq. A.1; Ho et al. eq. 7)."""
+    beta = 1 - alpha_bar / alpha_bar_prev
+    mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k) / (1 - alpha_bar)
+    return mean, (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
+
+
+@torch.no_grad()
+def denoise(
+    model: DiffusionWorldModel,
+    known_values: torch.Tensor,
+    actions: torch.Tensor,
+    rtg: torch.Tensor,
+    guidance: float,
+    sampling_steps: int,
+    temperature: float,
+) -> torch.Tensor:
+    """Guided reverse process with (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
+
+    One network call per step gives the conditional and the null-RTG predictions, batched together.
+    """
+    batch = len(known_values)
+    x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
+    actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
+    use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
+    taus, alpha_bar_previous = stride_schedule(model.alpha_bar, sampling_steps)
+    for tau, alpha_bar_prev in zip(taus, alpha_bar_previous):
+        alpha_bar = model.alpha_bar[tau]
+        k = torch.full((2 * batch,), tau, device=x.device)
+        eps_conditional, eps_null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
+        eps = guidance * eps_conditional + (1 - guidance) * eps_null  # classifier-free guidance
+        # x0 estimate, clipped to the data's [-1, 1] range (Decision Diffuser's clip_denoised)
+        x0 = ((x - (1 - alpha_bar).sqrt() * eps) / alpha_bar.sqrt()).clamp(-1, 1)
+        mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
+        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
+    return x
+
+
+def sample_futures(
+    model: DiffusionWorldModel,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    rtg: torch.Tensor,
+    guidance: float,
+    sampling_steps: int = 3,
+    temperature: float = 0.5,
+) -> Futures:
+    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
+
+    states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
+    the reward scale. Returns dataset units.
+    """
+    x = denoise(model, model.known_values(states, actions), actions, rtg, guidance, sampling_steps, temperature)
+    future_states = model.unnormalize_states(x[:, 1:, : model.obs_dim])
+    terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
+    return Futures(torch.cat([states[:, None], future_states], 1), model.unnormalize_rewards(x[..., -2]), terminated)
+
+
+# --- end copied block ---
+
+
+# --- copied block: run-utilities (keep identical in every script) ---
+def resolve_device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def save_atomically(payload: dict, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_json_atomically(payload: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(handle, "w") as out:
+        json.dump(payload, out, indent=2)
+    os.replace(tmp, path)
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-windows (keep identical in every script) ---
+class Windows(NamedTuple):
+    """Length-T training windows of a dataset, as rows of a padded step table."""
+
+    starts: np.ndarray  # (num_windows,) first row of each window in the tables below
+    episodes: np.ndarray  # (num_windows,) episode index of each window
+    inside: np.ndarray  # (num_windows,) bool: all T steps are real (no padding after a terminal)
+    states: np.ndarray  # (rows, obs_dim)
+    actions: np.ndarray  # (rows, act_dim)
+    rewards: np.ndarray  # (rows,)
+    terminated: np.ndarray  # (rows,) bool
+    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the reward scale
+
+
+def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
+    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
+
+    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
+    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
+    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
+    windows that fit inside them are used.
+    """
+    scale = TASKS[dataset.task]["reward_scale"]
+    starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
+    for episode, end in enumerate(dataset.episode_ends):
+        length = end - begin
+        terminal = bool(dataset.terminals[end - 1])
+        pad = horizon - 1 if terminal else 0
+        states = np.concatenate(
+            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+        )
+        rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
+        terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
+        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        rtg = np.zeros(length + pad, np.float64)
+        running = 0.0
+        for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
+            running = dataset.rewards[begin + t] + gamma * running
+            rtg[t] = running
+        count = length if terminal else max(length - horizon + 1, 0)
+        starts.append(row + np.arange(count))
+        episodes.append(np.full(count, episode))
+        inside.append(np.arange(count) + horizon <= length)
+        tables.append((states, actions, rewards, terminated, rtg / scale))
+        row += length + pad
+        begin = end
+    columns = [np.concatenate(column) for column in zip(*tables)]
+    return Windows(
+        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), columns[0], columns[1],
+        columns[2], columns[3], columns[4].astype(np.float32),
+    )  # fmt: skip
+
+
+def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
+    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
+    count = round(fraction * num_episodes) if num_episodes > 1 else 0
+    return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
+
+
+# --- end copied block ---
+
+
+class Transitions(NamedTuple):
+    """The dataset's transitions, on the device."""
+
+    observations: torch.Tensor  # (N, obs_dim), dataset units
+    actions: torch.Tensor  # (N, act_dim)
+    rewards: torch.Tensor  # (N,)
+    next_observations: torch.Tensor  # (N, obs_dim)
+    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
+
+
+def terminated(task: str, obs: torch.Tensor) -> torch.Tensor:
+    """The environment's own termination rule on observations [qpos[1:], qvel] (gymnasium's hopper_v4.py and
+    walker2d_v4.py `is_healthy`): True where the episode would end. HalfCheetah never terminates."""
+    z, angle = obs[..., 0], obs[..., 1]
+    if task == "hopper":
+        healthy = (obs[..., 1:].abs() < 100).all(-1) & (z > 0.7) & (angle.abs() < 0.2)
+    elif task == "walker2d":
+        healthy = (z > 0.8) & (z < 2.0) & (angle.abs() < 1.0)
+    else:
+        healthy = torch.ones_like(z, dtype=torch.bool)
+    return ~healthy
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int = 256, layers: int = 3) -> nn.Sequential:
+    """`layers` linear layers of `hidden` ReLU units: 3 for actors and critics (the original TD3+BC and IQL
+    networks, paper App. D), 4 for the dynamics model (App. B)."""
+    sizes = [in_dim] + [hidden] * (layers - 1)
+    hidden_layers = [module for a, b in itertools.pairwise(sizes) for module in (nn.Linear(a, b), nn.ReLU())]
+    return nn.Sequential(*hidden_layers, nn.Linear(sizes[-1], out_dim))
+
+
+class GaussianDynamics(nn.Module):
+    """f(s_{t+1}, r_t | s_t, a_t) = N(mu, diag(sigma^2)) with mean and variance heads, each a 4-layer MLP of 256
+    ReLU units, SoftPlus on the variance (paper App. B, after MOReL).
+
+    Inputs and targets are standardized with the training data's statistics. Decision: the target is
+    (s_{t+1} - s_t, r_t), the state change, as MOPO and MBPO predict it; it is the same Gaussian over s_{t+1}.
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim = config["obs_dim"], config["act_dim"]
+        self.mean_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
+        self.variance_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
+        for name, size in (("input_mean", obs_dim + act_dim), ("input_std", obs_dim + act_dim)):
+            self.register_buffer(name, torch.zeros(size))
+        for name, size in (("target_mean", obs_dim + 1), ("target_std", obs_dim + 1)):
+            self.register_buffer(name, torch.zeros(size))
+
+    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and variance of the standardized target."""
+        x = (torch.cat([states, actions], dim=-1) - self.input_mean) / self.input_std
+        return self.mean_net(x), F.softplus(self.variance_net(x)) + 1e-6
+
+    def standardize_targets(self, states, actions, rewards, next_states) -> torch.Tensor:
+        return (torch.cat([next_states - states, rewards[:, None]], dim=-1) - self.target_mean) / self.target_std
+
+    def sample(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """s_hat_{t+1}, r_hat_t in dataset units, and sigma in standardized units (for the PQL penalty)."""
+        mean, variance = self(states, actions)
+        target = (mean + variance.sqrt() * torch.randn_like(mean)) * self.target_std + self.target_mean
+        return states + target[:, :-1], target[:, -1], variance.sqrt()
+
+
+def gaussian_nll(mean: torch.Tensor, variance: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """-log N(target; mean, diag(variance)), averaged over the batch: the maximum-likelihood loss (App. B)."""
+    return 0.5 * (math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance).sum(-1).mean()
+
+
+def train_dynamics(dataset: Dataset, data: Transitions, train: torch.Tensor, heldout: np.ndarray, args: Args):
+    """Maximum likelihood on the training transitions with Adam (paper App. B)."""
+    config = {"dataset": dataset.name, "obs_dim": data.observations.shape[1], "act_dim": data.actions.shape[1]}
+    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()}).to(data.actions.device)
+    inputs = torch.cat([data.observations, data.actions], dim=-1)[train]
+    model.input_mean.copy_(inputs.mean(0))
+    model.input_std.copy_(inputs.std(0) + 1e-3)
+    targets = torch.cat([data.next_observations - data.observations, data.rewards[:, None]], dim=-1)[train]
+    model.target_mean.copy_(targets.mean(0))
+    model.target_std.copy_(targets.std(0) + 1e-3)
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.model_learning_rate)
+    start, loss_sum, loss_count = time.time(), torch.zeros((), device=data.actions.device), 0
+    for iteration in range(1, args.model_iterations + 1):
+        index = train[torch.randint(len(train), (args.model_batch_size,), device=train.device)]
+        mean, variance = model(data.observations[index], data.actions[index])
+        target = model.standardize_targets(
+            data.observations[index], data.actions[index], data.rewards[index], data.next_observations[index]
+        )
+        loss = gaussian_nll(mean, variance, target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        loss_sum += loss.detach()
+        loss_count += 1
+        if iteration % args.log_every == 0 or iteration == args.model_iterations:
+            mean_loss = loss_sum.item() / loss_count
+            if not math.isfinite(mean_loss):
+                sys.exit(f"error: dynamics loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate")
+            speed = iteration / (time.time() - start)
+            print(f"dynamics iteration {iteration}/{args.model_iterations} | {speed:.0f} it/s | NLL {mean_loss:.3f}")
+            loss_sum.zero_()
+            loss_count = 0
+    return model.eval().requires_grad_(False)
+
+
+def load_dynamics(path: Path, dataset: Dataset, device: torch.device) -> GaussianDynamics:
+    """Load a one-step model written by this script, refusing one of another dataset or other dimensions."""
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
+        sys.exit(f"error: {path} is not a one-step model checkpoint ({type(error).__name__}); delete it to retrain")
+    if config["dataset"] != dataset.name:
+        sys.exit(f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint")
+    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    if (config["obs_dim"], config["act_dim"]) != dims:
+        sys.exit(f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}")
+    model = GaussianDynamics(config).to(device)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval().requires_grad_(False)
+
+
+def imagined_rollout(dynamics: GaussianDynamics, policy, states, actions, horizon: int, task: str):
+    """Standard MVE rollout: the dataset's (s_t, a_t), then a_{t+h} = pi(s_hat_{t+h}) (paper App. C, end).
+
+    Returns rewards r_hat_t..r_hat_{t+H-1} (batch, H), continues (batch, H), states s_hat_{t+1..t+H}
+    (batch, H, obs_dim) and sigma norms (batch, H). continues[:, h] = 0 where s_hat_{t+h+1} breaks the
+    environment's termination rule, so the target stops bootstrapping at predicted terminals.
+    """
+    rewards, continues, future_states, uncertainty = [], [], [], []
+    for h in range(horizon):
+        if h > 0:
+            actions = policy(states)
+        states, reward, sigma = dynamics.sample(states, actions)
+        rewards.append(reward)
+        continues.append(1.0 - terminated(task, states).float())
+        future_states.append(states)
+        uncertainty.append(sigma.norm(dim=-1))
+    return (
+        torch.stack(rewards, 1),
+        torch.stack(continues, 1),
+        torch.stack(future_states, 1),
+        torch.stack(uncertainty, 1),
+    )
+
+
+def mve_target(rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
+    """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Eq. 4, Feinberg et al. 2018).
+
+    rewards, continues (batch, H); past a terminal nothing more is added, neither reward nor bootstrap.
+    """
+    target = bootstrap
+    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
+        target = rewards[:, h] + gamma * continues[:, h] * target
+    return target
+
+
+class DeterministicActor(nn.Module):
+    """TD3+BC's tanh policy on normalized observations."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class TanhNormalActor(nn.Module):
+    """IQL's Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
+
+    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) of dataset actions, with the tanh change of variables."""
+        action = action.clamp(-1 + 1e-6, 1 - 1e-6)
+        return (self.distribution(obs).log_prob(torch.atanh(action)) - torch.log1p(-action.pow(2))).sum(-1)
+
+    def sample(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.distribution(obs).sample())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action of evaluation: tanh of the mean."""
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Twin Q networks."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
+    """L^tau(u) = |tau - 1(u < 0)| u^2 (paper Eq. C.4)."""
+    return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
+
+
+def reward_scale(dataset: Dataset) -> float:
+    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
+    return 1000.0 / max(max(returns) - min(returns), 1e-6)
+
+
+def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for param, target_param in zip(net.parameters(), target_net.parameters()):
+            target_param.lerp_(param, tau)
+
+
+def compounding_error_study(dynamics: GaussianDynamics, dwm: DiffusionWorldModel, windows: Windows, args: Args):
+    """Per-step MSE of both models on the same held-out windows, in dataset units (paper App. E, Table E.1).
+
+    The DWM predicts the window in one call from s_t, the true a_t and the window's RTG; the one-step model
+    predicts step by step from its own predictions with the dataset's true actions. Step 1 is s_t and r_t.
+    The windows are chosen as `train_dwm.py --prediction-error` chooses them (the same --seed, the same ones).
+    """
+    if dynamics.config["heldout_episodes"] != dwm.config["heldout_episodes"]:
+        sys.exit("error: the one-step model and the DWM hold out other episodes; use the same --holdout-fraction")
+    heldout = np.flatnonzero(np.isin(windows.episodes, dwm.config["heldout_episodes"]) & windows.inside)
+    if len(heldout) == 0:
+        sys.exit("error: no held-out windows in these checkpoints; train them with --holdout-fraction above 0")
+    chosen = np.random.default_rng(args.seed).choice(heldout, min(args.prediction_windows, len(heldout)), replace=False)
+    rows = windows.starts[chosen][:, None] + np.arange(dwm.horizon)  # (windows, T)
+    device = dwm.alpha_bar.device
+    true_states = torch.as_tensor(windows.states[rows], device=device)
+    true_rewards = torch.as_tensor(windows.rewards[rows], device=device)
+    true_actions = torch.as_tensor(windows.actions[rows], device=device)
+    futures = sample_futures(
+        dwm, true_states[:, 0], true_actions[:, 0], torch.as_tensor(windows.rtg[rows[:, 0]], device=device),
+        args.guidance, args.sampling_steps, args.temperature,
+    )  # fmt: skip
+    states, predicted_states, predicted_rewards = true_states[:, 0], [true_states[:, 0]], []
+    for h in range(dwm.horizon):
+        next_states, rewards, _ = dynamics.sample(states, true_actions[:, h])
+        predicted_rewards.append(rewards)
+        predicted_states.append(next_states)
+        states = next_states
+    one_step_states = torch.stack(predicted_states[:-1], 1)  # (windows, T, obs_dim): s_t, s_hat_{t+1}, ...
+    one_step_rewards = torch.stack(predicted_rewards, 1)  # (windows, T)
+    report = {"dataset": dwm.config["dataset"], "windows": len(chosen), "units": "dataset units"}
+    report["steps"] = list(range(1, dwm.horizon + 1))
+    for name, (states_hat, rewards_hat) in {"one_step": (one_step_states, one_step_rewards),
+                                            "dwm": (futures.states, futures.rewards)}.items():  # fmt: skip
+        observation_mse = ((states_hat - true_states) ** 2).mean(-1)  # (windows, T)
+        reward_mse = (rewards_hat - true_rewards) ** 2
+        report[name] = {
+            "observation_mse": observation_mse.mean(0).tolist(), "observation_mse_std": observation_mse.std(0).tolist(),
+            "reward_mse": reward_mse.mean(0).tolist(), "reward_mse_std": reward_mse.std(0).tolist(),
+        }  # fmt: skip
+    return report
+
+
+def plot_study(report: dict, path: Path) -> None:
+    """Both models' per-step MSE curves, observation and reward, as a PNG written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for axis, key, title in zip(axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")):
+        for name, label in (("one_step", "one-step model"), ("dwm", "DWM")):
+            axis.plot(report["steps"], report[name][key], marker="o", label=label)
+        axis.set(xlabel="prediction step", ylabel=title, title=f"{title}, {report['dataset']}")
+        axis.legend()
+    figure.tight_layout()
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
+    os.close(handle)
+    figure.savefig(tmp)
+    plt.close(figure)
+    os.replace(tmp, path)
+
+
+def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean, obs_std, device) -> np.ndarray:
+    """Returns of `episodes` deterministic episodes in gymnasium, each reset with its own seed."""
+    env = gym.make(eval_env)
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, episode_return = False, 0.0
+        while not done:
+            with torch.no_grad():
+                obs_tensor = (torch.as_tensor(obs, dtype=torch.float32, device=device) - obs_mean) / obs_std
+                action = actor(obs_tensor[None])[0].cpu().numpy()
+            obs, reward, terminated_now, truncated, _ = env.step(action)
+            episode_return += float(reward)
+            done = terminated_now or truncated
+        returns.append(episode_return)
+    env.close()
+    return np.array(returns)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    device = resolve_device(args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    if not 1 <= args.horizon:
+        sys.exit(f"error: --horizon {args.horizon} must be at least 1")
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    data = Transitions(
+        torch.as_tensor(dataset.observations, device=device),
+        torch.as_tensor(dataset.actions, device=device),
+        torch.as_tensor(dataset.rewards, device=device),
+        torch.as_tensor(dataset.next_observations, device=device),
+        1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
+    )
+
+    # the one-step dynamics model: loaded from disk when it exists, else trained and saved (paper App. B)
+    model_path = Path(args.model_checkpoint or Path(args.output_dir) / "onestep" / f"{dataset.name}.pt")
+    if model_path.exists():
+        dynamics = load_dynamics(model_path, dataset, device)
+        print(f"loaded the one-step model {model_path}")
+    else:
+        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+        episode_of_step = np.repeat(np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0))
+        train = torch.as_tensor(np.flatnonzero(~np.isin(episode_of_step, heldout)), device=device)
+        print(f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out episodes)")
+        dynamics = train_dynamics(dataset, data, train, heldout, args)
+        save_atomically({"config": dynamics.config, "model": dynamics.state_dict()}, model_path)
+        print(f"wrote {model_path}")
+
+    if args.study:
+        dwm_path = (
+            Path(args.dwm_checkpoint) if args.dwm_checkpoint else default_checkpoint_path(args.output_dir, dataset.name)
+        )
+        dwm = load_dwm_checkpoint(dwm_path, dataset, device)
+        report = compounding_error_study(dynamics, dwm, build_windows(dataset, dwm.horizon, dwm.config["gamma"]), args)
+        report |= {"dwm_checkpoint": str(dwm_path), "model_checkpoint": str(model_path)}
+        study_path = model_path.with_suffix(".study.json")
+        write_json_atomically(report, study_path)
+        plot_study(report, study_path.with_suffix(".png"))
+        print(f"per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
+        print(f"{'step':>4} {'one-step obs':>13} {'DWM obs':>10} {'one-step reward':>16} {'DWM reward':>11}")
+        one_step, diffusion = report["one_step"], report["dwm"]
+        for i, step in enumerate(report["steps"]):
+            print(f"{step:>4} {one_step['observation_mse'][i]:>13.4f} {diffusion['observation_mse'][i]:>10.4f} "
+                  f"{one_step['reward_mse'][i]:>16.6f} {diffusion['reward_mse'][i]:>11.6f}")  # fmt: skip
+        print(f"wrote {study_path} and {study_path.with_suffix('.png')}")
+        sys.exit(0)
+
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
+    # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
+    scale = 1.0 if args.algo == "td3bc" else reward_scale(dataset)
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
+    critic = Critic(obs_dim, act_dim).to(device)
+    critic_target = copy.deepcopy(critic)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    if args.algo == "td3bc":
+        actor = DeterministicActor(obs_dim, act_dim).to(device)
+        actor_target = copy.deepcopy(actor)
+
+        def rollout_policy(states: torch.Tensor) -> torch.Tensor:
+            return actor(normalize(states))
+    else:
+        actor = TanhNormalActor(obs_dim, act_dim).to(device)
+        value = mlp(obs_dim, 1).to(device)
+        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
+
+        def rollout_policy(states: torch.Tensor) -> torch.Tensor:
+            return actor.sample(normalize(states))
+
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+
+    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.output_dir) / run_name
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
+    algorithm = {"td3bc": "OneStep-TD3BC", "iql": "OneStep-IQL", "pql": "OneStep-PQL"}[args.algo]
+    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), H = {args.horizon}, device {device}")
+
+    evaluations, train_time, last_score = [], 0.0, float("nan")
+    actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
+    start_time = tick = time.time()
+    for iteration in range(1, args.num_iterations + 1):
+        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
+        batch = Transitions(*(column[index] for column in data))
+        obs = normalize(batch.observations)
+
+        with torch.no_grad():  # MVE: H steps of the model and the current policy from (s_t, a_t)
+            rewards, continues, future_states, uncertainty = imagined_rollout(
+                dynamics, rollout_policy, batch.observations, batch.actions, args.horizon, dataset.task
+            )
+            rewards = rewards * scale
+            if args.algo == "pql":  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma|| of the one model
+                rewards = rewards - args.kappa * uncertainty
+            last_obs = normalize(future_states[:, -1])
+            if args.algo == "td3bc":  # target policy smoothing (TD3)
+                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+                bootstrap = torch.min(*critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1)))
+            else:
+                bootstrap = value(last_obs).squeeze(-1)
+                target_q = torch.min(*critic_target(obs, batch.actions))
+            target = mve_target(rewards, continues, bootstrap, args.gamma)
+
+        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min of the target Qs
+            v = value(obs).squeeze(-1)
+            value_loss = expectile_loss(target_q - v, args.expectile) if args.algo == "iql" else F.mse_loss(v, target_q)
+            value_optimizer.zero_grad(set_to_none=True)
+            value_loss.backward()
+            value_optimizer.step()
+
+        q1, q2 = critic(obs, batch.actions)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_optimizer.step()
+
+        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # TD3+BC's delayed actor and targets
+            policy_action = actor(obs)
+            q = critic(obs, policy_action)[0]
+            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(policy_action, batch.actions)
+            actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_optimizer.step()
+            soft_update(actor, actor_target, args.tau)
+            soft_update(critic, critic_target, args.tau)
+        elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
+            with torch.no_grad():
+                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
+            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
+            actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_optimizer.step()
+            soft_update(critic, critic_target, args.tau)
+
+        if iteration % args.log_every == 0:
+            losses = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item()}
+            losses |= {"losses/value": value_loss.item(), "values/target": target.mean().item()}
+            for name, number in losses.items():
+                if not math.isfinite(number):
+                    sys.exit(
+                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
+                    )
+            speed = iteration / (train_time + time.time() - tick)
+            for name, number in losses.items() | {"charts/iterations_per_second": speed}.items():
+                writer.add_scalar(name, number, iteration)
+            if args.track:
+                wandb.log(losses | {"charts/iterations_per_second": speed}, step=iteration)
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
+                  f"| actor {losses['losses/actor']:.3f} | last normalized score {last_score:.1f}")  # fmt: skip
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std, device)
+            scores = np.array([normalized_score(dataset.task, r) for r in returns])
+            last_score = float(scores.mean())
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+                "normalized_mean": last_score, "normalized_std": float(scores.std()),
+            })  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", last_score, iteration)
+            if args.track:
+                wandb.log({"charts/return": returns.mean(), "charts/normalized_score": last_score}, step=iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {last_score:.1f} (D4RL 0-100)")  # fmt: skip
+            tick = time.time()
+
+    policy = {"actor": actor.state_dict(), "obs_mean": obs_mean, "obs_std": obs_std, "eval_env": dataset.eval_env}
+    save_atomically(policy, run_dir / "policy.pt")
+    results = {
+        "algorithm": algorithm,
+        "dataset": dataset.name,
+        "eval_env": dataset.eval_env,
+        "config": vars(args),
+        "model_checkpoint": str(model_path),
+        "dwm_checkpoint": None,
+        "evaluations": evaluations,
+        "final_normalized_mean": evaluations[-1]["normalized_mean"],
+        "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
+        "iterations_per_second": args.num_iterations / train_time,
+        "wall_time_s": time.time() - start_time,
+    }
+    write_json_atomically(results, run_dir / "results.json")
+    writer.close()
+    print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")

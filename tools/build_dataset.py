@@ -1,0 +1,595 @@
+"""Build D4RL-style offline datasets locally: train SAC on a gymnasium MuJoCo task and roll out its policies.
+
+D4RL's recipe (Fu et al. 2020, Sec. 5): SAC is trained online; the policy that first reaches about a third of
+the expert return is the "medium" policy, its replay buffer up to then is "medium-replay", the fully trained
+policy is the "expert", "medium-expert" is medium followed by expert and "random" takes uniform random actions.
+Each split is written as `{task}-{split}-local.hdf5` with D4RL's keys and dtypes, with a JSON report beside it.
+
+    python tools/build_dataset.py --env Hopper-v4 --sac-steps 1000000
+    python tools/build_dataset.py --env Hopper-v4 --sac-steps 1000000 --resume   # after an interruption
+"""
+
+import copy
+import json
+import os
+import pickle
+import platform
+import random
+import shlex
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+from torch import nn
+
+SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+Split = Literal["random", "medium", "medium-replay", "medium-expert", "expert"]
+
+
+@dataclass
+class Args:
+    # --- experiment ---
+    seed: int = 1
+    """seed of SAC, of the environments and of every rollout; the same seed on the same machine repeats the build"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where SAC trains and the policies run: `auto` takes CUDA when it is available"""
+    output_dir: str = "data"
+    """folder of the HDF5 files, their JSON reports and the builder's checkpoint"""
+    resume: bool = False
+    """continue from the checkpoint in --output-dir (same env, seed and SAC settings; --sac-steps may grow)"""
+    checkpoint_every: int = 10_000
+    """save the builder's checkpoint (networks, optimizers, replay buffer, RNG states) every this many SAC steps"""
+    log_every: int = 5_000
+    """print a progress line every this many SAC steps"""
+
+    # --- data ---
+    env: str = "Hopper-v4"
+    """gymnasium MuJoCo environment: Hopper-v4, Walker2d-v4 or HalfCheetah-v4 (D4RL v2's model)"""
+    max_episode_steps: int | None = None
+    """time limit of every episode (default: the env's own, 1000, as in D4RL)"""
+    splits: tuple[Split, ...] = SPLITS
+    """splits to write"""
+    random_size: int = 1_000_000
+    """transitions of the random split (D4RL: 1e6)"""
+    medium_size: int = 1_000_000
+    """transitions of the medium split (D4RL: 1e6)"""
+    expert_size: int = 1_000_000
+    """transitions of the expert split (D4RL: 1e6)"""
+    medium_replay_size: int = 0
+    """0: the whole replay buffer up to the medium snapshot (D4RL); N: only its last episodes, at most N transitions"""
+    medium_target: float | None = None
+    """evaluation return that makes the medium snapshot (default: a third of D4RL's expert return of the task)"""
+    compression: Literal["gzip", "none"] = "gzip"
+    """HDF5 compression of the datasets (h5py reads gzip transparently; D4RL's own files are not compressed)"""
+
+    # --- SAC (CleanRL's sac_continuous_action.py defaults) ---
+    sac_steps: int = 1_000_000
+    """environment steps of SAC in total; the policy at the end is the expert"""
+    learning_starts: int = 5_000
+    """uniform random actions, and no updates, for this many first steps"""
+    batch_size: int = 256
+    """transitions per SAC update"""
+    policy_lr: float = 3e-4
+    """Adam learning rate of the actor"""
+    q_lr: float = 1e-3
+    """Adam learning rate of the twin Q critics and of the entropy temperature"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak weight of the target critics"""
+    policy_frequency: int = 2
+    """the actor and the temperature are updated every this many steps, that many times (delayed, as TD3)"""
+    autotune: bool = True
+    """tune the entropy temperature alpha to the target entropy -act_dim"""
+    alpha: float = 0.2
+    """the entropy temperature when --no-autotune"""
+
+    # --- evaluation (the medium snapshot) ---
+    eval_every: int = 5_000
+    """evaluate the policy every this many SAC steps"""
+    eval_episodes: int = 5
+    """deterministic (mean-action) episodes per evaluation"""
+
+
+# D4RL's reference returns of the normalized score (d4rl/infos.py), per task.
+D4RL_RETURNS = {
+    "hopper": {"random": -20.272305, "expert": 3234.3},
+    "walker2d": {"random": 1.629008, "expert": 4592.3},
+    "halfcheetah": {"random": -280.178953, "expert": 12135.0},
+}
+# The medium policy of D4RL reaches about a third of the expert's return.
+MEDIUM_TARGETS = {task: returns["expert"] / 3 for task, returns in D4RL_RETURNS.items()}
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+COLUMNS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "qpos", "qvel")
+
+
+def normalized_score(task: str, episode_return: float) -> float:
+    """D4RL normalized score, 0-100: 0 is a random policy, 100 an expert."""
+    returns = D4RL_RETURNS[task]
+    return 100.0 * (episode_return - returns["random"]) / (returns["expert"] - returns["random"])
+
+
+def resolve_device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def make_env(env_id: str, max_episode_steps: int | None) -> gym.Env:
+    try:
+        return gym.make(env_id, max_episode_steps=max_episode_steps)
+    except gym.error.Error as error:
+        sys.exit(f"error: cannot make --env {env_id} ({error}); use Hopper-v4, Walker2d-v4 or HalfCheetah-v4")
+
+
+# --- SAC networks (CleanRL's sizes: two hidden layers of 256 ReLU units) ---
+class SoftQNetwork(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim + act_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1)
+        )
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, action], dim=1)).squeeze(1)  # (batch,)
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy; the log-std is squashed into [LOG_STD_MIN, LOG_STD_MAX] as in CleanRL."""
+
+    def __init__(self, obs_dim: int, act_dim: int, action_low: np.ndarray, action_high: np.ndarray):
+        super().__init__()
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU())
+        self.mean_head = nn.Linear(256, act_dim)
+        self.log_std_head = nn.Linear(256, act_dim)
+        low, high = torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def distribution(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        hidden = self.trunk(obs)
+        squashed = torch.tanh(self.log_std_head(hidden))
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (squashed + 1)
+        return self.mean_head(hidden), log_std
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterized action and its log-probability under the squashed Gaussian (SAC, Haarnoja 2018, App. C)."""
+        mean, log_std = self.distribution(obs)
+        noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+        pre_tanh = mean + log_std.exp() * noise
+        squashed = torch.tanh(pre_tanh)
+        gaussian_log_prob = -0.5 * noise**2 - log_std - 0.5 * np.log(2 * np.pi)
+        # change of variables through tanh and the affine rescale (the 1e-6 keeps the log finite at +-1)
+        log_prob = gaussian_log_prob - torch.log(self.action_scale * (1 - squashed**2) + 1e-6)
+        return squashed * self.action_scale + self.action_bias, log_prob.sum(1)
+
+    def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.distribution(obs)[0]) * self.action_scale + self.action_bias
+
+
+class ReplayBuffer:
+    """Every transition SAC sees, in order, with the simulator state before it (D4RL's infos/qpos, infos/qvel).
+
+    Nothing is overwritten: D4RL's medium-replay split is the buffer up to the medium snapshot.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, qpos_dim: int, qvel_dim: int):
+        self.size = 0
+        self.data = {
+            "observations": np.zeros((capacity, obs_dim), np.float32),
+            "actions": np.zeros((capacity, act_dim), np.float32),
+            "rewards": np.zeros(capacity, np.float32),
+            "next_observations": np.zeros((capacity, obs_dim), np.float32),
+            "terminals": np.zeros(capacity, bool),
+            "timeouts": np.zeros(capacity, bool),
+            "qpos": np.zeros((capacity, qpos_dim), np.float64),
+            "qvel": np.zeros((capacity, qvel_dim), np.float64),
+        }
+
+    def add(self, **transition) -> None:
+        for key, value in transition.items():
+            self.data[key][self.size] = value
+        self.size += 1
+
+    def sample(self, batch_size: int, device: torch.device) -> dict[str, torch.Tensor]:
+        index = torch.randint(self.size, (batch_size,)).numpy()
+        keys = ("observations", "actions", "rewards", "next_observations", "terminals")
+        return {key: torch.as_tensor(self.data[key][index], device=device, dtype=torch.float32) for key in keys}
+
+
+def simulator_state(env: gym.Env) -> dict:
+    """What a MuJoCo env needs to continue an episode exactly where it was (for the checkpoint)."""
+    mujoco_env = env.unwrapped
+    return {
+        "qpos": mujoco_env.data.qpos.copy(),
+        "qvel": mujoco_env.data.qvel.copy(),
+        "qacc_warmstart": mujoco_env.data.qacc_warmstart.copy(),
+        "time": float(mujoco_env.data.time),
+        "elapsed_steps": env._elapsed_steps,  # the TimeLimit wrapper's counter
+        "np_random": json.dumps(mujoco_env.np_random.bit_generator.state),
+    }
+
+
+def restore_simulator_state(env: gym.Env, state: dict) -> None:
+    env.reset()  # the order-enforcing wrapper wants a reset before a step
+    mujoco_env = env.unwrapped
+    mujoco_env.set_state(state["qpos"], state["qvel"])
+    mujoco_env.data.qacc_warmstart[:] = state["qacc_warmstart"]
+    mujoco_env.data.time = state["time"]
+    env._elapsed_steps = state["elapsed_steps"]
+    mujoco_env.np_random.bit_generator.state = json.loads(state["np_random"])
+
+
+def collect_rollouts(
+    env_id: str, max_episode_steps: int | None, num_transitions: int, policy: Actor | None, seed: int, device
+) -> dict[str, np.ndarray]:
+    """`num_transitions` steps of a policy with sampled actions (as D4RL), or of uniform random actions if None.
+
+    Episodes end at the env's terminal or time limit; the last one is cut wherever the size is reached and
+    carries neither flag.
+    """
+    env = make_env(env_id, max_episode_steps)
+    buffer = ReplayBuffer(num_transitions, env.observation_space.shape[0], env.action_space.shape[0],
+                          env.unwrapped.data.qpos.size, env.unwrapped.data.qvel.size)  # fmt: skip
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator(device=device).manual_seed(seed)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(num_transitions):
+        if policy is None:
+            action = rng.uniform(env.action_space.low, env.action_space.high).astype(np.float32)
+        else:
+            with torch.no_grad():
+                obs_tensor = torch.as_tensor(obs, dtype=torch.float32, device=device)[None]
+                action = policy.sample(obs_tensor, generator)[0][0].cpu().numpy()
+        qpos, qvel = env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(observations=obs, actions=action, rewards=reward, next_observations=next_obs,
+                   terminals=terminated, timeouts=truncated and not terminated, qpos=qpos, qvel=qvel)  # fmt: skip
+        obs = next_obs if not (terminated or truncated) else env.reset()[0]
+    env.close()
+    return buffer.data
+
+
+def evaluate(actor: Actor, env: gym.Env, episodes: int, seed: int, device: torch.device) -> float:
+    """Mean return of `episodes` episodes with the mean action, each reset with its own seed."""
+    returns = []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, episode_return = False, 0.0
+        while not done:
+            with torch.no_grad():
+                action = actor.mean_action(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+            obs, reward, terminated, truncated, _ = env.step(action[0].cpu().numpy())
+            episode_return += float(reward)
+            done = terminated or truncated
+        returns.append(episode_return)
+    return float(np.mean(returns))
+
+
+def episode_returns(data: dict[str, np.ndarray]) -> np.ndarray:
+    """Returns of the complete episodes (those ending in a terminal or a timeout)."""
+    ends = np.flatnonzero(data["terminals"] | data["timeouts"]) + 1
+    sums = np.cumsum(data["rewards"], dtype=np.float64)
+    return np.diff(np.concatenate([[0.0], sums[ends - 1]])) if len(ends) else np.zeros(0)
+
+
+def write_split(path: Path, data: dict[str, np.ndarray], report: dict, compression: str) -> None:
+    """The HDF5 file with D4RL's keys and dtypes and its JSON report, each written atomically."""
+    returns = episode_returns(data)
+    n = len(data["rewards"])
+    report |= {
+        "file": path.name,
+        "transitions": n,
+        "episodes": len(returns),
+        "terminals": int(data["terminals"].sum()),
+        "timeouts": int(data["timeouts"].sum()),
+        "return_mean": float(returns.mean()) if len(returns) else None,
+        "return_std": float(returns.std()) if len(returns) else None,
+        "normalized_score": normalized_score(report["task"], float(returns.mean())) if len(returns) else None,
+        "returns_over": "complete episodes (ending in a terminal or a timeout); a size-cut last episode is left out",
+    }
+    options = {"compression": "gzip", "shuffle": True} if compression == "gzip" else {}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for target, writer in ((path, "hdf5"), (path.with_suffix(".json"), "json")):
+        handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        os.close(handle)
+        try:
+            if writer == "hdf5":
+                with h5py.File(tmp, "w") as file:
+                    for key in COLUMNS:
+                        name = f"infos/{key}" if key in ("qpos", "qvel") else key
+                        file.create_dataset(name, data=data[key][:n], **options)
+            else:
+                Path(tmp).write_text(json.dumps(report, indent=2) + "\n")
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, target)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+    print(f"wrote {path} ({n} transitions, {len(returns)} episodes, return {report['return_mean']})")
+
+
+def medium_replay_slice(buffer: ReplayBuffer, snapshot_step: int, size: int) -> dict[str, np.ndarray]:
+    """The buffer up to the snapshot; with `size`, only its last episodes that fit (starting at an episode start)."""
+    begin = 0
+    if size > 0 and snapshot_step > size:
+        flags = buffer.data["terminals"][:snapshot_step] | buffer.data["timeouts"][:snapshot_step]
+        starts = np.flatnonzero(flags) + 1
+        starts = starts[(starts >= snapshot_step - size) & (starts < snapshot_step)]
+        if len(starts) == 0:
+            sys.exit(f"error: no whole episode fits in --medium-replay-size {size}; raise it (0 keeps the buffer)")
+        begin = starts[0]
+    return {key: column[begin:snapshot_step] for key, column in buffer.data.items()}
+
+
+def save_atomically(payload: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    command = shlex.join(["python", *sys.argv])
+    task = args.env.split("-")[0].lower()
+    if task not in D4RL_RETURNS:
+        sys.exit(f"error: --env {args.env} is not a D4RL task; use Hopper-v4, Walker2d-v4 or HalfCheetah-v4")
+    for flag, value in [("--sac-steps", args.sac_steps), ("--learning-starts", args.learning_starts),
+                        ("--batch-size", args.batch_size), ("--eval-every", args.eval_every),
+                        ("--eval-episodes", args.eval_episodes), ("--checkpoint-every", args.checkpoint_every),
+                        ("--log-every", args.log_every), ("--policy-frequency", args.policy_frequency)]:  # fmt: skip
+        if value < 1:
+            sys.exit(f"error: {flag} must be at least 1 (got {value})")
+    for split, size in [("random", args.random_size), ("medium", args.medium_size), ("expert", args.expert_size)]:
+        if size < 1 and (split in args.splits or (split != "random" and "medium-expert" in args.splits)):
+            sys.exit(f"error: --{split}-size must be at least 1 (got {size})")
+    if args.medium_replay_size < 0:
+        sys.exit(f"error: --medium-replay-size must be 0 (the whole buffer) or more (got {args.medium_replay_size})")
+    if args.max_episode_steps is not None and args.max_episode_steps < 1:
+        sys.exit(f"error: --max-episode-steps must be at least 1 (got {args.max_episode_steps})")
+    if not args.splits:
+        sys.exit(f"error: --splits is empty; choose some of {', '.join(SPLITS)}")
+    medium_target = MEDIUM_TARGETS[task] if args.medium_target is None else args.medium_target
+    device = resolve_device(args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    output_dir = Path(args.output_dir)
+    checkpoint_path = output_dir / f"{task}-local.checkpoint.pt"
+    if output_dir.exists() and not output_dir.is_dir():
+        sys.exit(f"error: --output-dir {output_dir} is a file, not a folder")
+
+    env = make_env(args.env, args.max_episode_steps)
+    eval_env = make_env(args.env, args.max_episode_steps)
+    max_episode_steps = env.spec.max_episode_steps
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    low, high = env.action_space.low, env.action_space.high
+    actor = Actor(obs_dim, act_dim, low, high).to(device)
+    qf1, qf2 = SoftQNetwork(obs_dim, act_dim).to(device), SoftQNetwork(obs_dim, act_dim).to(device)
+    qf1_target, qf2_target = copy.deepcopy(qf1), copy.deepcopy(qf2)
+    q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
+    target_entropy = -float(act_dim)  # SAC's heuristic: -dim(A)
+    log_alpha = torch.zeros(1, requires_grad=True, device=device)
+    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
+    alpha = log_alpha.exp().item() if args.autotune else args.alpha
+    action_rng = np.random.default_rng(args.seed)  # the uniform actions before learning starts
+    # What must match for --resume to continue the same run (--sac-steps, sizes and the target may change).
+    config = {
+        "env": args.env, "max_episode_steps": max_episode_steps, "seed": args.seed,
+        "learning_starts": args.learning_starts, "batch_size": args.batch_size, "policy_lr": args.policy_lr,
+        "q_lr": args.q_lr, "gamma": args.gamma, "tau": args.tau, "policy_frequency": args.policy_frequency,
+        "autotune": args.autotune, "alpha": args.alpha,
+    }  # fmt: skip
+
+    step, medium_actor, medium, written, elapsed = 0, None, None, [], 0.0
+    episode_return, last_episode_return, last_eval = 0.0, float("nan"), float("nan")
+    if args.resume:
+        if not checkpoint_path.exists():
+            sys.exit(f"error: --resume but no checkpoint at {checkpoint_path}; start without --resume")
+        try:
+            state = torch.load(checkpoint_path, map_location=device, weights_only=True)
+        except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as error:  # a damaged file
+            sys.exit(f"error: cannot read the checkpoint {checkpoint_path} ({type(error).__name__}); start over")
+        changed = next((key for key in config if state["config"].get(key) != config[key]), None)
+        if changed is not None:
+            sys.exit(f"error: {checkpoint_path} was made with --{changed.replace('_', '-')} "
+                     f"{state['config'][changed]}, not {config[changed]}; use the same settings to resume")  # fmt: skip
+        step = state["step"]
+        if step >= args.sac_steps:
+            sys.exit(f"error: {checkpoint_path} is already at SAC step {step}; raise --sac-steps to continue")
+        for module, key in [(actor, "actor"), (qf1, "qf1"), (qf2, "qf2"), (qf1_target, "qf1_target"),
+                            (qf2_target, "qf2_target"), (actor_optimizer, "actor_optimizer"),
+                            (q_optimizer, "q_optimizer"), (alpha_optimizer, "alpha_optimizer")]:  # fmt: skip
+            module.load_state_dict(state[key])
+        with torch.no_grad():
+            log_alpha.copy_(state["log_alpha"])
+        alpha = log_alpha.exp().item() if args.autotune else args.alpha
+        medium, written, elapsed = state["medium"], state["written"], state["elapsed"]
+        if state["medium_actor"] is not None:
+            medium_actor = Actor(obs_dim, act_dim, low, high).to(device)
+            medium_actor.load_state_dict(state["medium_actor"])
+        episode_return, last_episode_return, last_eval = state["episode_return"], state["last_episode_return"], state["last_eval"]  # fmt: skip
+        restore_simulator_state(env, state["simulator"])
+        obs = state["obs"].numpy()
+        action_rng.bit_generator.state = json.loads(state["action_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+        if device.type == "cuda":
+            torch.cuda.set_rng_state(state["cuda_rng"].cpu())
+        print(f"resuming from SAC step {step} of {checkpoint_path}")
+    else:
+        if checkpoint_path.exists():
+            sys.exit(f"error: a checkpoint exists at {checkpoint_path}; pass --resume to continue it, or delete it")
+        obs, _ = env.reset(seed=args.seed)
+    buffer = ReplayBuffer(max(args.sac_steps, step), obs_dim, act_dim, env.unwrapped.data.qpos.size,
+                          env.unwrapped.data.qvel.size)  # fmt: skip
+    if args.resume:
+        buffer.size = step
+        for key, column in state["buffer"].items():
+            buffer.data[key][:step] = column.numpy()
+        del state
+
+    def provenance(split: str, policy_steps: int | None) -> dict:
+        return {
+            "env": args.env, "task": task, "split": split, "seed": args.seed, "max_episode_steps": max_episode_steps,
+            "policy_sac_steps": policy_steps, "sac_steps_at_snapshot": medium["step"] if medium else None,
+            "sac_steps_total": args.sac_steps, "medium_target": medium["target"] if medium else medium_target,
+            "medium_eval_return": medium["eval_return"] if medium else None,
+            "sac_wall_time_s_at_snapshot": medium["wall_time_s"] if medium else None,
+            "command": command, "device": str(device),
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {torch.get_num_threads()} torch threads",
+        }  # fmt: skip
+
+    def output_path(split: str) -> Path:
+        return output_dir / f"{task}-{split}-local.hdf5"
+
+    def save_checkpoint() -> None:
+        modules = {"actor": actor, "qf1": qf1, "qf2": qf2, "qf1_target": qf1_target, "qf2_target": qf2_target,
+                   "actor_optimizer": actor_optimizer, "q_optimizer": q_optimizer, "alpha_optimizer": alpha_optimizer}  # fmt: skip
+        payload = {key: module.state_dict() for key, module in modules.items()}
+        payload |= {
+            "config": config, "step": step, "log_alpha": log_alpha.detach(), "medium": medium, "written": written,
+            "medium_actor": medium_actor.state_dict() if medium_actor is not None else None,
+            "elapsed": elapsed + time.time() - start_time, "episode_return": episode_return,
+            "last_episode_return": last_episode_return, "last_eval": last_eval,
+            "simulator": simulator_state(env), "obs": torch.as_tensor(obs),
+            "buffer": {key: torch.from_numpy(column[:step]) for key, column in buffer.data.items()},
+            "action_rng": json.dumps(action_rng.bit_generator.state), "torch_rng": torch.get_rng_state(),
+        }  # fmt: skip
+        if device.type == "cuda":
+            payload["cuda_rng"] = torch.cuda.get_rng_state()
+        save_atomically(payload, checkpoint_path)
+
+    def write_medium_splits() -> None:
+        """medium (rollouts of the snapshot policy) and medium-replay (the buffer up to the snapshot)."""
+        if "medium" in args.splits and "medium" not in written:
+            data = collect_rollouts(args.env, args.max_episode_steps, args.medium_size, medium_actor, args.seed + 1, device)  # fmt: skip
+            write_split(output_path("medium"), data, provenance("medium", medium["step"]), args.compression)
+            written.append("medium")
+        if "medium-replay" in args.splits and "medium-replay" not in written:
+            data = medium_replay_slice(buffer, medium["step"], args.medium_replay_size)
+            report = provenance("medium-replay", None) | {"buffer_transitions_at_snapshot": medium["step"]}
+            write_split(output_path("medium-replay"), data, report, args.compression)
+            written.append("medium-replay")
+
+    print(f"SAC on {args.env} ({obs_dim} obs, {act_dim} actions, time limit {max_episode_steps}) for {args.sac_steps} "
+          f"steps on {device}; medium target {medium_target:.1f}; splits {', '.join(args.splits)} -> {output_dir}")  # fmt: skip
+    if "random" in args.splits and "random" not in written:
+        data = collect_rollouts(args.env, args.max_episode_steps, args.random_size, None, args.seed + 3, device)
+        write_split(output_path("random"), data, provenance("random", 0), args.compression)
+        written.append("random")
+
+    start_time = time.time()
+    window_start, window_step = time.time(), step
+    while step < args.sac_steps:
+        # --- act and store the transition ---
+        if step < args.learning_starts:
+            action = action_rng.uniform(low, high).astype(np.float32)
+        else:
+            with torch.no_grad():
+                actions = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
+            action = actions[0].cpu().numpy()
+        qpos, qvel = env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy()
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(observations=obs, actions=action, rewards=reward, next_observations=next_obs,
+                   terminals=terminated, timeouts=truncated and not terminated, qpos=qpos, qvel=qvel)  # fmt: skip
+        episode_return += float(reward)
+        obs = next_obs
+        if terminated or truncated:
+            last_episode_return, episode_return = episode_return, 0.0
+            obs, _ = env.reset()
+        step += 1
+
+        # --- SAC updates (Haarnoja et al. 2018, with CleanRL's delayed actor updates) ---
+        if step > args.learning_starts:
+            batch = buffer.sample(args.batch_size, device)
+            with torch.no_grad():
+                next_actions, next_log_probs = actor.sample(batch["next_observations"])
+                next_q = torch.min(
+                    qf1_target(batch["next_observations"], next_actions),
+                    qf2_target(batch["next_observations"], next_actions),
+                )
+                # bootstrap through time-limit cuts, not through true terminals
+                target_q = batch["rewards"] + args.gamma * (1 - batch["terminals"]) * (next_q - alpha * next_log_probs)
+            q_loss = F.mse_loss(qf1(batch["observations"], batch["actions"]), target_q) + F.mse_loss(
+                qf2(batch["observations"], batch["actions"]), target_q
+            )
+            q_optimizer.zero_grad()
+            q_loss.backward()
+            q_optimizer.step()
+
+            if step % args.policy_frequency == 0:
+                for _ in range(args.policy_frequency):
+                    actions, log_probs = actor.sample(batch["observations"])
+                    q_pi = torch.min(qf1(batch["observations"], actions), qf2(batch["observations"], actions))
+                    actor_loss = (alpha * log_probs - q_pi).mean()
+                    actor_optimizer.zero_grad()
+                    actor_loss.backward()
+                    actor_optimizer.step()
+                    if args.autotune:
+                        with torch.no_grad():
+                            log_probs = actor.sample(batch["observations"])[1]
+                        alpha_loss = (-log_alpha.exp() * (log_probs + target_entropy)).mean()
+                        alpha_optimizer.zero_grad()
+                        alpha_loss.backward()
+                        alpha_optimizer.step()
+                        alpha = log_alpha.exp().item()
+
+            with torch.no_grad():
+                for network, target in ((qf1, qf1_target), (qf2, qf2_target)):
+                    for param, target_param in zip(network.parameters(), target.parameters()):
+                        target_param.lerp_(param, args.tau)
+
+        # --- evaluation and the medium snapshot ---
+        if step % args.eval_every == 0:
+            last_eval = evaluate(actor, eval_env, args.eval_episodes, args.seed + 10_000, device)
+            if medium is None and last_eval >= medium_target:
+                wall = elapsed + time.time() - start_time
+                medium = {"step": step, "eval_return": last_eval, "target": medium_target, "wall_time_s": wall}
+                medium_actor = copy.deepcopy(actor).requires_grad_(False)
+                print(f"medium target {medium_target:.1f} reached at SAC step {step} (evaluation return "
+                      f"{last_eval:.1f}, {wall / 60:.1f} min of SAC): snapshot taken")  # fmt: skip
+                write_medium_splits()
+        if step % args.log_every == 0 or step == args.sac_steps:
+            speed = (step - window_step) / max(time.time() - window_start, 1e-9)
+            window_start, window_step = time.time(), step
+            print(f"step {step}/{args.sac_steps} | {speed:.0f} steps/s | last episode return {last_episode_return:.1f} "
+                  f"| last evaluation return {last_eval:.1f} | alpha {alpha:.3f}", flush=True)  # fmt: skip
+        if step % args.checkpoint_every == 0 or step == args.sac_steps:
+            save_checkpoint()
+
+    # --- the splits of the final policy ---
+    print(f"SAC done: {step} steps; checkpoint {checkpoint_path} (--resume with a larger --sac-steps continues it)")
+    expert_data = None
+    if "expert" in args.splits or ("medium-expert" in args.splits and medium is not None):
+        expert_data = collect_rollouts(args.env, args.max_episode_steps, args.expert_size, actor, args.seed + 2, device)
+    if "expert" in args.splits:
+        write_split(output_path("expert"), expert_data, provenance("expert", step), args.compression)
+    needs_medium = [split for split in ("medium", "medium-replay", "medium-expert") if split in args.splits]
+    if medium is None and needs_medium:
+        sys.exit(f"error: the medium target {medium_target:.1f} was never reached in {step} SAC steps (last "
+                 f"evaluation {last_eval:.1f}), so {', '.join(needs_medium)} were not written; continue with --resume "
+                 f"and a larger --sac-steps, or lower --medium-target")  # fmt: skip
+    write_medium_splits()  # after a --resume that asks for more splits
+    if "medium-expert" in args.splits:
+        # the same medium rollouts as the medium file (same policy and seed), less the size-cut last episode so
+        # that it does not run into the first expert episode without a flag
+        medium_data = collect_rollouts(args.env, args.max_episode_steps, args.medium_size, medium_actor, args.seed + 1, device)  # fmt: skip
+        medium_ends = np.flatnonzero(medium_data["terminals"] | medium_data["timeouts"]) + 1
+        keep = int(medium_ends[-1]) if len(medium_ends) else 0
+        joined = {key: np.concatenate([medium_data[key][:keep], expert_data[key]]) for key in COLUMNS}
+        report = provenance("medium-expert", step) | {"medium_transitions": int(keep), "expert_transitions": args.expert_size}  # fmt: skip
+        write_split(output_path("medium-expert"), joined, report, args.compression)
