@@ -50,6 +50,8 @@ class Args:
     """save the builder's checkpoint (networks, optimizers, replay buffer, RNG states) every this many SAC steps"""
     log_every: int = 5_000
     """print a progress line every this many SAC steps"""
+    torch_threads: int = 1
+    """CPU threads of torch; SAC's small networks run fastest on one (more threads spin against each other)"""
 
     # --- data ---
     env: str = "Hopper-v4"
@@ -210,11 +212,11 @@ def simulator_state(env: gym.Env) -> dict:
     """What a MuJoCo env needs to continue an episode exactly where it was (for the checkpoint)."""
     mujoco_env = env.unwrapped
     return {
-        "qpos": mujoco_env.data.qpos.copy(),
-        "qvel": mujoco_env.data.qvel.copy(),
-        "qacc_warmstart": mujoco_env.data.qacc_warmstart.copy(),
+        "qpos": torch.tensor(mujoco_env.data.qpos),
+        "qvel": torch.tensor(mujoco_env.data.qvel),
+        "qacc_warmstart": torch.tensor(mujoco_env.data.qacc_warmstart),
         "time": float(mujoco_env.data.time),
-        "elapsed_steps": env._elapsed_steps,  # the TimeLimit wrapper's counter
+        "elapsed_steps": int(env._elapsed_steps),  # the TimeLimit wrapper's counter
         "np_random": json.dumps(mujoco_env.np_random.bit_generator.state),
     }
 
@@ -222,8 +224,8 @@ def simulator_state(env: gym.Env) -> dict:
 def restore_simulator_state(env: gym.Env, state: dict) -> None:
     env.reset()  # the order-enforcing wrapper wants a reset before a step
     mujoco_env = env.unwrapped
-    mujoco_env.set_state(state["qpos"], state["qvel"])
-    mujoco_env.data.qacc_warmstart[:] = state["qacc_warmstart"]
+    mujoco_env.set_state(state["qpos"].numpy(), state["qvel"].numpy())
+    mujoco_env.data.qacc_warmstart[:] = state["qacc_warmstart"].numpy()
     mujoco_env.data.time = state["time"]
     env._elapsed_steps = state["elapsed_steps"]
     mujoco_env.np_random.bit_generator.state = json.loads(state["np_random"])
@@ -350,7 +352,8 @@ if __name__ == "__main__":
     for flag, value in [("--sac-steps", args.sac_steps), ("--learning-starts", args.learning_starts),
                         ("--batch-size", args.batch_size), ("--eval-every", args.eval_every),
                         ("--eval-episodes", args.eval_episodes), ("--checkpoint-every", args.checkpoint_every),
-                        ("--log-every", args.log_every), ("--policy-frequency", args.policy_frequency)]:  # fmt: skip
+                        ("--log-every", args.log_every), ("--policy-frequency", args.policy_frequency),
+                        ("--torch-threads", args.torch_threads)]:  # fmt: skip
         if value < 1:
             sys.exit(f"error: {flag} must be at least 1 (got {value})")
     for split, size in [("random", args.random_size), ("medium", args.medium_size), ("expert", args.expert_size)]:
@@ -364,6 +367,7 @@ if __name__ == "__main__":
         sys.exit(f"error: --splits is empty; choose some of {', '.join(SPLITS)}")
     medium_target = MEDIUM_TARGETS[task] if args.medium_target is None else args.medium_target
     device = resolve_device(args.device)
+    torch.set_num_threads(args.torch_threads)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
@@ -465,7 +469,7 @@ if __name__ == "__main__":
             "medium_actor": medium_actor.state_dict() if medium_actor is not None else None,
             "elapsed": elapsed + time.time() - start_time, "episode_return": episode_return,
             "last_episode_return": last_episode_return, "last_eval": last_eval,
-            "simulator": simulator_state(env), "obs": torch.as_tensor(obs),
+            "simulator": simulator_state(env), "obs": torch.tensor(obs),
             "buffer": {key: torch.from_numpy(column[:step]) for key, column in buffer.data.items()},
             "action_rng": json.dumps(action_rng.bit_generator.state), "torch_rng": torch.get_rng_state(),
         }  # fmt: skip
@@ -492,9 +496,11 @@ if __name__ == "__main__":
         write_split(output_path("random"), data, provenance("random", 0), args.compression)
         written.append("random")
 
+    # Without an expert split nothing needs SAC past the medium snapshot, so it stops there.
+    needs_final_policy = "expert" in args.splits or "medium-expert" in args.splits
     start_time = time.time()
     window_start, window_step = time.time(), step
-    while step < args.sac_steps:
+    while step < args.sac_steps and (needs_final_policy or medium is None):
         # --- act and store the transition ---
         if step < args.learning_starts:
             action = action_rng.uniform(low, high).astype(np.float32)
@@ -532,6 +538,7 @@ if __name__ == "__main__":
             q_optimizer.step()
 
             if step % args.policy_frequency == 0:
+                qf1.requires_grad_(False), qf2.requires_grad_(False)  # the actor loss needs no critic gradients
                 for _ in range(args.policy_frequency):
                     actions, log_probs = actor.sample(batch["observations"])
                     q_pi = torch.min(qf1(batch["observations"], actions), qf2(batch["observations"], actions))
@@ -547,6 +554,7 @@ if __name__ == "__main__":
                         alpha_loss.backward()
                         alpha_optimizer.step()
                         alpha = log_alpha.exp().item()
+                qf1.requires_grad_(True), qf2.requires_grad_(True)
 
             with torch.no_grad():
                 for network, target in ((qf1, qf1_target), (qf2, qf2_target)):
@@ -563,16 +571,19 @@ if __name__ == "__main__":
                 print(f"medium target {medium_target:.1f} reached at SAC step {step} (evaluation return "
                       f"{last_eval:.1f}, {wall / 60:.1f} min of SAC): snapshot taken")  # fmt: skip
                 write_medium_splits()
-        if step % args.log_every == 0 or step == args.sac_steps:
+        last = step == args.sac_steps or (medium is not None and not needs_final_policy)
+        if step % args.log_every == 0 or last:
             speed = (step - window_step) / max(time.time() - window_start, 1e-9)
             window_start, window_step = time.time(), step
             print(f"step {step}/{args.sac_steps} | {speed:.0f} steps/s | last episode return {last_episode_return:.1f} "
                   f"| last evaluation return {last_eval:.1f} | alpha {alpha:.3f}", flush=True)  # fmt: skip
-        if step % args.checkpoint_every == 0 or step == args.sac_steps:
+        if step % args.checkpoint_every == 0 or last:
             save_checkpoint()
 
     # --- the splits of the final policy ---
-    print(f"SAC done: {step} steps; checkpoint {checkpoint_path} (--resume with a larger --sac-steps continues it)")
+    stopped = "" if needs_final_policy else " (no expert split asked for: stopped after the medium snapshot)"
+    print(f"SAC done at step {step}{stopped}; --resume with a larger --sac-steps or other --splits continues "
+          f"{checkpoint_path}")  # fmt: skip
     expert_data = None
     if "expert" in args.splits or ("medium-expert" in args.splits and medium is not None):
         expert_data = collect_rollouts(args.env, args.max_episode_steps, args.expert_size, actor, args.seed + 2, device)
