@@ -433,13 +433,13 @@ class Futures(NamedTuple):
     terminals: torch.Tensor  # (batch, T) bool: the episode has terminated at or before step t+h
 
 
-def stride_schedule(alpha_bar: torch.Tensor, sampling_steps: int) -> tuple[list[int], torch.Tensor]:
+def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
     """N of the K steps, equally spaced with tau_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
 
-    Returns the steps tau_N > ... > tau_1 and alpha_bar at the step each one goes to (tau_{i-1}; 1 for tau_1).
+    Returns the pairs (tau_i, tau_{i-1}) from i = N down to 1, tau_0 = 0 (where alpha_bar = 1).
     """
-    taus = torch.linspace(len(alpha_bar) - 1, 1, sampling_steps).round().long().tolist()  # K, ..., 1
-    return taus, alpha_bar[taus[1:] + [0]]
+    taus = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
+    return list(zip(taus, taus[1:] + [0]))
 
 
 def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
@@ -467,9 +467,8 @@ def denoise(
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
     use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
-    taus, alpha_bar_previous = stride_schedule(model.alpha_bar, sampling_steps)
-    for tau, alpha_bar_prev in zip(taus, alpha_bar_previous):
-        alpha_bar = model.alpha_bar[tau]
+    for tau, tau_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
+        alpha_bar, alpha_bar_prev = model.alpha_bar[tau], model.alpha_bar[tau_previous]  # views: no copies
         k = torch.full((2 * batch,), tau, device=x.device)
         eps_conditional, eps_null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
         eps = guidance * eps_conditional + (1 - guidance) * eps_null  # classifier-free guidance

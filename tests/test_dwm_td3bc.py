@@ -1,5 +1,7 @@
 """dwm_td3bc.py: the Diff-MVE target, the CLI in both world-model modes, its errors."""
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 from conftest import run_rl_script, run_script
@@ -67,3 +69,21 @@ def test_nan_loss_stops_the_run(hopper_file, tmp_path):
     )  # fmt: skip
     assert result.returncode != 0 and "Traceback" not in result.stderr
     assert "at iteration" in result.stderr.strip().splitlines()[-1] and " is nan" in result.stderr
+
+
+def test_vectorized_evaluation_equals_episodes_one_by_one():
+    torch.manual_seed(0)
+    actor = dwm_td3bc.Actor(11, 3)
+    obs_mean, obs_std = torch.zeros(11), torch.ones(11)
+    returns = dwm_td3bc.evaluate(actor, "Hopper-v4", 3, 7, obs_mean, obs_std)
+    env = gym.make("Hopper-v4")
+    for episode in range(3):
+        obs, _ = env.reset(seed=7 + episode)
+        done, total = False, 0.0
+        while not done:
+            with torch.no_grad():
+                action = actor(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += reward
+            done = terminated or truncated
+        assert np.isclose(returns[episode], total, rtol=1e-5), episode

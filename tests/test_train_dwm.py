@@ -144,13 +144,9 @@ def test_posterior_matches_bayes_rule():
 
 
 def test_stride_schedule_is_equally_spaced_and_ends_at_k():
-    alpha_bar = dwm.cosine_schedule(5)
-    taus, previous = dwm.stride_schedule(alpha_bar, 3)
-    assert taus == [5, 3, 1]
-    assert torch.equal(previous, alpha_bar[[3, 1, 0]])
-    taus, previous = dwm.stride_schedule(alpha_bar, 5)  # N = K is the full reverse process
-    assert taus == [5, 4, 3, 2, 1] and torch.equal(previous, alpha_bar[[4, 3, 2, 1, 0]])
-    assert dwm.stride_schedule(alpha_bar, 1)[0] == [5]
+    assert dwm.stride_schedule(5, 3) == [(5, 3), (3, 1), (1, 0)]
+    assert dwm.stride_schedule(5, 5) == [(5, 4), (4, 3), (3, 2), (2, 1), (1, 0)]  # N = K: the full reverse process
+    assert dwm.stride_schedule(5, 1) == [(5, 0)]
 
 
 def make_model(seed=0):
