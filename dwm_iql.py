@@ -73,6 +73,11 @@ class Args:
     """N, stride-sampling steps (paper: 3)"""
     temperature: float = 0.5
     """noise temperature alpha of sampling (paper: 0.5)"""
+    futures_per_pair: int = 0
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (METHOD.md 7);
+    0 samples them in every iteration, as the paper does"""
+    cache_batch_size: int = 4096
+    """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
     lambda_return: bool = True
     """use the lambda-return variant of Diff-MVE (paper App. E; the default of DWM-IQL)"""
     lam: float = 0.95
@@ -628,6 +633,31 @@ def reward_scale(dataset: Dataset) -> float:
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
+# --- copied block: rollout-cache (keep identical in every script) ---
+def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (METHOD.md 7).
+
+    The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
+    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
+    per-pair tensors; the cache holds each of them as (N, M, ...) on the device of `data`.
+    """
+    num_pairs, pairs_per_call = len(data.rewards), max(batch_size // futures_per_pair, 1)
+    chunks, start = [], time.time()
+    for first in range(0, num_pairs, pairs_per_call):
+        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=data.rewards.device)
+        batch = Transitions(*(column[index].repeat_interleave(futures_per_pair, 0) for column in data))
+        chunks.append([x.reshape(len(index), futures_per_pair, *x.shape[1:]) for x in rollout(batch)])
+        done = first + len(index)
+        print(f"\rcaching futures: {done}/{num_pairs} pairs, {done / (time.time() - start):.0f} pairs/s", end="")
+    cache = tuple(torch.cat(parts) for parts in zip(*chunks))
+    memory = sum(x.numel() * x.element_size() for x in cache) / 2**20
+    print(f"\ncached {futures_per_pair} futures per pair in {time.time() - start:.1f} s ({memory:.1f} MiB)")
+    return cache
+
+
+# --- end copied block ---
+
+
 # --- copied block: evaluation (keep identical in every script) ---
 def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
     """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
@@ -675,6 +705,8 @@ if __name__ == "__main__":
             sys.exit(
                 f"error: --sampling-steps must be between 1 and the checkpoint's K = {len(world_model.alpha_bar) - 1}"
             )
+    if args.futures_per_pair < 0:
+        sys.exit("error: --futures-per-pair must be 0 (sample on the fly) or a positive number of cached futures")
     rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
 
     data = Transitions(
@@ -713,16 +745,27 @@ if __name__ == "__main__":
     setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, lambda = {lam}" if world_model else "dataset"
     print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}")
 
+    def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
+        return imagined_rollout(world_model, batch, args.horizon, rtg, args)
+
+    start_time, cache = time.time(), None
+    if world_model and args.futures_per_pair > 0:
+        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
+    cache_build_s = time.time() - start_time
+
     evaluations, train_time, last_score = [], 0.0, float("nan")
-    start_time = tick = time.time()
+    target_sum, tick = torch.zeros((), device=device), time.time()
     for iteration in range(1, args.num_iterations + 1):
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
         obs = normalize(batch.observations)
 
         with torch.no_grad():
-            if world_model:  # Diffusion-MVE: H imagined steps from the dataset's (s_t, a_t) (paper Alg. C.2)
-                rewards, continues, future_obs = imagined_rollout(world_model, batch, args.horizon, rtg, args)
+            if cache:  # one of the M cached futures of each pair
+                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
+                rewards, continues, future_obs = (x[index, choice] for x in cache)
+            elif world_model:  # Diffusion-MVE: H imagined steps from the dataset's (s_t, a_t) (paper Alg. C.2)
+                rewards, continues, future_obs = rollout(batch)
             else:  # model-free IQL: the dataset's own next state
                 rewards, continues, future_obs = (
                     batch.rewards[:, None],
@@ -731,6 +774,7 @@ if __name__ == "__main__":
                 )
             future_values = value(normalize(future_obs)).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
             target = lambda_return(rewards * scale, continues, future_values, args.gamma, lam)
+            target_sum += target.mean()
             target_q = torch.min(*critic_target(obs, batch.actions))
 
         # V: expectile regression on min of the target Qs at dataset (s, a) (paper Eq. C.4)
@@ -809,6 +853,8 @@ if __name__ == "__main__":
         "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
         "iterations_per_second": args.num_iterations / train_time,
         "wall_time_s": time.time() - start_time,
+        "cache_build_s": cache_build_s,
+        "mean_target": target_sum.item() / args.num_iterations,
     }
     write_json_atomically(results, run_dir / "results.json")
     writer.close()

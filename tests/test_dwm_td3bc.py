@@ -87,3 +87,31 @@ def test_vectorized_evaluation_equals_episodes_one_by_one():
             total += reward
             done = terminated or truncated
         assert np.isclose(returns[episode], total, rtol=1e-5), episode
+
+
+def test_cache_holds_m_futures_of_every_pair_in_order():
+    n, m = 10, 3
+    data = dwm_td3bc.Transitions(
+        torch.arange(n * 2.0).reshape(n, 2), torch.zeros(n, 1), torch.arange(n * 1.0), torch.zeros(n, 2), torch.ones(n)
+    )
+    calls = []
+
+    def rollout(batch):  # stands in for a DWM rollout: a per-pair function of (s_t, a_t) plus noise
+        calls.append(len(batch.rewards))
+        return batch.rewards[:, None] + torch.rand(len(batch.rewards), 4) * 0.1, batch.observations
+
+    rewards, states = dwm_td3bc.cache_futures(rollout, data, futures_per_pair=m, batch_size=12)
+    assert rewards.shape == (n, m, 4) and states.shape == (n, m, 2)
+    assert calls == [12, 12, 6]  # 4 pairs x 3 futures a call
+    assert torch.equal(states, data.observations[:, None].expand(n, m, 2))
+    assert torch.allclose(rewards, data.rewards[:, None, None].expand(n, m, 4), atol=0.1)
+    assert not torch.equal(rewards[:, 0], rewards[:, 1])  # M distinct samples per pair
+
+
+def test_dwm_td3bc_with_the_rollout_cache(dwm_checkpoint, hopper_file, tmp_path):
+    results = run_rl_script(
+        "dwm_td3bc.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--futures-per-pair", "2",
+        "--num-iterations", "200", "--eval-every", "200", "--cache-batch-size", "1024",
+    )  # fmt: skip
+    assert results["config"]["futures_per_pair"] == 2 and results["cache_build_s"] > 0
+    assert results["mean_target"] != 0
