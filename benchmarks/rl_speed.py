@@ -1,7 +1,9 @@
-"""RL iterations/s of each DWM algorithm with the DWM and with `--world-model none`, in one run on this machine.
+"""RL iterations/s of each DWM algorithm with on-the-fly DWM sampling, with the rollout cache and with
+`--world-model none`, the cache's build time, and the DWM's sampling time, in one run on this machine.
 
-Each script runs for real through its CLI with a tiny budget and one evaluation episode;
-`iterations_per_second` comes from its results.json (the RL loop alone, evaluation and set-up excluded).
+Each script runs for real through its CLI with the same budget and one evaluation episode;
+`iterations_per_second` comes from its results.json (the RL loop alone: evaluation, set-up and the cache
+build excluded). The ratios are the figures that matter: absolute times move with the machine's load.
 
     python benchmarks/rl_speed.py --dataset-path FILE --checkpoint runs/dwm/NAME.pt --num-iterations 300
 """
@@ -11,6 +13,7 @@ import platform
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +21,11 @@ import torch
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import train_dwm  # the benchmark times the sampler of the scripts themselves
+
 SCRIPTS = ("dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py")
+MODES = {"on the fly": ["--world-model", "dwm"], "cache": ["--world-model", "dwm"], "none": ["--world-model", "none"]}
 
 
 @dataclass
@@ -27,42 +34,83 @@ class Args:
     """D4RL-format HDF5 file"""
     checkpoint: str
     """DWM checkpoint of that file, written by train_dwm.py"""
+    eval_env: str = "Hopper-v4"
+    """gymnasium environment of the data"""
     num_iterations: int = 300
     """RL iterations of each run"""
+    futures_per_pair: int = 1
+    """M of the cached runs"""
+    scripts: tuple[str, ...] = SCRIPTS
+    """which algorithm scripts to time"""
     device: str = "auto"
     """passed to every script"""
     output: str = "runs/benchmarks/rl_speed.json"
     """where the table is written as JSON"""
 
 
-def iterations_per_second(script: str, args: Args, world_model: str) -> float:
+def run(script: str, args: Args, mode: str) -> dict:
     with tempfile.TemporaryDirectory() as output_dir:
         command = [
             sys.executable, str(ROOT / script), "--dataset-path", args.dataset_path, "--checkpoint", args.checkpoint,
-            "--world-model", world_model, "--num-iterations", str(args.num_iterations), "--device", args.device,
+            "--eval-env", args.eval_env, *MODES[mode], "--num-iterations", str(args.num_iterations), "--device", args.device,
             "--eval-every", str(args.num_iterations), "--eval-episodes", "1", "--log-every", str(args.num_iterations),
             "--output-dir", output_dir,
         ]  # fmt: skip
+        if mode == "cache":
+            command += ["--futures-per-pair", str(args.futures_per_pair)]
         result = subprocess.run(command, capture_output=True, text=True, check=False)
         if result.returncode != 0:
-            sys.exit(f"error: {script} --world-model {world_model} failed: {result.stderr.strip().splitlines()[-1]}")
+            sys.exit(f"error: {script} ({mode}) failed: {result.stderr.strip().splitlines()[-1]}")
         (results_path,) = Path(output_dir).glob("*/results.json")
-        return json.loads(results_path.read_text())["iterations_per_second"]
+        return json.loads(results_path.read_text())
+
+
+def sampling_seconds(args: Args, batch: int = 128, repeats: int = 10) -> float:
+    """Seconds per call of sample_futures for `batch` futures at N = 3 (the paper's 0.031 s on an A6000)."""
+    device = train_dwm.resolve_device(args.device)
+    dataset = train_dwm.load_dataset("unused", args.dataset_path, "unused", args.eval_env)
+    model = train_dwm.load_dwm_checkpoint(Path(args.checkpoint), dataset, device)
+    states = torch.as_tensor(dataset.observations[:batch], device=device)
+    actions = torch.as_tensor(dataset.actions[:batch], device=device)
+    rtg = torch.full((batch,), 0.7, device=device)
+    train_dwm.sample_futures(model, states, actions, rtg, 1.2, 3)  # warm-up
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        train_dwm.sample_futures(model, states, actions, rtg, 1.2, 3)
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return (time.perf_counter() - start) / repeats
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
     rows = []
-    for script in SCRIPTS:
-        with_dwm = iterations_per_second(script, args, "dwm")
-        model_free = iterations_per_second(script, args, "none")
-        rows.append({"script": script, "dwm_it_s": with_dwm, "none_it_s": model_free, "ratio": with_dwm / model_free})
-    machine = f"{platform.machine()}, {torch.get_num_threads()} torch threads, cuda={torch.cuda.is_available()}"
-    report = {"machine": machine, "num_iterations": args.num_iterations, "checkpoint": args.checkpoint, "rows": rows}
+    for script in args.scripts:
+        results = {mode: run(script, args, mode) for mode in MODES}
+        speed = {mode: results[mode]["iterations_per_second"] for mode in MODES}
+        rows.append({
+            "script": script, "on_the_fly_it_s": speed["on the fly"], "cache_it_s": speed["cache"],
+            "none_it_s": speed["none"], "cache_over_none": speed["cache"] / speed["none"],
+            "on_the_fly_over_none": speed["on the fly"] / speed["none"],
+            "cache_build_s": results["cache"]["cache_build_s"],
+        })  # fmt: skip
+    sampling = sampling_seconds(args)
+    accelerator = torch.cuda.get_device_name() if torch.cuda.is_available() and args.device != "cpu" else "no GPU"
+    machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, {accelerator}"
+    report = {
+        "machine": machine, "dataset_path": args.dataset_path, "checkpoint": args.checkpoint,
+        "num_iterations": args.num_iterations, "futures_per_pair": args.futures_per_pair, "rows": rows,
+        "sample_128_futures_s": sampling,
+    }  # fmt: skip
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output).write_text(json.dumps(report, indent=2))
-    print(f"RL iterations/s, {args.num_iterations} iterations, {machine}")
-    print("| script | with DWM | --world-model none | DWM / none |\n| --- | --- | --- | --- |")
+    print(f"RL iterations/s over {args.num_iterations} iterations on {machine}; cache M = {args.futures_per_pair}")
+    print("| script | on the fly | cache | none | cache / none | on the fly / none | cache build (s) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for row in rows:
-        print(f"| {row['script']} | {row['dwm_it_s']:.1f} | {row['none_it_s']:.1f} | {row['ratio']:.3f} |")
+        print(f"| {row['script']} | {row['on_the_fly_it_s']:.1f} | {row['cache_it_s']:.1f} | {row['none_it_s']:.1f} "
+              f"| {row['cache_over_none']:.2f} | {row['on_the_fly_over_none']:.3f} | {row['cache_build_s']:.1f} |")  # fmt: skip
+    print(f"DWM sampling, 128 futures at N = 3: {sampling * 1000:.1f} ms per call")
     print(f"wrote {args.output}")
