@@ -7,6 +7,12 @@ Each split is written as `{task}-{split}-local.hdf5` with D4RL's keys and dtypes
 
     python tools/build_dataset.py --env Hopper-v4 --sac-steps 1000000
     python tools/build_dataset.py --env Hopper-v4 --sac-steps 1000000 --resume   # after an interruption
+    python tools/build_dataset.py --env Hopper-v4 --splits medium --medium-size 20000   # SAC stops at the snapshot
+
+The builder's checkpoint is `{task}-local.checkpoint.pt` in --output-dir (keep it out of the repository); a
+resumed run continues the same trajectory as an uninterrupted one. medium and medium-replay are written as soon
+as the snapshot is taken; if the target is never reached, the other splits are still written and the script
+ends with a one-line error (continue with --resume and a larger --sac-steps, or lower --medium-target).
 """
 
 import copy
@@ -413,8 +419,6 @@ if __name__ == "__main__":
             sys.exit(f"error: {checkpoint_path} was made with --{changed.replace('_', '-')} "
                      f"{state['config'][changed]}, not {config[changed]}; use the same settings to resume")  # fmt: skip
         step = state["step"]
-        if step >= args.sac_steps:
-            sys.exit(f"error: {checkpoint_path} is already at SAC step {step}; raise --sac-steps to continue")
         for module, key in [(actor, "actor"), (qf1, "qf1"), (qf2, "qf2"), (qf1_target, "qf1_target"),
                             (qf2_target, "qf2_target"), (actor_optimizer, "actor_optimizer"),
                             (q_optimizer, "q_optimizer"), (alpha_optimizer, "alpha_optimizer")]:  # fmt: skip
@@ -433,7 +437,8 @@ if __name__ == "__main__":
         torch.set_rng_state(state["torch_rng"].cpu())
         if device.type == "cuda":
             torch.cuda.set_rng_state(state["cuda_rng"].cpu())
-        print(f"resuming from SAC step {step} of {checkpoint_path}")
+        more = "" if step < args.sac_steps else f" (no more training: raise --sac-steps above {step} for that)"
+        print(f"resuming from SAC step {step} of {checkpoint_path}{more}")
     else:
         if checkpoint_path.exists():
             sys.exit(f"error: a checkpoint exists at {checkpoint_path}; pass --resume to continue it, or delete it")
@@ -446,11 +451,14 @@ if __name__ == "__main__":
             buffer.data[key][:step] = column.numpy()
         del state
 
+    # Without an expert split nothing needs SAC past the medium snapshot, so it stops there.
+    needs_final_policy = "expert" in args.splits or "medium-expert" in args.splits
+
     def provenance(split: str, policy_steps: int | None) -> dict:
         return {
             "env": args.env, "task": task, "split": split, "seed": args.seed, "max_episode_steps": max_episode_steps,
             "policy_sac_steps": policy_steps, "sac_steps_at_snapshot": medium["step"] if medium else None,
-            "sac_steps_total": args.sac_steps, "medium_target": medium["target"] if medium else medium_target,
+            "sac_steps_total": args.sac_steps if needs_final_policy else step, "medium_target": medium["target"] if medium else medium_target,
             "medium_eval_return": medium["eval_return"] if medium else None,
             "sac_wall_time_s_at_snapshot": medium["wall_time_s"] if medium else None,
             "command": command, "device": str(device),
@@ -496,8 +504,6 @@ if __name__ == "__main__":
         write_split(output_path("random"), data, provenance("random", 0), args.compression)
         written.append("random")
 
-    # Without an expert split nothing needs SAC past the medium snapshot, so it stops there.
-    needs_final_policy = "expert" in args.splits or "medium-expert" in args.splits
     start_time = time.time()
     window_start, window_step = time.time(), step
     while step < args.sac_steps and (needs_final_policy or medium is None):
