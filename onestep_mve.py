@@ -764,7 +764,7 @@ def imagined_rollout(dynamics: GaussianDynamics, policy, states, actions, horizo
 
 
 def mve_target(rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
-    """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Eq. 4, Feinberg et al. 2018).
+    """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (standard MVE, Feinberg et al. 2018; paper Sec. 4.2).
 
     rewards, continues (batch, H); past a terminal nothing more is added, neither reward nor bootstrap.
     """
