@@ -44,6 +44,8 @@ class Args:
     """which algorithm scripts to time"""
     device: str = "auto"
     """passed to every script"""
+    compile: bool = True
+    """also time the sampler with its U-Net under torch.compile (CUDA graphs on a GPU); compiling takes a minute"""
     output: str = "runs/benchmarks/rl_speed.json"
     """where the table is written as JSON"""
 
@@ -65,23 +67,35 @@ def run(script: str, args: Args, mode: str) -> dict:
         return json.loads(results_path.read_text())
 
 
-def sampling_seconds(args: Args, batch: int = 128, repeats: int = 10) -> float:
-    """Seconds per call of sample_futures for `batch` futures at N = 3 (the paper's 0.031 s on an A6000)."""
+def sampling_seconds(args: Args, compiled: bool, batch: int = 128, repeats: int = 10) -> tuple[float, float]:
+    """Seconds per call of sample_futures for `batch` futures at N = 3 (the paper's 0.031 s on an A6000).
+
+    With `compiled`, the U-Net runs under torch.compile (mode reduce-overhead, CUDA graphs, on a GPU). Returns
+    the time and the largest difference from the eager samples drawn with the same seed.
+    """
     device = train_dwm.resolve_device(args.device)
     dataset = train_dwm.load_dataset("unused", args.dataset_path, "unused", args.eval_env)
     model = train_dwm.load_dwm_checkpoint(Path(args.checkpoint), dataset, device)
     states = torch.as_tensor(dataset.observations[:batch], device=device)
     actions = torch.as_tensor(dataset.actions[:batch], device=device)
     rtg = torch.full((batch,), 0.7, device=device)
-    train_dwm.sample_futures(model, states, actions, rtg, 1.2, 3)  # warm-up
+
+    def sample() -> torch.Tensor:
+        torch.manual_seed(0)
+        return train_dwm.sample_futures(model, states, actions, rtg, 1.2, 3).states
+
+    eager = sample()
+    if compiled:
+        model.unet.compile(mode="reduce-overhead" if device.type == "cuda" else "default", dynamic=False)
+    difference = (sample() - eager).abs().max().item()  # also the warm-up (and the compilation)
     if device.type == "cuda":
         torch.cuda.synchronize()
     start = time.perf_counter()
     for _ in range(repeats):
-        train_dwm.sample_futures(model, states, actions, rtg, 1.2, 3)
+        sample()
     if device.type == "cuda":
         torch.cuda.synchronize()
-    return (time.perf_counter() - start) / repeats
+    return (time.perf_counter() - start) / repeats, difference
 
 
 if __name__ == "__main__":
@@ -96,13 +110,15 @@ if __name__ == "__main__":
             "on_the_fly_over_none": speed["on the fly"] / speed["none"],
             "cache_build_s": results["cache"]["cache_build_s"],
         })  # fmt: skip
-    sampling = sampling_seconds(args)
+    sampling, _ = sampling_seconds(args, compiled=False)
+    compiled_sampling, compiled_difference = sampling_seconds(args, compiled=True) if args.compile else (None, None)
     accelerator = torch.cuda.get_device_name() if torch.cuda.is_available() and args.device != "cpu" else "no GPU"
     machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, {accelerator}"
     report = {
         "machine": machine, "dataset_path": args.dataset_path, "checkpoint": args.checkpoint,
         "num_iterations": args.num_iterations, "futures_per_pair": args.futures_per_pair, "rows": rows,
-        "sample_128_futures_s": sampling,
+        "sample_128_futures_s": sampling, "sample_128_futures_compiled_s": compiled_sampling,
+        "compiled_max_state_difference": compiled_difference,
     }  # fmt: skip
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output).write_text(json.dumps(report, indent=2))
@@ -113,4 +129,7 @@ if __name__ == "__main__":
         print(f"| {row['script']} | {row['on_the_fly_it_s']:.1f} | {row['cache_it_s']:.1f} | {row['none_it_s']:.1f} "
               f"| {row['cache_over_none']:.2f} | {row['on_the_fly_over_none']:.3f} | {row['cache_build_s']:.1f} |")  # fmt: skip
     print(f"DWM sampling, 128 futures at N = 3: {sampling * 1000:.1f} ms per call")
+    if args.compile:
+        print(f"  with the U-Net under torch.compile: {compiled_sampling * 1000:.1f} ms per call "
+              f"({sampling / compiled_sampling:.2f}x eager; samples within {compiled_difference:.1e})")  # fmt: skip
     print(f"wrote {args.output}")
