@@ -1,7 +1,8 @@
 """RL iterations/s of each DWM algorithm with on-the-fly DWM sampling, with the rollout cache and with
 `--world-model none`, the cache's build time, and the DWM's sampling time, in one run on this machine.
 
-Each script runs for real through its CLI with the same budget and one evaluation episode;
+Each script runs for real through its CLI with one evaluation episode, `--num-iterations` on the fly and
+`--fast-iterations` with the cache and without a model;
 `iterations_per_second` comes from its results.json (the RL loop alone: evaluation, set-up and the cache
 build excluded). The ratios are the figures that matter: absolute times move with the machine's load.
 
@@ -37,7 +38,10 @@ class Args:
     eval_env: str = "Hopper-v4"
     """gymnasium environment of the data"""
     num_iterations: int = 300
-    """RL iterations of each run"""
+    """RL iterations of the on-the-fly runs"""
+    fast_iterations: int = 5000
+    """RL iterations of the cache and --world-model none runs: they go about 20 times faster, and a loop of a few
+    seconds gives no steady rate"""
     futures_per_pair: int = 1
     """M of the cached runs"""
     scripts: tuple[str, ...] = SCRIPTS
@@ -51,11 +55,12 @@ class Args:
 
 
 def run(script: str, args: Args, mode: str) -> dict:
+    iterations = str(args.num_iterations if mode == "on the fly" else args.fast_iterations)
     with tempfile.TemporaryDirectory() as output_dir:
         command = [
             sys.executable, str(ROOT / script), "--dataset-path", args.dataset_path, "--checkpoint", args.checkpoint,
-            "--eval-env", args.eval_env, *MODES[mode], "--num-iterations", str(args.num_iterations), "--device", args.device,
-            "--eval-every", str(args.num_iterations), "--eval-episodes", "1", "--log-every", str(args.num_iterations),
+            "--eval-env", args.eval_env, *MODES[mode], "--num-iterations", iterations, "--device", args.device,
+            "--eval-every", iterations, "--eval-episodes", "1", "--log-every", iterations,
             "--output-dir", output_dir,
         ]  # fmt: skip
         if mode == "cache":
@@ -116,13 +121,14 @@ if __name__ == "__main__":
     machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, {accelerator}"
     report = {
         "machine": machine, "dataset_path": args.dataset_path, "checkpoint": args.checkpoint,
-        "num_iterations": args.num_iterations, "futures_per_pair": args.futures_per_pair, "rows": rows,
+        "num_iterations": args.num_iterations, "fast_iterations": args.fast_iterations, "futures_per_pair": args.futures_per_pair, "rows": rows,
         "sample_128_futures_s": sampling, "sample_128_futures_compiled_s": compiled_sampling,
         "compiled_max_state_difference": compiled_difference,
     }  # fmt: skip
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output).write_text(json.dumps(report, indent=2))
-    print(f"RL iterations/s over {args.num_iterations} iterations on {machine}; cache M = {args.futures_per_pair}")
+    print(f"RL iterations/s on {machine}: {args.num_iterations} iterations on the fly, {args.fast_iterations} with "
+          f"the cache (M = {args.futures_per_pair}) and without a model")  # fmt: skip
     print("| script | on the fly | cache | none | cache / none | on the fly / none | cache build (s) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for row in rows:
