@@ -121,7 +121,8 @@ if __name__ == "__main__":
     machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, {accelerator}"
     report = {
         "machine": machine, "dataset_path": args.dataset_path, "checkpoint": args.checkpoint,
-        "num_iterations": args.num_iterations, "fast_iterations": args.fast_iterations, "futures_per_pair": args.futures_per_pair, "rows": rows,
+        "num_iterations": args.num_iterations, "fast_iterations": args.fast_iterations,
+        "futures_per_pair": args.futures_per_pair, "rows": rows,
         "sample_128_futures_s": sampling, "sample_128_futures_compiled_s": compiled_sampling,
         "compiled_max_state_difference": compiled_difference,
     }  # fmt: skip
