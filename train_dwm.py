@@ -64,8 +64,8 @@ class Args:
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
     """gymnasium environment of the data (default from --env: Hopper-v4, Walker2d-v4, HalfCheetah-v4)"""
-    holdout_fraction: float = 0.05
-    """fraction of episodes kept out of training for --prediction-error (decision; the paper is silent)"""
+    holdout_fraction: float = 0.0
+    """fraction of episodes kept out of training for --prediction-error (the paper trains on them all)"""
 
     # --- DWM (paper Appendix A) ---
     sequence_length: int = 8
@@ -73,7 +73,14 @@ class Args:
     diffusion_steps: int = 5
     """K, diffusion steps of training (paper: 5)"""
     preset: Literal["paper", "small"] = "paper"
-    """U-Net size: `paper` (dim 128, multipliers 1,4,8, as Decision Diffuser) or `small` (dim 32, 1,2,4) for CPU"""
+    """`paper`: the paper's DWM (U-Net dim 128, multipliers 1,4,8, as Decision Diffuser; noise prediction, CDF
+    normalizer); `small`: a U-Net of dim 32, multipliers 1,2,4 for CPU, predicting x0 (README, learning curve)"""
+    prediction: Literal["epsilon", "x0", "v"] | None = None
+    """what the U-Net predicts: the noise (paper Eq. 1), the clean window x0, or v (Salimans & Ho 2022);
+    default from --preset (paper: epsilon, small: x0)"""
+    state_normalizer: Literal["cdf", "gaussian"] | None = None
+    """states to the model's space by their marginal CDF (to [-1, 1]) or by mean and std; default from --preset
+    (both presets: cdf)"""
     p_uncond: float = 0.25
     """probability of the null RTG condition in training, for classifier-free guidance (paper: 0.25)"""
     gamma: float = 0.99
@@ -198,11 +205,12 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
     if env_dims != data_dims:
         sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
-    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them);
-    # a file that stops mid-episode ends its last episode there.
-    ends = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    if len(ends) == 0 or ends[-1] != n:
-        ends = np.append(ends, n)
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
+    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
+    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
+    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
     return Dataset(
         name=name,
         task=task,
@@ -342,12 +350,13 @@ class TemporalUnet(nn.Module):
 
 
 class DiffusionWorldModel(nn.Module):
-    """Noise predictor, noise schedule and data normalizers in one module (so `.to(device)` moves all).
+    """U-Net, noise schedule and data normalizers in one module (so `.to(device)` moves all).
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping, METHOD.md 4).
-    In the model's space states are CDF-normalized to [-1, 1], rewards min-max to [-1, 1], d is -1 or 1.
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
+    In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
+    d is -1 or 1. The U-Net's output is read as the noise, as x0 or as v (config["prediction"]).
     """
 
     def __init__(self, config: dict):
@@ -356,6 +365,7 @@ class DiffusionWorldModel(nn.Module):
         obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
         self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
         self.transition_dim = obs_dim + act_dim + 2
+        self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
         self.unet = TemporalUnet(self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
         self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
         # Entries given at sampling (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
@@ -366,15 +376,24 @@ class DiffusionWorldModel(nn.Module):
         num_quantiles = config["num_quantiles"]
         self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
         self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        self.register_buffer("state_mean", torch.zeros(obs_dim))
+        self.register_buffer("state_std", torch.ones(obs_dim))
         self.register_buffer("reward_range", torch.zeros(2))
+        # The range of the training windows in the model's space, per entry: x0 estimates are clipped to it.
+        self.register_buffer("x0_low", -torch.ones(self.transition_dim))
+        self.register_buffer("x0_high", torch.ones(self.transition_dim))
 
-    # State CDF normalization and reward min-max normalization (METHOD.md 2, decision from SynthER).
+    # State CDF normalization (decision from SynthER) or standardization; reward min-max normalization.
     def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        if self.state_normalizer == "gaussian":
+            return (states - self.state_mean) / self.state_std
         return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
             states.shape
         )
 
     def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        if self.state_normalizer == "gaussian":
+            return states * self.state_std + self.state_mean
         return interpolate(states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles).reshape(
             states.shape
         )
@@ -387,15 +406,35 @@ class DiffusionWorldModel(nn.Module):
         low, high = self.reward_range
         return (rewards + 1) / 2 * (high - low) + low
 
-    def known_values(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """(batch, T, transition_dim) holding normalized s_t and a_t at step 0 and zeros elsewhere."""
-        values = states.new_zeros(len(states), self.horizon, self.transition_dim)
-        values[:, 0, : self.obs_dim] = self.normalize_states(states)
+    def known_values(self, normalized_states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0, zeros
+        elsewhere (future actions are never shown). Training and sampling both inpaint these (mask: `known`)."""
+        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.transition_dim)
+        values[:, 0, : self.obs_dim] = normalized_states
         values[:, 0, self.obs_dim : self.obs_dim + self.act_dim] = actions
         return values
 
     def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
         return torch.where(self.known, known_values, x)
+
+    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+        """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise (paper Eq. 1: noise)."""
+        if self.prediction == "epsilon":
+            return noise
+        if self.prediction == "x0":
+            return x0
+        return alpha_bar.sqrt() * noise - (1 - alpha_bar).sqrt() * x0  # v
+
+    def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+        """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
+        clip_denoised). Each reading is affine in the output, so guidance mixes outputs of any kind alike."""
+        if self.prediction == "epsilon":
+            x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
+        elif self.prediction == "x0":
+            x0 = output
+        else:
+            x0 = alpha_bar.sqrt() * x_k - (1 - alpha_bar).sqrt() * output
+        return torch.maximum(torch.minimum(x0, self.x0_high), self.x0_low)
 
 
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
@@ -409,6 +448,10 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
         sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
+    if "optimizer" in checkpoint:
+        sys.exit(f"error: {path} is the training state of --resume, not the DWM; pass the .pt beside it")
+    if "prediction" not in config:
+        sys.exit(f"error: {path} was written before the future-action fix of train_dwm.py; retrain it")
     if config["dataset"] != dataset.name:
         sys.exit(
             f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
@@ -470,10 +513,9 @@ def denoise(
     for tau, tau_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
         alpha_bar, alpha_bar_prev = model.alpha_bar[tau], model.alpha_bar[tau_previous]  # views: no copies
         k = torch.full((2 * batch,), tau, device=x.device)
-        eps_conditional, eps_null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
-        eps = guidance * eps_conditional + (1 - guidance) * eps_null  # classifier-free guidance
-        # x0 estimate, clipped to the data's [-1, 1] range (Decision Diffuser's clip_denoised)
-        x0 = ((x - (1 - alpha_bar).sqrt() * eps) / alpha_bar.sqrt()).clamp(-1, 1)
+        conditional, null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
+        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance
+        x0 = model.estimate_x0(x, output, alpha_bar)
         mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
         x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
     return x
@@ -493,7 +535,8 @@ def sample_futures(
     states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
     the reward scale. Returns dataset units.
     """
-    x = denoise(model, model.known_values(states, actions), actions, rtg, guidance, sampling_steps, temperature)
+    known_values = model.known_values(model.normalize_states(states), actions)
+    x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
     future_states = model.unnormalize_states(x[:, 1:, : model.obs_dim])
     terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
     return Futures(torch.cat([states[:, None], future_states], 1), model.unnormalize_rewards(x[..., -2]), terminated)
@@ -539,6 +582,7 @@ class Windows(NamedTuple):
     starts: np.ndarray  # (num_windows,) first row of each window in the tables below
     episodes: np.ndarray  # (num_windows,) episode index of each window
     inside: np.ndarray  # (num_windows,) bool: all T steps are real (no padding after a terminal)
+    real: np.ndarray  # (rows,) bool: the row is a step of the data, not absorbing padding
     states: np.ndarray  # (rows, obs_dim)
     actions: np.ndarray  # (rows, act_dim)
     rewards: np.ndarray  # (rows,)
@@ -575,13 +619,14 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         starts.append(row + np.arange(count))
         episodes.append(np.full(count, episode))
         inside.append(np.arange(count) + horizon <= length)
-        tables.append((states, actions, rewards, terminated, rtg / scale))
+        real = np.arange(length + pad) < length
+        tables.append((real, states, actions, rewards, terminated, rtg / scale))
         row += length + pad
         begin = end
     columns = [np.concatenate(column) for column in zip(*tables)]
     return Windows(
-        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), columns[0], columns[1],
-        columns[2], columns[3], columns[4].astype(np.float32),
+        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), *columns[:5],
+        columns[5].astype(np.float32),
     )  # fmt: skip
 
 
@@ -594,11 +639,23 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 # --- end copied block ---
 
 
+# U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the paper's DWM
+# (App. A); `small` reads the U-Net's output as x0, which learns a useful DWM in far fewer iterations (README).
+PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "cdf")}
+
+
 def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
-    """Per-dimension state quantiles (the CDF normalizer) and the reward range, from the training data."""
+    """State quantiles (the CDF normalizer) or mean and std, and the reward range, from the data's real steps
+    (not the absorbing padding); then the range of every entry of the training windows in the model's space."""
+    states, rewards = windows.states[windows.real], windows.rewards[windows.real]
     levels = np.linspace(0, 1, model.state_quantiles.shape[1])
-    model.state_quantiles.copy_(torch.as_tensor(np.quantile(windows.states, levels, axis=0).T))
-    model.reward_range.copy_(torch.tensor([windows.rewards.min(), windows.rewards.max()]))
+    model.state_quantiles.copy_(torch.as_tensor(np.quantile(states, levels, axis=0).T))
+    model.state_mean.copy_(torch.as_tensor(states.mean(0)))
+    model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
+    model.reward_range.copy_(torch.tensor([rewards.min(), rewards.max()]))
+    rows = window_tensors(model, windows, model.state_mean.device)[0]
+    model.x0_low.copy_(rows.min(0).values)
+    model.x0_high.copy_(rows.max(0).values)
 
 
 def window_tensors(
@@ -619,20 +676,23 @@ def window_tensors(
 
 
 def diffusion_loss(model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float) -> torch.Tensor:
-    """Noise-prediction loss with classifier-free guidance (paper Eq. 1, Alg. 1).
+    """Denoising loss with classifier-free guidance (paper Eq. 1, Alg. 1; the noise, x0 or v as the target).
 
-    Decision (the paper is silent): the known entries (s_t, a_t, zero future actions) of x_k are clean, as
-    at sampling, and left out of the loss: their noise is not in the input, so it cannot be predicted.
+    The network sees what sampling will show it: the known entries of x_k are the ones the sampler inpaints,
+    built by the same `known_values` from s_t and a_t alone (so no future action of the data ever enters),
+    and they are left out of the loss (decision: they are given, not predicted).
     """
     batch = len(x0)
     k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
     alpha_bar = model.alpha_bar[k][:, None, None]
     noise = torch.randn_like(x0)
-    x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, x0)
+    action = x0[:, 0, model.obs_dim : model.obs_dim + model.act_dim]
+    known_values = model.known_values(x0[:, 0, : model.obs_dim], action)
+    x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, known_values)
     use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p_uncond)
-    eps = model.unet(x_k, k, rtg[:, None], x0[:, 0, model.obs_dim : model.obs_dim + model.act_dim], use_rtg)
-    modelled = ~model.known
-    return ((eps - noise) ** 2)[:, modelled].mean()
+    output = model.unet(x_k, k, rtg[:, None], action, use_rtg)
+    target = model.regression_target(x0, noise, alpha_bar)
+    return ((output - target) ** 2)[:, ~model.known].mean()
 
 
 def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, device: torch.device) -> dict:
@@ -710,7 +770,7 @@ if __name__ == "__main__":
         sys.exit(
             f"error: {dataset.name} has no episode of {args.sequence_length} steps to train on; lower --sequence-length"
         )
-    dim, dim_mults = {"paper": (128, (1, 4, 8)), "small": (32, (1, 2, 4))}[args.preset]
+    dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
     config = {
         "dataset": dataset.name,
         "task": dataset.task,
@@ -721,6 +781,8 @@ if __name__ == "__main__":
         "diffusion_steps": args.diffusion_steps,
         "dim": dim,
         "dim_mults": list(dim_mults),
+        "prediction": args.prediction or prediction,
+        "state_normalizer": args.state_normalizer or state_normalizer,
         "num_quantiles": 1001,
         "gamma": args.gamma,
         "reward_scale": TASKS[dataset.task]["reward_scale"],
@@ -763,7 +825,8 @@ if __name__ == "__main__":
     )
     num_parameters = sum(p.numel() for p in model.unet.parameters())
     print(f"DWM on {dataset.name}: {len(train_windows)} training windows, {len(heldout)} held-out episodes, "
-          f"{num_parameters / 1e6:.2f}M parameters ({args.preset} preset), device {device}")  # fmt: skip
+          f"{num_parameters / 1e6:.2f}M parameters ({args.preset} preset, predicts {config['prediction']}, "
+          f"{config['state_normalizer']} states), device {device}")  # fmt: skip
 
     def save(iteration: int) -> None:
         save_atomically({"config": config, "model": ema.state_dict(), "iteration": iteration}, checkpoint_path)

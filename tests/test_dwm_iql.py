@@ -46,6 +46,16 @@ def test_tanh_normal_log_prob_matches_torch_distributions():
     assert torch.allclose(actor(obs), torch.tanh(actor.net(obs)))  # evaluation takes the mean action
 
 
+def test_tanh_normal_log_prob_is_bounded_at_the_action_bound():
+    torch.manual_seed(0)
+    actor = dwm_iql.Actor(4, 3)
+    obs = torch.randn(5, 4)
+    on_bound = torch.tensor([[1.0, -1.0, 0.0]]).expand(5, 3)
+    log_prob = actor.log_prob(obs, on_bound)
+    assert torch.isfinite(log_prob).all()
+    assert torch.equal(log_prob, actor.log_prob(obs, on_bound * 0.999))
+
+
 def test_dwm_iql_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
     results = run_rl_script(
         "dwm_iql.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "3",

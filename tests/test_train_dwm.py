@@ -12,11 +12,12 @@ from conftest import run_script, write_d4rl_file
 import train_dwm as dwm
 
 
-def tiny_config(obs_dim=3, act_dim=2, horizon=4, diffusion_steps=5):
+def tiny_config(obs_dim=3, act_dim=2, horizon=4, diffusion_steps=5, prediction="epsilon", state_normalizer="cdf"):
     return {
         "dataset": "toy", "task": "hopper", "eval_env": "Hopper-v4", "obs_dim": obs_dim, "act_dim": act_dim,
         "sequence_length": horizon, "diffusion_steps": diffusion_steps, "dim": 8, "dim_mults": [1, 2],
-        "num_quantiles": 11, "gamma": 0.99, "reward_scale": 400.0, "heldout_episodes": [],
+        "prediction": prediction, "state_normalizer": state_normalizer, "num_quantiles": 11, "gamma": 0.99,
+        "reward_scale": 400.0, "heldout_episodes": [],
     }  # fmt: skip
 
 
@@ -51,6 +52,22 @@ def test_loader_reads_real_rollouts(hopper_file):
     assert np.array_equal(data.terminals, terminals)
 
 
+def test_an_unflagged_seam_splits_episodes(tmp_path, hopper_file):
+    # two files joined without a flag between them, as in a concatenated medium-expert file
+    path = tmp_path / "joined.hdf5"
+    with h5py.File(hopper_file) as source, h5py.File(path, "w") as target:
+        first_end = int(np.flatnonzero(source["timeouts"][()])[0]) + 1  # a timeout episode ...
+        for key in dwm.D4RL_KEYS:
+            values = source[key][()]
+            if key == "timeouts":
+                values[first_end - 1] = False  # ... whose flag is lost at the seam
+            target.create_dataset(key, data=values)
+    data = dwm.load_dataset("hopper-medium-v2", str(path), "unused", "Hopper-v4")
+    reference = dwm.load_dataset("hopper-medium-v2", str(hopper_file), "unused", "Hopper-v4")
+    assert first_end in data.episode_ends
+    assert np.array_equal(data.episode_ends, reference.episode_ends)
+
+
 def test_rollout_file_has_d4rl_semantics(tmp_path):
     columns = write_d4rl_file(tmp_path / "f.hdf5", "Hopper-v4", num_steps=200, max_episode_steps=60, seed=3)
     ends = np.flatnonzero(columns["terminals"] | columns["timeouts"])
@@ -78,6 +95,19 @@ def test_windows_and_rtg_against_hand_computed_values():
     assert np.array_equal(windows.states[3], data.next_observations[2])
     assert windows.rewards[3] == 0.0
     assert windows.terminated.tolist() == [False, False, True, True, False, False, False, False]
+
+
+def test_normalizers_are_fit_on_real_steps_not_the_padding():
+    # episode 0 ends in a terminal (padded with zero rewards), every real reward is at least 1
+    data = toy_dataset([[1.0, 2.0, 3.0], [4.0, 4.0, 4.0, 4.0]], [True, False])
+    windows = dwm.build_windows(data, horizon=4, gamma=0.99)
+    assert windows.real.tolist() == [True] * 3 + [False] * 3 + [True] * 4
+    model = dwm.DiffusionWorldModel(tiny_config())
+    dwm.fit_normalizers(model, windows)
+    assert model.reward_range.tolist() == [1.0, 4.0]
+    # the x0 clip is the training table's range in the model's space: the padding's zero reward lies below -1
+    assert math.isclose(model.x0_low[-2].item(), model.normalize_rewards(torch.tensor(0.0)).item(), rel_tol=1e-6)
+    assert model.x0_high[-2] == 1 and model.x0_low[:3].tolist() == [-1, -1, -1]
 
 
 def test_heldout_episodes_do_not_depend_on_seed():
@@ -166,7 +196,7 @@ def count_calls(model):
 def test_inpainting_keeps_state_and_action_exact():
     model = make_model()
     states, actions = torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
-    known = model.known_values(states, actions)
+    known = model.known_values(model.normalize_states(states), actions)
     x = dwm.denoise(model, known, actions, torch.full((6,), 0.7), guidance=1.2, sampling_steps=3, temperature=0.5)
     assert x.shape == (6, 4, 3 + 2 + 2)
     assert torch.equal(x[:, 0, :5], known[:, 0, :5])  # s_t (normalized) and a_t
@@ -195,7 +225,9 @@ def test_guidance_one_is_the_conditional_prediction():
                 lambda m, i, out: torch.cat([out.chunk(2)[0], out.chunk(2)[1] + 5])
             )
         torch.manual_seed(1)
-        x = dwm.denoise(model, model.known_values(states, actions), actions, rtg, guidance, 3, 0.5)
+        x = dwm.denoise(
+            model, model.known_values(model.normalize_states(states), actions), actions, rtg, guidance, 3, 0.5
+        )
         if handle:
             handle.remove()
         return x
@@ -207,7 +239,7 @@ def test_guidance_one_is_the_conditional_prediction():
 def test_terminal_flag_is_absorbing_and_outputs_are_in_dataset_units(monkeypatch):
     model = make_model()
     states = torch.randn(2, 3)
-    x = model.known_values(states, torch.zeros(2, 2))
+    x = model.known_values(model.normalize_states(states), torch.zeros(2, 2))
     x[:, :, -1] = torch.tensor([[-1.0, 1.0, -1.0, -1.0], [-1.0, -1.0, -1.0, 1.0]])  # the flag channel d
     x[:, :, -2] = 0.0  # normalized reward 0 is the middle of the reward range [-1, 3]
     x[:, 1:, :3] = 1.0  # normalized state 1 is the top quantile, 2
@@ -216,6 +248,73 @@ def test_terminal_flag_is_absorbing_and_outputs_are_in_dataset_units(monkeypatch
     assert futures.terminals.tolist() == [[False, True, True, True], [False, False, False, True]]
     assert torch.allclose(futures.rewards, torch.ones(2, 4))
     assert torch.allclose(futures.states[:, 1:], torch.full((2, 3, 3), 2.0))
+
+
+def real_training_batch(hopper_file, model, batch_size=32):
+    """x0, RTG and (s_t, a_t) in dataset units of real windows, as the training loop of train_dwm.py draws them."""
+    data = dwm.load_dataset("hopper-medium-v2", str(hopper_file), "unused", "Hopper-v4")
+    windows = dwm.build_windows(data, model.horizon, 0.99)
+    dwm.fit_normalizers(model, windows)
+    rows, rtg_rows = dwm.window_tensors(model, windows, torch.device("cpu"))
+    starts = torch.as_tensor(windows.starts[:batch_size])
+    x0 = rows[starts[:, None] + torch.arange(model.horizon)]
+    return x0, rtg_rows[starts], torch.as_tensor(windows.states[starts]), torch.as_tensor(windows.actions[starts])
+
+
+@pytest.mark.parametrize("prediction", ["epsilon", "x0", "v"])
+def test_training_shows_the_network_what_sampling_shows_it(hopper_file, prediction):
+    """The known entries of the U-Net's input in a training step equal those of sampling for the same (s_t, a_t).
+
+    The first landed version inpainted the true future actions of the data in training and zeros at sampling.
+    """
+    model = dwm.DiffusionWorldModel(tiny_config(obs_dim=11, act_dim=3, horizon=8, prediction=prediction))
+    x0, rtg, states, actions = real_training_batch(hopper_file, model)
+    assert x0[:, 1:, 11:14].abs().sum() > 0  # the data's future actions are there to leak
+    inputs = []
+    handle = model.unet.register_forward_hook(lambda module, args, output: inputs.append(args))
+    dwm.diffusion_loss(model, x0, rtg, p_uncond=0.25)
+    dwm.sample_futures(model, states, actions, rtg, guidance=1.2, sampling_steps=3)
+    handle.remove()
+    (train_x, _, _, train_action, _), (sample_x, _, _, sample_action, _) = inputs[0], inputs[1]
+    sample_x, sample_action = sample_x[: len(states)], sample_action[: len(states)]  # the conditional half
+    assert torch.allclose(train_x[:, model.known], sample_x[:, model.known], atol=1e-6)
+    assert torch.equal(train_x[:, 1:, 11:14], torch.zeros(len(states), 7, 3))  # no future action of the data
+    assert torch.equal(train_action, sample_action)
+
+
+@pytest.mark.parametrize("state_normalizer", ["cdf", "gaussian"])
+@pytest.mark.parametrize("prediction", ["epsilon", "x0", "v"])
+def test_x0_estimate_inverts_the_regression_target(prediction, state_normalizer):
+    """A perfect network (its output the regression target) gives back x0 from x_k at every diffusion step."""
+    model = dwm.DiffusionWorldModel(tiny_config(prediction=prediction, state_normalizer=state_normalizer))
+    model.x0_low.fill_(-10)
+    model.x0_high.fill_(10)
+    x0, noise = torch.rand(6, 4, 7) * 2 - 1, torch.randn(6, 4, 7)
+    for k in range(1, 6):
+        alpha_bar = model.alpha_bar[k]
+        x_k = alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise
+        estimate = model.estimate_x0(x_k, model.regression_target(x0, noise, alpha_bar), alpha_bar)
+        assert torch.allclose(estimate, x0, atol=2e-3 if prediction == "epsilon" and k == 5 else 1e-5)
+    model.x0_low.fill_(-1)
+    model.x0_high.fill_(0.5)
+    clipped = model.estimate_x0(x_k, model.regression_target(x0, noise, alpha_bar), alpha_bar)
+    assert clipped.min() >= -1 and clipped.max() <= 0.5
+
+
+def test_gaussian_state_normalizer_round_trips():
+    model = dwm.DiffusionWorldModel(tiny_config(state_normalizer="gaussian"))
+    data = toy_dataset([np.ones(40)], [False])
+    data = data._replace(
+        observations=(np.random.default_rng(0).normal(size=(40, 3)) * [1, 10, 0.1] + 5).astype(np.float32)
+    )
+    dwm.fit_normalizers(model, dwm.build_windows(data, horizon=4, gamma=0.99))
+    states = torch.as_tensor(data.observations)
+    normalized = model.normalize_states(states)
+    assert torch.allclose(normalized.mean(0), torch.zeros(3), atol=1e-5)
+    assert torch.allclose(normalized.std(0, unbiased=False), torch.ones(3), atol=0.05)
+    assert torch.allclose(model.unnormalize_states(normalized), states, atol=1e-4)
+    assert torch.allclose(model.x0_low[:3], normalized.min(0).values)  # the wider clip: the data's own range
+    assert torch.allclose(model.x0_high[:3], normalized.max(0).values)
 
 
 def test_diffusion_loss_ignores_known_entries():
@@ -390,6 +489,17 @@ def test_checkpoint_for_another_dataset_or_dimensions(dwm_checkpoint, hopper_fil
     )
     (tmp_path / "junk.pt").write_text("junk")
     expect_error("is not a DWM checkpoint", dwm.load_dwm_checkpoint, tmp_path / "junk.pt", data, cpu)
+    expect_error(
+        "is the training state of --resume, not the DWM",
+        dwm.load_dwm_checkpoint,
+        dwm_checkpoint.with_suffix(".resume.pt"),
+        data,
+        cpu,
+    )
+    old = torch.load(dwm_checkpoint, weights_only=True)
+    del old["config"]["prediction"]
+    torch.save(old, tmp_path / "old.pt")
+    expect_error("written before the future-action fix", dwm.load_dwm_checkpoint, tmp_path / "old.pt", data, cpu)
 
 
 def test_cli_errors_are_one_line(hopper_file, tmp_path):
