@@ -100,6 +100,10 @@ class Args:
     max_weight: float = 100.0
     """clip of the advantage weights (paper: 100)"""
 
+    target_bound: Literal["data", "none"] = "data"
+    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
+    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE diverges without it); `none`: the paper's target"""
+
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -682,6 +686,62 @@ def reward_scale(dataset: Dataset) -> float:
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
+# --- copied block: target-watch (keep identical in every script) ---
+class TargetWatch:
+    """Bounds the TD target to the returns the data can produce, and raises the divergence alarm (README).
+
+    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
+    inside because an episode may end at any step, after which nothing is added. A target outside it is the
+    critic extrapolating where the data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}), and a
+    run whose mean target leaves it has diverged, whatever its evaluation score says.
+    """
+
+    def __init__(self, rewards: torch.Tensor, gamma: float, bound: bool):
+        self.low = min(rewards.min().item(), 0.0) / (1 - gamma)
+        self.high = max(rewards.max().item(), 0.0) / (1 - gamma)
+        self.bound, self.diverged_at, self.last = bound, None, float("nan")
+        self.total, self.window, self.outside = (torch.zeros((), device=rewards.device) for _ in range(3))
+        self.count = self.window_count = 0
+
+    def __call__(self, target: torch.Tensor) -> torch.Tensor:
+        """Record a batch of targets; return them clipped to the range with the bound on, else unchanged."""
+        self.outside += ((target < self.low) | (target > self.high)).float().mean()
+        target = target.clamp(self.low, self.high) if self.bound else target
+        self.total += target.mean()
+        self.window += target.mean()
+        self.count, self.window_count = self.count + 1, self.window_count + 1
+        return target
+
+    def check(self, iteration: int) -> float:
+        """The mean target since the last check; the first iteration where it left the range is kept."""
+        if self.window_count:
+            self.last = self.window.item() / self.window_count
+            self.window.zero_()
+            self.window_count = 0
+        if self.diverged_at is None and not self.low <= self.last <= self.high:
+            self.diverged_at = iteration
+        return self.last
+
+    def alarm(self) -> str:
+        """What the progress line says once the run has diverged."""
+        if self.diverged_at is None:
+            return ""
+        return f" | DIVERGED at {self.diverged_at}: mean target left [{self.low:.1f}, {self.high:.1f}]"
+
+    def report(self) -> dict:
+        return {
+            "mean_target": self.total.item() / max(self.count, 1),
+            "feasible_target_range": [self.low, self.high],
+            "target_bound": self.bound,
+            "target_outside_fraction": self.outside.item() / max(self.count, 1),
+            "diverged": self.diverged_at is not None,
+            "diverged_at": self.diverged_at,
+        }
+
+
+# --- end copied block ---
+
+
 # --- copied block: rollout-cache (keep identical in every script) ---
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
     """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (METHOD.md 7).
@@ -767,6 +827,7 @@ if __name__ == "__main__":
     )
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
     scale = reward_scale(dataset)  # reward normalization, applied to dataset and imagined rewards alike
+    watch = TargetWatch(data.rewards * scale, args.gamma, bound=args.target_bound == "data")
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -803,7 +864,7 @@ if __name__ == "__main__":
     cache_build_s = time.time() - start_time
 
     evaluations, train_time, last_score = [], 0.0, float("nan")
-    target_sum, tick = torch.zeros((), device=device), time.time()
+    tick = time.time()
     for iteration in range(1, args.num_iterations + 1):
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
@@ -818,8 +879,7 @@ if __name__ == "__main__":
             else:  # no model: the dataset's own next state, unpenalized
                 rewards, continues = batch.rewards[:, None] * scale, batch.continues[:, None]
                 last_obs = normalize(batch.next_observations)
-            target = diffusion_mve_target(rewards, continues, value(last_obs).squeeze(-1), args.gamma)
-            target_sum += target.mean()
+            target = watch(diffusion_mve_target(rewards, continues, value(last_obs).squeeze(-1), args.gamma))
             target_q = torch.min(*critic_target(obs, batch.actions))
 
         # V: MSE regression on min of the target Qs at dataset (s, a) (PQL, paper Alg. C.3)
@@ -853,7 +913,7 @@ if __name__ == "__main__":
                 "losses/critic": critic_loss.item(),
                 "losses/value": value_loss.item(),
                 "losses/actor": actor_loss.item(),
-                "values/target": target.mean().item(),
+                "values/target": watch.check(iteration),
             }
             for name, number in losses.items():
                 if not math.isfinite(number):
@@ -866,7 +926,8 @@ if __name__ == "__main__":
             if args.track:
                 wandb.log(losses | {"charts/iterations_per_second": speed}, step=iteration)
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | last normalized score {last_score:.1f}")  # fmt: skip
+                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f} "
+                  f"| last normalized score {last_score:.1f}{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
@@ -876,6 +937,7 @@ if __name__ == "__main__":
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
                 "normalized_mean": last_score, "normalized_std": float(scores.std()),
+                "mean_target": watch.check(iteration),
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", last_score, iteration)
@@ -899,7 +961,7 @@ if __name__ == "__main__":
         "iterations_per_second": args.num_iterations / train_time,
         "wall_time_s": time.time() - start_time,
         "cache_build_s": cache_build_s,
-        "mean_target": target_sum.item() / args.num_iterations,
+        **watch.report(),
     }
     write_json_atomically(results, run_dir / "results.json")
     writer.close()

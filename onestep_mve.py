@@ -104,6 +104,10 @@ class Args:
     kappa: float = 0.1
     """PQL: pessimism coefficient of the uncertainty penalty (paper searches 0.01, 0.1, 1.0)"""
 
+    target_bound: Literal["data", "none"] = "data"
+    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
+    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE diverges without it); `none`: the paper's target"""
+
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -944,6 +948,62 @@ def plot_study(report: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
+# --- copied block: target-watch (keep identical in every script) ---
+class TargetWatch:
+    """Bounds the TD target to the returns the data can produce, and raises the divergence alarm (README).
+
+    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
+    inside because an episode may end at any step, after which nothing is added. A target outside it is the
+    critic extrapolating where the data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}), and a
+    run whose mean target leaves it has diverged, whatever its evaluation score says.
+    """
+
+    def __init__(self, rewards: torch.Tensor, gamma: float, bound: bool):
+        self.low = min(rewards.min().item(), 0.0) / (1 - gamma)
+        self.high = max(rewards.max().item(), 0.0) / (1 - gamma)
+        self.bound, self.diverged_at, self.last = bound, None, float("nan")
+        self.total, self.window, self.outside = (torch.zeros((), device=rewards.device) for _ in range(3))
+        self.count = self.window_count = 0
+
+    def __call__(self, target: torch.Tensor) -> torch.Tensor:
+        """Record a batch of targets; return them clipped to the range with the bound on, else unchanged."""
+        self.outside += ((target < self.low) | (target > self.high)).float().mean()
+        target = target.clamp(self.low, self.high) if self.bound else target
+        self.total += target.mean()
+        self.window += target.mean()
+        self.count, self.window_count = self.count + 1, self.window_count + 1
+        return target
+
+    def check(self, iteration: int) -> float:
+        """The mean target since the last check; the first iteration where it left the range is kept."""
+        if self.window_count:
+            self.last = self.window.item() / self.window_count
+            self.window.zero_()
+            self.window_count = 0
+        if self.diverged_at is None and not self.low <= self.last <= self.high:
+            self.diverged_at = iteration
+        return self.last
+
+    def alarm(self) -> str:
+        """What the progress line says once the run has diverged."""
+        if self.diverged_at is None:
+            return ""
+        return f" | DIVERGED at {self.diverged_at}: mean target left [{self.low:.1f}, {self.high:.1f}]"
+
+    def report(self) -> dict:
+        return {
+            "mean_target": self.total.item() / max(self.count, 1),
+            "feasible_target_range": [self.low, self.high],
+            "target_bound": self.bound,
+            "target_outside_fraction": self.outside.item() / max(self.count, 1),
+            "diverged": self.diverged_at is not None,
+            "diverged_at": self.diverged_at,
+        }
+
+
+# --- end copied block ---
+
+
 # --- copied block: evaluation (keep identical in every script) ---
 def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
     """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
@@ -1023,6 +1083,7 @@ if __name__ == "__main__":
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
     scale = 1.0 if args.algo == "td3bc" else reward_scale(dataset)
+    watch = TargetWatch(data.rewards * scale, args.gamma, bound=args.target_bound == "data")
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -1081,7 +1142,7 @@ if __name__ == "__main__":
             else:
                 bootstrap = value(last_obs).squeeze(-1)
                 target_q = torch.min(*critic_target(obs, batch.actions))
-            target = mve_target(rewards, continues, bootstrap, args.gamma)
+            target = watch(mve_target(rewards, continues, bootstrap, args.gamma))
 
         if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min of the target Qs
             v = value(obs).squeeze(-1)
@@ -1116,7 +1177,7 @@ if __name__ == "__main__":
 
         if iteration % args.log_every == 0:
             losses = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item()}
-            losses |= {"losses/value": value_loss.item(), "values/target": target.mean().item()}
+            losses |= {"losses/value": value_loss.item(), "values/target": watch.check(iteration)}
             for name, number in losses.items():
                 if not math.isfinite(number):
                     sys.exit(
@@ -1128,7 +1189,8 @@ if __name__ == "__main__":
             if args.track:
                 wandb.log(losses | {"charts/iterations_per_second": speed}, step=iteration)
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | last normalized score {last_score:.1f}")  # fmt: skip
+                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f} "
+                  f"| last normalized score {last_score:.1f}{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
@@ -1138,6 +1200,7 @@ if __name__ == "__main__":
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
                 "normalized_mean": last_score, "normalized_std": float(scores.std()),
+                "mean_target": watch.check(iteration),
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", last_score, iteration)
@@ -1161,6 +1224,7 @@ if __name__ == "__main__":
         "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
         "iterations_per_second": args.num_iterations / train_time,
         "wall_time_s": time.time() - start_time,
+        **watch.report(),
     }
     write_json_atomically(results, run_dir / "results.json")
     writer.close()

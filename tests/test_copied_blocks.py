@@ -8,10 +8,42 @@ from conftest import ROOT
 # the blocks each script carries, in this order
 SCRIPTS = {
     "train_dwm.py": ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities", "dwm-windows"],
-    "dwm_td3bc.py": ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities", "rollout-cache", "evaluation"],
-    "dwm_iql.py": ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities", "rollout-cache", "evaluation"],
-    "dwm_pql.py": ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities", "rollout-cache", "evaluation"],
-    "onestep_mve.py": ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities", "dwm-windows", "evaluation"],
+    "dwm_td3bc.py": [
+        "d4rl-data",
+        "dwm-network",
+        "dwm-sampler",
+        "run-utilities",
+        "target-watch",
+        "rollout-cache",
+        "evaluation",
+    ],
+    "dwm_iql.py": [
+        "d4rl-data",
+        "dwm-network",
+        "dwm-sampler",
+        "run-utilities",
+        "target-watch",
+        "rollout-cache",
+        "evaluation",
+    ],
+    "dwm_pql.py": [
+        "d4rl-data",
+        "dwm-network",
+        "dwm-sampler",
+        "run-utilities",
+        "target-watch",
+        "rollout-cache",
+        "evaluation",
+    ],
+    "onestep_mve.py": [
+        "d4rl-data",
+        "dwm-network",
+        "dwm-sampler",
+        "run-utilities",
+        "dwm-windows",
+        "target-watch",
+        "evaluation",
+    ],
 }
 
 

@@ -1,5 +1,7 @@
 """dwm_td3bc.py: the Diff-MVE target, the CLI in both world-model modes, its errors."""
 
+import json
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -115,3 +117,46 @@ def test_dwm_td3bc_with_the_rollout_cache(dwm_checkpoint, hopper_file, tmp_path)
     )  # fmt: skip
     assert results["config"]["futures_per_pair"] == 2 and results["cache_build_s"] > 0
     assert results["mean_target"] != 0
+
+
+def test_feasible_range_and_the_alarm_on_hand_made_targets():
+    watch = dwm_td3bc.TargetWatch(torch.tensor([0.5, 2.0, 1.0]), gamma=0.5, bound=False)
+    assert (watch.low, watch.high) == (0.0, 4.0)  # 0 is feasible: an episode may end at once
+    assert dwm_td3bc.TargetWatch(torch.tensor([-1.0, 2.0]), gamma=0.5, bound=False).low == -2.0
+    assert torch.equal(watch(torch.tensor([3.0, 10.0])), torch.tensor([3.0, 10.0]))  # without the bound: as it is
+    assert watch.check(100) == 6.5 and watch.diverged_at == 100 and "DIVERGED at 100" in watch.alarm()
+    bounded = dwm_td3bc.TargetWatch(torch.tensor([0.5, 2.0]), gamma=0.5, bound=True)
+    assert torch.equal(bounded(torch.tensor([3.0, 10.0, -1.0])), torch.tensor([3.0, 4.0, 0.0]))
+    assert bounded.check(100) == pytest.approx(7 / 3) and bounded.diverged_at is None and bounded.alarm() == ""
+    assert bounded.check(200) == pytest.approx(7 / 3)  # no new targets: the last mean stands
+    report = bounded.report()
+    assert report["target_outside_fraction"] == pytest.approx(2 / 3) and report["diverged"] is False
+
+
+def far_off_world_model(dwm_checkpoint, path):
+    """The tiny DWM, but every state it imagines lies 10,000 times farther out than the data's."""
+    checkpoint = torch.load(dwm_checkpoint, weights_only=True)
+    checkpoint["model"]["state_quantiles"] *= 1e4
+    torch.save(checkpoint, path)
+    return path
+
+
+@pytest.mark.parametrize("bound", ["none", "data"])
+def test_alarm_on_a_diverging_run_and_the_bound_keeps_it_finite(dwm_checkpoint, hopper_file, tmp_path, bound):
+    checkpoint = far_off_world_model(dwm_checkpoint, tmp_path / "far.pt")
+    result = run_script(
+        "dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path, "--checkpoint", checkpoint,
+        "--target-bound", bound, "--num-iterations", "100", "--log-every", "25", "--eval-every", "100",
+        "--eval-episodes", "1", "--batch-size", "32",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (results_path,) = tmp_path.glob("*/results.json")
+    results = json.loads(results_path.read_text())
+    low, high = results["feasible_target_range"]
+    if bound == "none":
+        assert results["diverged"] and results["diverged_at"] == 25
+        assert "DIVERGED at 25" in result.stdout
+        assert not low <= results["evaluations"][-1]["mean_target"] <= high
+    else:
+        assert not results["diverged"] and results["diverged_at"] is None and "DIVERGED" not in result.stdout
+        assert low <= results["mean_target"] <= high and results["target_outside_fraction"] > 0.5
