@@ -909,6 +909,8 @@ if __name__ == "__main__":
                 "losses/value": value_loss.item(),
                 "losses/actor": actor_loss.item(),
                 "values/target": watch.check(iteration),
+                "values/bootstrap": future_values[:, -1].mean().item(),  # V at s_hat_{t+H}, against ...
+                "values/v_data": v.mean().item(),  # ... V at the dataset's s_t
             }
             for name, number in losses.items():
                 if not math.isfinite(number):

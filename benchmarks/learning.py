@@ -1,0 +1,120 @@
+"""DWM-TD3BC and DWM-IQL against their model-free twins, over seeds, with the scripts' defaults: does it learn?
+
+Each run goes through the real CLI (`--world-model dwm` with the rollout cache, and `--world-model none`) and
+is read back from its results.json: the final score, the mean of the last three evaluations, the mean TD
+target against the range that the data's returns allow, whether the alarm went off, and from tensorboard the
+critic's last value at the imagined s_hat_{t+H} against its value on dataset states. A run whose results.json
+exists is not run again, so an interrupted benchmark continues where it stopped.
+
+    python benchmarks/learning.py --dataset hopper-medium-local:data/hopper-medium-local.hdf5:Hopper-v4:DWM.pt
+"""
+
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+ROOT = Path(__file__).resolve().parents[1]
+ALGORITHMS = {"td3bc": "dwm_td3bc.py", "iql": "dwm_iql.py"}
+DATA_VALUE = {"td3bc": "values/q_data", "iql": "values/v_data"}  # the critic on dataset states
+
+
+@dataclass
+class Args:
+    dataset: tuple[str, ...]
+    """NAME:FILE:EVAL_ENV:DWM_CHECKPOINT per dataset"""
+    algorithms: tuple[str, ...] = ("td3bc", "iql")
+    """which of td3bc, iql"""
+    seeds: tuple[int, ...] = (1, 2, 3)
+    """seeds of every run"""
+    num_iterations: int = 20_000
+    """RL iterations of every run"""
+    eval_every: int = 4_000
+    """evaluation period"""
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    futures_per_pair: int = 4
+    """M of the rollout cache of the DWM runs"""
+    extra: tuple[str, ...] = ()
+    """more flags for the DWM runs, e.g. --horizon 5 --target-bound none"""
+    jobs: int = 2
+    """runs side by side, one torch thread each"""
+    output_dir: str = "runs/benchmarks/learning"
+    """where the runs and the JSON go"""
+
+
+def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, world_model: str, seed: int, args: Args):
+    folder = Path(args.output_dir) / name / f"{algorithm}-{world_model}-{seed}"
+    done = list(folder.glob("*/results.json"))
+    if not done:
+        command = [sys.executable, str(ROOT / ALGORITHMS[algorithm]), "--dataset-path", path, "--eval-env", eval_env]
+        command += ["--world-model", world_model, "--seed", str(seed), "--output-dir", str(folder)]
+        command += ["--num-iterations", str(args.num_iterations), "--eval-every", str(args.eval_every)]
+        command += ["--eval-episodes", str(args.eval_episodes)]
+        if world_model == "dwm":
+            command += ["--checkpoint", checkpoint, "--futures-per-pair", str(args.futures_per_pair), *args.extra]
+        folder.mkdir(parents=True, exist_ok=True)
+        with (folder / "log.txt").open("w") as log:
+            log.write(" ".join(command) + "\n")
+            log.flush()
+            result = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, check=False)
+        done = list(folder.glob("*/results.json"))
+        if result.returncode != 0 or not done:
+            print(f"FAILED {folder}: see {folder / 'log.txt'}", flush=True)
+            return None
+    results = json.loads(done[0].read_text())
+    events = EventAccumulator(str(done[0].parent), size_guidance={"scalars": 0}).Reload()
+    last = {tag: events.Scalars(tag)[-1].value for tag in events.Tags()["scalars"]}
+    scores = [e["normalized_mean"] for e in results["evaluations"]]
+    row = {
+        "dataset": name, "algorithm": results["algorithm"], "seed": seed, "final": scores[-1],
+        "last_three": float(np.mean(scores[-3:])), "evaluations": scores, "mean_target": results["mean_target"],
+        "evaluation_mean_targets": [e["mean_target"] for e in results["evaluations"]],
+        "feasible_target_range": results["feasible_target_range"], "diverged": results["diverged"],
+        "target_outside_fraction": results["target_outside_fraction"], "bootstrap_value": last.get("values/bootstrap"),
+        "data_value": last.get(DATA_VALUE[algorithm]), "iterations_per_second": results["iterations_per_second"],
+    }  # fmt: skip
+    print(f"{name} {row['algorithm']} seed {seed}: final {row['final']:.1f}, last three {row['last_three']:.1f}, "
+          f"mean target {row['mean_target']:.1f}, diverged {row['diverged']}", flush=True)  # fmt: skip
+    return row
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    os.environ["OMP_NUM_THREADS"] = "1"
+    grid = [
+        (*spec.split(":"), algorithm, world_model, seed)
+        for spec in args.dataset
+        for algorithm in args.algorithms
+        for world_model in ("dwm", "none")
+        for seed in args.seeds
+    ]
+    if any(len(job) != 7 for job in grid):
+        sys.exit("error: --dataset takes NAME:FILE:EVAL_ENV:DWM_CHECKPOINT")
+    start = time.time()
+    with ThreadPoolExecutor(args.jobs) as pool:
+        rows = [row for row in pool.map(lambda job: run(*job, args), grid) if row]
+    machine = f"{platform.machine()}, {os.cpu_count()} CPUs, {args.jobs} runs side by side, one torch thread each"
+    report = {"command": " ".join(sys.argv), "machine": machine, "wall_time_s": time.time() - start, "runs": rows}
+    output = Path(args.output_dir) / "learning.json"
+    output.write_text(json.dumps(report, indent=2))
+
+    print(f"\n{args.num_iterations} iterations, seeds {list(args.seeds)}, {machine}")
+    print(f"{'dataset':<24}{'algorithm':<12}{'final':>14}{'last three':>14}{'mean target':>16}{'diverged':>10}")
+    for name, algorithm in dict.fromkeys((r["dataset"], r["algorithm"]) for r in rows):
+        group = [r for r in rows if r["dataset"] == name and r["algorithm"] == algorithm]
+        final, last_three = [r["final"] for r in group], [r["last_three"] for r in group]
+        print(f"{name:<24}{algorithm:<12}{np.mean(final):>8.1f} ± {np.std(final):<4.1f}"
+              f"{np.mean(last_three):>8.1f} ± {np.std(last_three):<4.1f}"
+              f"{np.mean([r['mean_target'] for r in group]):>16.1f}"
+              f"{sum(r['diverged'] for r in group):>7}/{len(group)}")  # fmt: skip
+    print(f"wrote {output}")
