@@ -74,7 +74,7 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (paper: 0.5)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (METHOD.md 7);
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
     0 samples them in every iteration, as the paper does"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
@@ -637,12 +637,12 @@ class Critic(nn.Module):
 def lambda_return(
     rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
 ) -> torch.Tensor:
-    """lambda-return of Diff-MVE (paper App. E, Eq. E.1, read as METHOD.md 4 does); lam = 1 is plain Diff-MVE.
+    """lambda-return of Diff-MVE (paper App. E, Eq. E.1, read as the README's decisions do); lam = 1 is plain Diff-MVE.
 
     rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true terminal;
     values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
     Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
-    Past a terminal nothing more is added, neither reward nor value (METHOD.md 4).
+    Past a terminal nothing more is added, neither reward nor value (README, decisions).
     """
     target = values[:, -1]
     for h in reversed(range(rewards.shape[1])):
@@ -735,7 +735,7 @@ class TargetWatch:
 
 # --- copied block: rollout-cache (keep identical in every script) ---
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (METHOD.md 7).
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
 
     The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
     bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of

@@ -75,7 +75,7 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (paper: 0.5)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (METHOD.md 7);
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
     0 samples them in every iteration, as the paper does"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
@@ -639,7 +639,7 @@ def diffusion_mve_target(
     """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (paper Definition 4.1, Alg. C.3).
 
     rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (METHOD.md 4).
+    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
     bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
     """
     target = bootstrap
@@ -744,7 +744,7 @@ class TargetWatch:
 
 # --- copied block: rollout-cache (keep identical in every script) ---
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (METHOD.md 7).
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
 
     The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
     bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of

@@ -74,13 +74,13 @@ class Args:
     """K, diffusion steps of training (paper: 5)"""
     preset: Literal["paper", "small"] = "paper"
     """`paper`: the paper's DWM (U-Net dim 128, multipliers 1,4,8, as Decision Diffuser; noise prediction, CDF
-    normalizer); `small`: a U-Net of dim 32, multipliers 1,2,4 for CPU, predicting x0 (README, learning curve)"""
+    normalizer); `small`: a U-Net of dim 32, multipliers 1,2,4 for CPU, predicting x0 of standardized states"""
     prediction: Literal["epsilon", "x0", "v"] | None = None
     """what the U-Net predicts: the noise (paper Eq. 1), the clean window x0, or v (Salimans & Ho 2022);
     default from --preset (paper: epsilon, small: x0)"""
     state_normalizer: Literal["cdf", "gaussian"] | None = None
     """states to the model's space by their marginal CDF (to [-1, 1]) or by mean and std; default from --preset
-    (both presets: cdf)"""
+    (paper: cdf, small: gaussian)"""
     p_uncond: float = 0.25
     """probability of the null RTG condition in training, for classifier-free guidance (paper: 0.25)"""
     gamma: float = 0.99
@@ -640,8 +640,9 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 # U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the paper's DWM
-# (App. A); `small` reads the U-Net's output as x0, which learns a useful DWM in far fewer iterations (README).
-PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "cdf")}
+# (App. A); `small` reads the U-Net's output as x0 and standardizes states, which learns a useful DWM in far
+# fewer iterations (README, "How fast the DWM learns").
+PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
 
 
 def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
