@@ -34,6 +34,8 @@ class Args:
     """NAME:FILE:EVAL_ENV:DWM_CHECKPOINT per dataset"""
     algorithms: tuple[str, ...] = ("td3bc", "iql")
     """which of td3bc, iql"""
+    world_models: tuple[str, ...] = ("dwm", "none")
+    """`dwm` (Diffusion-MVE) and `none` (the model-free twin), or one of them"""
     seeds: tuple[int, ...] = (1, 2, 3)
     """seeds of every run"""
     num_iterations: int = 20_000
@@ -95,7 +97,7 @@ if __name__ == "__main__":
         (*spec.split(":"), algorithm, world_model, seed)
         for spec in args.dataset
         for algorithm in args.algorithms
-        for world_model in ("dwm", "none")
+        for world_model in args.world_models
         for seed in args.seeds
     ]
     if any(len(job) != 7 for job in grid):
