@@ -160,3 +160,31 @@ def test_alarm_on_a_diverging_run_and_the_bound_keeps_it_finite(dwm_checkpoint, 
     else:
         assert not results["diverged"] and results["diverged_at"] is None and "DIVERGED" not in result.stdout
         assert low <= results["mean_target"] <= high and results["target_outside_fraction"] > 0.5
+
+
+def test_a_cached_future_is_a_fresh_one_in_distribution(dwm_checkpoint, hopper_file):
+    """The cache's M futures of a pair and futures sampled on the fly for it are draws of one distribution."""
+    dataset = dwm_td3bc.load_dataset("hopper-medium-v2", str(hopper_file), "unused", "Hopper-v4")
+    model = dwm_td3bc.load_dwm_checkpoint(dwm_checkpoint, dataset, torch.device("cpu"))
+    pairs = np.arange(0, 1500, 300)  # five pairs from different episodes
+    data = dwm_td3bc.Transitions(
+        *(torch.as_tensor(x[pairs]) for x in (dataset.observations, dataset.actions, dataset.rewards)),
+        torch.as_tensor(dataset.next_observations[pairs]), torch.ones(len(pairs)),
+    )  # fmt: skip
+    args, m = dwm_td3bc.Args(horizon=5), 400
+
+    def rollout(batch):
+        return dwm_td3bc.imagined_rollout(model, batch, 5, 0.7, args)
+
+    torch.manual_seed(0)
+    cached_rewards, _, cached_states = dwm_td3bc.cache_futures(rollout, data, futures_per_pair=m, batch_size=1000)
+    for i in range(len(pairs)):  # on the fly: m draws for pair i alone
+        alone = dwm_td3bc.Transitions(*(column[i : i + 1].expand(m, *column.shape[1:]) for column in data))
+        rewards, _, states = rollout(alone)
+        for cached, fresh in ((cached_rewards[i], rewards), (cached_states[i], states)):
+            tolerance = 5 * ((cached.var(0) + fresh.var(0)) / m).sqrt() + 1e-5
+            assert ((cached.mean(0) - fresh.mean(0)).abs() <= tolerance).all()
+            assert torch.allclose(cached.std(0), fresh.std(0), rtol=0.5, atol=1e-4)  # heavy tails: std varies
+    # the pairs' futures differ, so a cache that mixed pairs up would fail the comparison above
+    spread = (cached_states.mean(1)[1:] - cached_states.mean(1)[:-1]).abs().amax(1)
+    assert (spread > 5 * (2 * cached_states.var(1).amax(1)[1:] / m).sqrt()).all()
