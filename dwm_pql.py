@@ -436,7 +436,7 @@ class DiffusionWorldModel(nn.Module):
             x0 = output
         else:
             x0 = alpha_bar.sqrt() * x_k - (1 - alpha_bar).sqrt() * output
-        return torch.maximum(torch.minimum(x0, self.x0_high), self.x0_low)
+        return x0.clamp(self.x0_low, self.x0_high)
 
 
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
