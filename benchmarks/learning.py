@@ -46,8 +46,10 @@ class Args:
     """episodes per evaluation"""
     futures_per_pair: int = 4
     """M of the rollout cache of the DWM runs"""
-    extra: tuple[str, ...] = ()
-    """more flags for the DWM runs, e.g. --horizon 5 --target-bound none"""
+    horizon: int = 5
+    """H of the DWM runs"""
+    target_bound: str = "data"
+    """--target-bound of every run: `data` (the scripts' default) or `none` (the paper's plain target)"""
     jobs: int = 2
     """runs side by side, one torch thread each"""
     output_dir: str = "runs/benchmarks/learning"
@@ -61,9 +63,10 @@ def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, wo
         command = [sys.executable, str(ROOT / ALGORITHMS[algorithm]), "--dataset-path", path, "--eval-env", eval_env]
         command += ["--world-model", world_model, "--seed", str(seed), "--output-dir", str(folder)]
         command += ["--num-iterations", str(args.num_iterations), "--eval-every", str(args.eval_every)]
-        command += ["--eval-episodes", str(args.eval_episodes)]
+        command += ["--eval-episodes", str(args.eval_episodes), "--target-bound", args.target_bound]
         if world_model == "dwm":
-            command += ["--checkpoint", checkpoint, "--futures-per-pair", str(args.futures_per_pair), *args.extra]
+            command += ["--checkpoint", checkpoint, "--futures-per-pair", str(args.futures_per_pair)]
+            command += ["--horizon", str(args.horizon)]
         folder.mkdir(parents=True, exist_ok=True)
         with (folder / "log.txt").open("w") as log:
             log.write(" ".join(command) + "\n")
