@@ -106,7 +106,7 @@ class Args:
 
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE diverges without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
