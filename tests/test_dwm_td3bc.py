@@ -136,7 +136,8 @@ def test_feasible_range_and_the_alarm_on_hand_made_targets():
 def far_off_world_model(dwm_checkpoint, path):
     """The tiny DWM, but every state it imagines lies 10,000 times farther out than the data's."""
     checkpoint = torch.load(dwm_checkpoint, weights_only=True)
-    checkpoint["model"]["state_quantiles"] *= 1e4
+    for name in ("state_quantiles", "state_std"):  # whichever normalizer it uses
+        checkpoint["model"][name] *= 1e4
     torch.save(checkpoint, path)
     return path
 
