@@ -6,44 +6,14 @@ import pytest
 from conftest import ROOT
 
 # the blocks each script carries, in this order
+DATA_MODEL_SAMPLER = ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities"]
+RL = DATA_MODEL_SAMPLER + ["target-watch", "rollout-cache", "evaluation"]
 SCRIPTS = {
-    "train_dwm.py": ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities", "dwm-windows"],
-    "dwm_td3bc.py": [
-        "d4rl-data",
-        "dwm-network",
-        "dwm-sampler",
-        "run-utilities",
-        "target-watch",
-        "rollout-cache",
-        "evaluation",
-    ],
-    "dwm_iql.py": [
-        "d4rl-data",
-        "dwm-network",
-        "dwm-sampler",
-        "run-utilities",
-        "target-watch",
-        "rollout-cache",
-        "evaluation",
-    ],
-    "dwm_pql.py": [
-        "d4rl-data",
-        "dwm-network",
-        "dwm-sampler",
-        "run-utilities",
-        "target-watch",
-        "rollout-cache",
-        "evaluation",
-    ],
-    "onestep_mve.py": [
-        "d4rl-data",
-        "dwm-network",
-        "dwm-sampler",
-        "run-utilities",
-        "dwm-windows",
-        "target-watch",
-        "evaluation",
-    ],
+    "train_dwm.py": DATA_MODEL_SAMPLER + ["dwm-windows"],
+    "dwm_td3bc.py": RL,
+    "dwm_iql.py": RL,
+    "dwm_pql.py": RL,
+    "onestep_mve.py": DATA_MODEL_SAMPLER + ["dwm-windows", "target-watch", "evaluation"],
 }
 
 
