@@ -100,6 +100,7 @@ class Args:
     max_weight: float = 100.0
     """clip of the advantage weights (paper: 100)"""
 
+    # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
     max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
@@ -707,8 +708,9 @@ class TargetWatch:
         """Record a batch of targets; return them clipped to the range with the bound on, else unchanged."""
         self.outside += ((target < self.low) | (target > self.high)).float().mean()
         target = target.clamp(self.low, self.high) if self.bound else target
-        self.total += target.mean()
-        self.window += target.mean()
+        mean = target.mean()
+        self.total += mean
+        self.window += mean
         self.count, self.window_count = self.count + 1, self.window_count + 1
         return target
 

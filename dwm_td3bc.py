@@ -99,6 +99,7 @@ class Args:
     alpha: float = 2.5
     """TD3+BC's alpha, lambda = alpha / mean |Q| (paper: 2.5)"""
 
+    # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
     max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
@@ -672,8 +673,9 @@ class TargetWatch:
         """Record a batch of targets; return them clipped to the range with the bound on, else unchanged."""
         self.outside += ((target < self.low) | (target > self.high)).float().mean()
         target = target.clamp(self.low, self.high) if self.bound else target
-        self.total += target.mean()
-        self.window += target.mean()
+        mean = target.mean()
+        self.total += mean
+        self.window += mean
         self.count, self.window_count = self.count + 1, self.window_count + 1
         return target
 
