@@ -9,6 +9,7 @@ dataset's transitions (no model, so no penalty: not a row of the paper).
 """
 
 import copy
+import importlib.util
 import itertools
 import json
 import math
@@ -114,6 +115,16 @@ class Args:
     """print progress and log scalars every this many iterations"""
 
 
+# The range of every numeric flag, checked before any work (`check_args`).
+ARG_INTERVALS = {
+    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)", "sampling_steps": "[1, inf)",
+    "temperature": "[0, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
+    "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)",
+    "tau": "(0, 1]", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
+    "num_samples": "[2, inf)", "kappa": "[0, inf)", "beta": "[0, inf)", "max_weight": "(0, inf)",
+}  # fmt: skip
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -183,23 +194,31 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     eval_env = eval_env or TASKS[task]["eval_env"]
     try:
         with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if key not in file]
+            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
             if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no key {missing[0]!r}")
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
             arrays = {key: file[key][()] for key in D4RL_KEYS}
     except OSError as error:
         sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    for key, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
+        rank = 2 if key in ("observations", "actions", "next_observations") else 1
+        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
+            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
+            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
-    for key in D4RL_KEYS:
-        arrays[key] = (
-            arrays[key].reshape(n, -1)
-            if key in ("observations", "actions", "next_observations")
-            else arrays[key].reshape(-1)
-        )
-        if len(arrays[key]) != n:
-            sys.exit(f"error: {path}: {key} has {len(arrays[key])} rows but observations has {n}")
-        if arrays[key].dtype.kind == "f" and not np.isfinite(arrays[key]).all():
+    if n == 0:
+        sys.exit(f"error: {path} holds no transitions")
+    for key, array in arrays.items():
+        if len(array) != n:
+            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
             sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    for key in ("terminals", "timeouts"):
+        if not np.isin(arrays[key], (0, 1)).all():
+            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
     if arrays["observations"].shape != arrays["next_observations"].shape:
         sys.exit(f"error: {path}: next_observations and observations have different shapes")
     probe = gym.make(eval_env)
@@ -549,6 +568,35 @@ def sample_futures(
 
 
 # --- copied block: run-utilities (keep identical in every script) ---
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+
+    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
+    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
+    experiment flags that every script has are checked here too.
+    """
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+        value = getattr(args, name)
+        if value is None:
+            continue
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        above = value > low or (interval[0] == "[" and value == low)
+        below = value < high or (interval[-1] == "]" and value == high)
+        if not (above and below and math.isfinite(value)):
+            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output_dir", "data_dir"):
+        folder = Path(getattr(args, flag)).expanduser().absolute()
+        existing = next(path for path in (folder, *folder.parents) if path.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK):
+            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
+    if args.track and not args.wandb_project_name:
+        sys.exit("error: --wandb-project-name must not be empty with --track")
+
+
 def resolve_device(choice: str) -> torch.device:
     if choice == "cuda" and not torch.cuda.is_available():
         sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
@@ -745,6 +793,17 @@ class TargetWatch:
 
 
 # --- copied block: rollout-cache (keep identical in every script) ---
+def free_memory(device: torch.device) -> int | None:
+    """Bytes free on the device: CUDA's own count, or Linux's MemAvailable; None where neither is known."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        meminfo = Path("/proc/meminfo").read_text().split()
+    except OSError:
+        return None
+    return int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if "MemAvailable:" in meminfo else None
+
+
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
     """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
 
@@ -753,6 +812,14 @@ def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size:
     per-pair tensors; the cache holds each of them as (N, M, ...) on the device of `data`.
     """
     num_pairs, pairs_per_call = len(data.rewards), max(batch_size // futures_per_pair, 1)
+    one_future = rollout(Transitions(*(column[:1] for column in data)))
+    needed = 2 * num_pairs * futures_per_pair * sum(x.numel() * x.element_size() for x in one_future)  # chunks + cat
+    free = free_memory(data.rewards.device)
+    if free is not None and needed > free:
+        sys.exit(
+            f"error: the rollout cache of --futures-per-pair {futures_per_pair} needs {needed / 2**30:.1f} GiB and "
+            f"{data.rewards.device} has {free / 2**30:.1f} GiB free; lower it, or 0 samples on the fly"
+        )
     chunks, start = [], time.time()
     for first in range(0, num_pairs, pairs_per_call):
         index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=data.rewards.device)
@@ -795,6 +862,7 @@ def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    check_args(args, ARG_INTERVALS)
     device = resolve_device(args.device)
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -808,16 +876,12 @@ if __name__ == "__main__":
             Path(args.checkpoint) if args.checkpoint else default_checkpoint_path(args.output_dir, dataset.name)
         )
         world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        if not 1 <= args.horizon < world_model.horizon:
+        if args.horizon >= world_model.horizon:
             sys.exit(
                 f"error: --horizon {args.horizon} must be in [1, T) with T = {world_model.horizon} of {checkpoint_path}"
             )
-        if not 1 <= args.sampling_steps <= len(world_model.alpha_bar) - 1:
-            sys.exit(
-                f"error: --sampling-steps must be between 1 and the checkpoint's K = {len(world_model.alpha_bar) - 1}"
-            )
-    if args.futures_per_pair < 0:
-        sys.exit("error: --futures-per-pair must be 0 (sample on the fly) or a positive number of cached futures")
+        if args.sampling_steps > len(world_model.alpha_bar) - 1:
+            sys.exit(f"error: --sampling-steps must be at most the checkpoint's K = {len(world_model.alpha_bar) - 1}")
     rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
 
     data = Transitions(
@@ -842,16 +906,6 @@ if __name__ == "__main__":
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
     value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
 
-    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.output_dir) / run_name
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, config=vars(args), name=run_name, save_code=True)
-    writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-    )
     algorithm = "DWM-PQL" if world_model else "PQL (no model)"
     setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, m = {args.num_samples}, kappa = {args.kappa}"
     setting = setting if world_model else "dataset"
@@ -864,6 +918,17 @@ if __name__ == "__main__":
     if world_model and args.futures_per_pair > 0:
         cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
     cache_build_s = time.time() - start_time
+
+    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.output_dir) / run_name
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, config=vars(args), name=run_name, save_code=True)
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
 
     evaluations, train_time, last_score = [], 0.0, float("nan")
     tick = time.time()

@@ -10,6 +10,7 @@ on the same held-out windows (paper App. E, prediction error analysis).
 """
 
 import copy
+import importlib.util
 import itertools
 import json
 import math
@@ -132,6 +133,18 @@ class Args:
     """DWM sampling temperature for --study (paper: 0.5)"""
 
 
+# The range of every numeric flag, checked before any work (`check_args`).
+ARG_INTERVALS = {
+    "holdout_fraction": "[0, 1)", "model_iterations": "[1, inf)", "model_batch_size": "[1, inf)",
+    "model_learning_rate": "(0, inf)", "horizon": "[1, inf)", "num_iterations": "[1, inf)", "batch_size": "[1, inf)",
+    "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
+    "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)", "expectile": "(0, 1)",
+    "beta": "[0, inf)", "max_weight": "(0, inf)", "kappa": "[0, inf)", "eval_every": "[1, inf)",
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)", "prediction_windows": "[1, inf)", "guidance": "[0, inf)",
+    "sampling_steps": "[1, inf)", "temperature": "[0, inf)",
+}  # fmt: skip
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -201,23 +214,31 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     eval_env = eval_env or TASKS[task]["eval_env"]
     try:
         with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if key not in file]
+            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
             if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no key {missing[0]!r}")
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
             arrays = {key: file[key][()] for key in D4RL_KEYS}
     except OSError as error:
         sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    for key, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
+        rank = 2 if key in ("observations", "actions", "next_observations") else 1
+        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
+            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
+            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
-    for key in D4RL_KEYS:
-        arrays[key] = (
-            arrays[key].reshape(n, -1)
-            if key in ("observations", "actions", "next_observations")
-            else arrays[key].reshape(-1)
-        )
-        if len(arrays[key]) != n:
-            sys.exit(f"error: {path}: {key} has {len(arrays[key])} rows but observations has {n}")
-        if arrays[key].dtype.kind == "f" and not np.isfinite(arrays[key]).all():
+    if n == 0:
+        sys.exit(f"error: {path} holds no transitions")
+    for key, array in arrays.items():
+        if len(array) != n:
+            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
             sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    for key in ("terminals", "timeouts"):
+        if not np.isin(arrays[key], (0, 1)).all():
+            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
     if arrays["observations"].shape != arrays["next_observations"].shape:
         sys.exit(f"error: {path}: next_observations and observations have different shapes")
     probe = gym.make(eval_env)
@@ -567,6 +588,35 @@ def sample_futures(
 
 
 # --- copied block: run-utilities (keep identical in every script) ---
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+
+    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
+    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
+    experiment flags that every script has are checked here too.
+    """
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+        value = getattr(args, name)
+        if value is None:
+            continue
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        above = value > low or (interval[0] == "[" and value == low)
+        below = value < high or (interval[-1] == "]" and value == high)
+        if not (above and below and math.isfinite(value)):
+            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output_dir", "data_dir"):
+        folder = Path(getattr(args, flag)).expanduser().absolute()
+        existing = next(path for path in (folder, *folder.parents) if path.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK):
+            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
+    if args.track and not args.wandb_project_name:
+        sys.exit("error: --wandb-project-name must not be empty with --track")
+
+
 def resolve_device(choice: str) -> torch.device:
     if choice == "cuda" and not torch.cuda.is_available():
         sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
@@ -1032,12 +1082,11 @@ def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    check_args(args, ARG_INTERVALS)
     device = resolve_device(args.device)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    if not 1 <= args.horizon:
-        sys.exit(f"error: --horizon {args.horizon} must be at least 1")
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
@@ -1049,13 +1098,30 @@ if __name__ == "__main__":
         1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
     )
 
+    if args.study:  # the DWM first, so that a missing one costs no training of the one-step model
+        dwm_path = (
+            Path(args.dwm_checkpoint) if args.dwm_checkpoint else default_checkpoint_path(args.output_dir, dataset.name)
+        )
+        dwm = load_dwm_checkpoint(dwm_path, dataset, device)
+        if not dwm.config["heldout_episodes"]:
+            sys.exit(f"error: {dwm_path} holds out no episode to study; train it with --holdout-fraction above 0")
+        if args.sampling_steps > len(dwm.alpha_bar) - 1:
+            sys.exit(f"error: --sampling-steps must be at most the DWM's K = {len(dwm.alpha_bar) - 1}")
+
     # the one-step dynamics model: loaded from disk when it exists, else trained and saved (paper App. B)
     model_path = Path(args.model_checkpoint or Path(args.output_dir) / "onestep" / f"{dataset.name}.pt")
+    if model_path.is_dir():
+        sys.exit(f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write")
     if model_path.exists():
         dynamics = load_dynamics(model_path, dataset, device)
         print(f"loaded the one-step model {model_path}")
     else:
-        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+        # the study compares both models on the same held-out episodes, so it takes the DWM's
+        heldout = (
+            np.array(dwm.config["heldout_episodes"])
+            if args.study
+            else heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+        )
         episode_of_step = np.repeat(np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0))
         train = torch.as_tensor(np.flatnonzero(~np.isin(episode_of_step, heldout)), device=device)
         print(f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out episodes)")
@@ -1064,10 +1130,6 @@ if __name__ == "__main__":
         print(f"wrote {model_path}")
 
     if args.study:
-        dwm_path = (
-            Path(args.dwm_checkpoint) if args.dwm_checkpoint else default_checkpoint_path(args.output_dir, dataset.name)
-        )
-        dwm = load_dwm_checkpoint(dwm_path, dataset, device)
         report = compounding_error_study(dynamics, dwm, build_windows(dataset, dwm.horizon, dwm.config["gamma"]), args)
         report |= {"dwm_checkpoint": str(dwm_path), "model_checkpoint": str(model_path)}
         study_path = model_path.with_suffix(".study.json")

@@ -7,6 +7,7 @@ p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 
     python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE on held-out windows
 """
 
+import importlib.util
 import itertools
 import json
 import math
@@ -111,6 +112,16 @@ class Args:
     """noise temperature alpha of sampling (paper: 0.5)"""
 
 
+# The range of every numeric flag, checked before any work (`check_args`).
+ARG_INTERVALS = {
+    "checkpoint_every": "[1, inf)", "log_every": "[1, inf)", "holdout_fraction": "[0, 1)",
+    "sequence_length": "[2, inf)", "diffusion_steps": "[1, inf)", "p_uncond": "[0, 1]", "gamma": "[0, 1]",
+    "batch_size": "[1, inf)", "learning_rate": "(0, inf)", "num_iterations": "[1, inf)", "ema_every": "[1, inf)",
+    "ema_decay": "[0, 1]", "ema_start": "[0, inf)", "prediction_windows": "[1, inf)", "guidance": "[0, inf)",
+    "sampling_steps": "[1, inf)", "temperature": "[0, inf)",
+}  # fmt: skip
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
@@ -180,23 +191,31 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     eval_env = eval_env or TASKS[task]["eval_env"]
     try:
         with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if key not in file]
+            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
             if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no key {missing[0]!r}")
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
             arrays = {key: file[key][()] for key in D4RL_KEYS}
     except OSError as error:
         sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    for key, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
+        rank = 2 if key in ("observations", "actions", "next_observations") else 1
+        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
+            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
+            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
-    for key in D4RL_KEYS:
-        arrays[key] = (
-            arrays[key].reshape(n, -1)
-            if key in ("observations", "actions", "next_observations")
-            else arrays[key].reshape(-1)
-        )
-        if len(arrays[key]) != n:
-            sys.exit(f"error: {path}: {key} has {len(arrays[key])} rows but observations has {n}")
-        if arrays[key].dtype.kind == "f" and not np.isfinite(arrays[key]).all():
+    if n == 0:
+        sys.exit(f"error: {path} holds no transitions")
+    for key, array in arrays.items():
+        if len(array) != n:
+            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
             sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    for key in ("terminals", "timeouts"):
+        if not np.isin(arrays[key], (0, 1)).all():
+            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
     if arrays["observations"].shape != arrays["next_observations"].shape:
         sys.exit(f"error: {path}: next_observations and observations have different shapes")
     probe = gym.make(eval_env)
@@ -546,6 +565,35 @@ def sample_futures(
 
 
 # --- copied block: run-utilities (keep identical in every script) ---
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+
+    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
+    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
+    experiment flags that every script has are checked here too.
+    """
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+        value = getattr(args, name)
+        if value is None:
+            continue
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        above = value > low or (interval[0] == "[" and value == low)
+        below = value < high or (interval[-1] == "]" and value == high)
+        if not (above and below and math.isfinite(value)):
+            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output_dir", "data_dir"):
+        folder = Path(getattr(args, flag)).expanduser().absolute()
+        existing = next(path for path in (folder, *folder.parents) if path.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK):
+            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
+    if args.track and not args.wandb_project_name:
+        sys.exit("error: --wandb-project-name must not be empty with --track")
+
+
 def resolve_device(choice: str) -> torch.device:
     if choice == "cuda" and not torch.cuda.is_available():
         sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
@@ -737,14 +785,16 @@ def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, d
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    check_args(args, ARG_INTERVALS)
+    resolutions = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often, then doubles it
+    if args.sequence_length % resolutions:
+        sys.exit(f"error: --sequence-length must be a multiple of {resolutions} for the {args.preset} U-Net")
+    if args.checkpoint and Path(args.checkpoint).is_dir():
+        sys.exit(f"error: --checkpoint {args.checkpoint} is a folder; name the .pt file to write or read")
     device = resolve_device(args.device)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
-    if not 0 <= args.holdout_fraction < 1:
-        sys.exit("error: --holdout-fraction must be in [0, 1)")
-    if not 1 <= args.sampling_steps <= args.diffusion_steps:
-        sys.exit(f"error: --sampling-steps must be between 1 and --diffusion-steps ({args.diffusion_steps})")
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
     checkpoint_path = (
@@ -752,6 +802,8 @@ if __name__ == "__main__":
     )
     if args.prediction_error:
         model = load_dwm_checkpoint(checkpoint_path, dataset, device)
+        if args.sampling_steps > len(model.alpha_bar) - 1:
+            sys.exit(f"error: --sampling-steps must be at most the checkpoint's K = {len(model.alpha_bar) - 1}")
         windows = build_windows(dataset, model.horizon, model.config["gamma"])
         report = prediction_error(model, windows, args, device)
         report_path = checkpoint_path.with_suffix(".prediction_error.json")
@@ -769,7 +821,9 @@ if __name__ == "__main__":
     train_windows = np.flatnonzero(~np.isin(windows.episodes, heldout))
     if len(train_windows) == 0:
         sys.exit(
-            f"error: {dataset.name} has no episode of {args.sequence_length} steps to train on; lower --sequence-length"
+            f"error: {dataset.name} has no window of {args.sequence_length} steps to train on ({len(heldout)} of "
+            f"{len(dataset.episode_ends)} episodes held out, and one cut by a timeout must be at least T long); "
+            "lower --sequence-length or --holdout-fraction"
         )
     dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
     config = {

@@ -48,6 +48,8 @@ class Args:
     """M of the rollout cache of the DWM runs"""
     horizon: int = 5
     """H of the DWM runs"""
+    dwm_flags: str = ""
+    """further flags of the DWM runs, e.g. "--lam 1 --rtg 0.6" (a tuning grid: one output dir per setting)"""
     target_bound: str = "data"
     """--target-bound of every run: `data` (the scripts' default) or `none` (the paper's plain target)"""
     jobs: int = 2
@@ -66,7 +68,7 @@ def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, wo
         command += ["--eval-episodes", str(args.eval_episodes), "--target-bound", args.target_bound]
         if world_model == "dwm":
             command += ["--checkpoint", checkpoint, "--futures-per-pair", str(args.futures_per_pair)]
-            command += ["--horizon", str(args.horizon)]
+            command += ["--horizon", str(args.horizon), *args.dwm_flags.split()]
         folder.mkdir(parents=True, exist_ok=True)
         with (folder / "log.txt").open("w") as log:
             log.write(" ".join(command) + "\n")

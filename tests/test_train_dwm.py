@@ -421,7 +421,7 @@ def test_missing_key(tmp_path, hopper_file):
     with h5py.File(hopper_file) as source, h5py.File(path, "w") as target:
         for key in ("observations", "actions", "rewards", "next_observations", "terminals"):
             target.create_dataset(key, data=source[key][()])
-    expect_error("has no key 'timeouts'", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None)
+    expect_error("has no array 'timeouts'", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None)
 
 
 def test_not_an_hdf5_file(tmp_path):
