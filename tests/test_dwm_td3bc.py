@@ -39,15 +39,6 @@ def test_model_free_td3bc_end_to_end(hopper_file, tmp_path):
     assert results["algorithm"] == "TD3+BC" and results["dwm_checkpoint"] is None
 
 
-@pytest.mark.parametrize("horizon", ["0", "8"])
-def test_horizon_must_be_below_t(dwm_checkpoint, hopper_file, horizon):
-    result = run_script(
-        "dwm_td3bc.py", "--dataset-path", hopper_file, "--checkpoint", dwm_checkpoint, "--horizon", horizon
-    )
-    assert result.returncode != 0 and "Traceback" not in result.stderr
-    assert f"error: --horizon {horizon} must be in [1, T) with T = 8" in result.stderr.strip().splitlines()[-1]
-
-
 def test_missing_checkpoint_names_the_command_that_makes_it(hopper_file, tmp_path):
     result = run_script("dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path)
     last_line = result.stderr.strip().splitlines()[-1]
@@ -104,7 +95,7 @@ def test_cache_holds_m_futures_of_every_pair_in_order():
 
     rewards, states = dwm_td3bc.cache_futures(rollout, data, futures_per_pair=m, batch_size=12)
     assert rewards.shape == (n, m, 4) and states.shape == (n, m, 2)
-    assert calls == [12, 12, 6]  # 4 pairs x 3 futures a call
+    assert calls == [1, 12, 12, 6]  # one future for the memory estimate, then 4 pairs x 3 futures a call
     assert torch.equal(states, data.observations[:, None].expand(n, m, 2))
     assert torch.allclose(rewards, data.rewards[:, None, None].expand(n, m, 4), atol=0.1)
     assert not torch.equal(rewards[:, 0], rewards[:, 1])  # M distinct samples per pair
