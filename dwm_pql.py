@@ -6,6 +6,11 @@ dataset's transitions (no model, so no penalty: not a row of the paper).
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_pql.py --env hopper-medium-v2 --horizon 5
+
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
+Reading map: the `# --- copied block` sections (data loading, the DWM's network and sampler, run utilities,
+identical in every script) can be skipped on a first read. DWM-PQL starts at `# ALGO LOGIC: DWM-PQL`
+(`penalized_rewards`, the networks), and the loop in `__main__` quotes each line of the paper's Alg. C.3.
 """
 
 import copy
@@ -31,6 +36,7 @@ import torch
 import torch.nn.functional as F
 import tyro
 from torch import nn
+from torch.distributions import TanhTransform, TransformedDistribution
 from torch.utils.tensorboard import SummaryWriter
 
 
@@ -52,29 +58,29 @@ class Args:
 
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and reward scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
     dataset_path: str | None = None
     """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (default from --env: Hopper-v4, Walker2d-v4, HalfCheetah-v4)"""
+    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
 
     # --- world model and Diffusion-MVE (paper Alg. 2, App. D.3) ---
     world_model: Literal["dwm", "none"] = "dwm"
     """`dwm`: penalized Diffusion-MVE targets from the DWM; `none`: the learner on the dataset's transitions"""
     checkpoint: str | None = None
-    """DWM checkpoint written by train_dwm.py (default {output-dir}/dwm/{dataset}.pt)"""
+    """DWM checkpoint written by train_dwm.py (None: {output-dir}/dwm/{dataset}.pt)"""
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (default: the middle of the paper's searched range)"""
+    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, README)"""
     guidance: float = 1.2
-    """classifier-free guidance weight w (Decision Diffuser's 1.2; the paper gives none)"""
+    """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
-    """N, stride-sampling steps (paper: 3)"""
+    """N, stride-sampling steps (the paper's value)"""
     temperature: float = 0.5
-    """noise temperature alpha of sampling (paper: 0.5)"""
+    """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
     """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
     0 samples them in every iteration, as the paper does"""
@@ -89,17 +95,17 @@ class Args:
     num_iterations: int = 500_000
     """RL iterations (paper: 5e5 for DWM methods, 1e6 for model-free ones)"""
     batch_size: int = 128
-    """dataset pairs per iteration (paper: 128)"""
+    """dataset pairs per iteration (the paper's value)"""
     gamma: float = 0.99
-    """discount (paper: 0.99)"""
+    """discount (the paper's value)"""
     learning_rate: float = 3e-4
-    """Adam learning rate of actor, critics and value network (paper: 3e-4)"""
+    """Adam learning rate of actor, critics and value network (the paper's value)"""
     tau: float = 0.005
-    """target network EMA weight w (paper: 0.005)"""
+    """target network EMA rate (the paper's w: 0.005)"""
     beta: float = 3.0
-    """inverse temperature of the advantage weights (paper: 3.0)"""
+    """inverse temperature of the advantage weights (the paper's value)"""
     max_weight: float = 100.0
-    """clip of the advantage weights (paper: 100)"""
+    """clip of the advantage weights (the paper's value)"""
 
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
@@ -110,7 +116,7 @@ class Args:
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
     eval_episodes: int = 10
-    """episodes per evaluation (paper: 10)"""
+    """episodes per evaluation (the paper's value)"""
     log_every: int = 1_000
     """print progress and log scalars every this many iterations"""
 
@@ -129,11 +135,11 @@ ARG_INTERVALS = {
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 # Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the RTG reward scale of the paper (Appendix A).
+# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
 TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "reward_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "reward_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "reward_scale": 1200.0},
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
 }
 D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -499,12 +505,12 @@ class Futures(NamedTuple):
 
 
 def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
-    """N of the K steps, equally spaced with tau_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
+    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
 
-    Returns the pairs (tau_i, tau_{i-1}) from i = N down to 1, tau_0 = 0 (where alpha_bar = 1).
+    Returns the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1).
     """
-    taus = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
-    return list(zip(taus, taus[1:] + [0]))
+    steps = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
+    return list(zip(steps, steps[1:] + [0]))
 
 
 def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
@@ -532,11 +538,11 @@ def denoise(
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
     use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
-    for tau, tau_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
-        alpha_bar, alpha_bar_prev = model.alpha_bar[tau], model.alpha_bar[tau_previous]  # views: no copies
-        k = torch.full((2 * batch,), tau, device=x.device)
-        conditional, null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
-        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance
+    for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
+        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]  # views: no copies
+        step = torch.full((2 * batch,), k, device=x.device)
+        conditional, null = model.unet(x.repeat(2, 1, 1), step, rtg2, actions2, use_rtg).chunk(2)
+        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, weight omega
         x0 = model.estimate_x0(x, output, alpha_bar)
         mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
         x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
@@ -555,7 +561,7 @@ def sample_futures(
     """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
 
     states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
-    the reward scale. Returns dataset units.
+    the RTG scale. Returns dataset units.
     """
     known_values = model.known_values(model.normalize_states(states), actions)
     x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
@@ -626,6 +632,8 @@ def write_json_atomically(payload: dict, path: Path) -> None:
 # --- end copied block ---
 
 
+# ALGO LOGIC: DWM-PQL (paper App. C.3) starts here; the copied blocks above are infrastructure.
+
 # The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
 
@@ -663,7 +671,7 @@ class Actor(nn.Module):
         """
         action = action.clamp(-0.999, 0.999)
         normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return (normal.log_prob(torch.atanh(action)) - torch.log1p(-action.pow(2))).sum(-1)
+        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action of evaluation: tanh of the mean."""
@@ -709,7 +717,7 @@ def penalized_rewards(rewards: torch.Tensor, states: torch.Tensor, kappa: float)
 
 
 def imagined_rollout(
-    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args, normalize, scale: float
+    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args, normalize, reward_scale: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """m DWM futures per dataset (s_t, a_t); return penalized r~_t..r~_{t+H-1}, continues, s_hat^1_{t+H}.
 
@@ -724,12 +732,12 @@ def imagined_rollout(
         args.temperature,
     )  # fmt: skip
     states = normalize(futures.states).reshape(batch_size, m, *futures.states.shape[1:])  # (batch, m, T, obs_dim)
-    rewards = penalized_rewards(futures.rewards.reshape(batch_size, m, -1) * scale, states, args.kappa)
+    rewards = penalized_rewards(futures.rewards.reshape(batch_size, m, -1) * reward_scale, states, args.kappa)
     continues = 1.0 - futures.terminals.reshape(batch_size, m, -1)[:, 0, :horizon].float()
     return rewards[:, :horizon], continues, states[:, 0, horizon]
 
 
-def reward_scale(dataset: Dataset) -> float:
+def iql_reward_scale(dataset: Dataset) -> float:
     """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
@@ -892,8 +900,8 @@ if __name__ == "__main__":
         1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
     )
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
-    scale = reward_scale(dataset)  # reward normalization, applied to dataset and imagined rewards alike
-    watch = TargetWatch(data.rewards * scale, args.gamma, bound=args.target_bound == "data")
+    reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
+    watch = TargetWatch(data.rewards * reward_scale, args.gamma, bound=args.target_bound == "data")
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -911,58 +919,63 @@ if __name__ == "__main__":
     setting = setting if world_model else "dataset"
     print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}")
 
-    def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
-        return imagined_rollout(world_model, batch, rtg, args, normalize, scale)
-
     start_time, cache = time.time(), None
     if world_model and args.futures_per_pair > 0:
-        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
+        cache = cache_futures(
+            lambda batch: imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale), data,
+            args.futures_per_pair, args.cache_batch_size,
+        )  # fmt: skip
     cache_build_s = time.time() - start_time
 
-    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # pql without a model
+    run_name = f"{dataset.name}__{exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.output_dir) / run_name
-    if args.track:
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, config=vars(args), name=run_name, save_code=True)
+        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
     )
 
-    evaluations, train_time, last_score = [], 0.0, float("nan")
-    tick = time.time()
+    evaluations, train_time, tick = [], 0.0, time.time()
     for iteration in range(1, args.num_iterations + 1):
+        # ALGO LOGIC (paper Alg. C.3): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
         obs = normalize(batch.observations)
 
         with torch.no_grad():
+            # "Sample m subtrajectories ~ p_theta(. | s_t, a_t, g_eval)"; "Modify the rewards of the first
+            # subtrajectory as in Eq. C.7" (inside imagined_rollout)
             if cache:  # one of the M cached futures of each pair
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
                 rewards, continues, last_obs = (x[index, choice] for x in cache)
-            elif world_model:  # penalized Diffusion-MVE from the dataset's (s_t, a_t) (paper Alg. C.3)
-                rewards, continues, last_obs = rollout(batch)
+            elif world_model:
+                rewards, continues, last_obs = imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
             else:  # no model: the dataset's own next state, unpenalized
-                rewards, continues = batch.rewards[:, None] * scale, batch.continues[:, None]
+                rewards, continues = batch.rewards[:, None] * reward_scale, batch.continues[:, None]
                 last_obs = normalize(batch.next_observations)
+            # "y = sum_h gamma^h r~_{t+h} + gamma^H V(s_hat^1_{t+H})", bounded (README)
             target = watch(diffusion_mve_target(rewards, continues, value(last_obs).squeeze(-1), args.gamma))
             target_q = torch.min(*critic_target(obs, batch.actions))
 
-        # V: MSE regression on min of the target Qs at dataset (s, a) (PQL, paper Alg. C.3)
+        # "update the V-value network": MSE regression on min_i Q_bar_i(s, a) at dataset pairs (PQL)
         v = value(obs).squeeze(-1)
         value_loss = F.mse_loss(v, target_q)
         value_optimizer.zero_grad(set_to_none=True)
         value_loss.backward()
         value_optimizer.step()
 
+        # "update the critic": both Q_phi_i regress to y
         q1, q2 = critic(obs, batch.actions)
         critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
         critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         critic_optimizer.step()
 
-        # actor: advantage-weighted regression, weights exp(beta (min_i Q_i(s, a) - V(s))) clipped at 100 (Eq. C.5)
+        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i(s, a) - V(s))) clipped (Eq. C.5)
         with torch.no_grad():
             advantage = torch.min(q1, q2).detach() - v.detach()
             weights = torch.exp(args.beta * advantage).clamp(max=args.max_weight)
@@ -971,7 +984,7 @@ if __name__ == "__main__":
         actor_loss.backward()
         actor_optimizer.step()
 
-        with torch.no_grad():  # target critics follow every iteration (policy update frequency 1, Table D.1)
+        with torch.no_grad():  # "update the target networks", every iteration (update frequency 1, Table D.1)
             for param, target_param in zip(critic.parameters(), critic_target.parameters()):
                 target_param.lerp_(param, args.tau)
 
@@ -990,46 +1003,50 @@ if __name__ == "__main__":
             speed = iteration / (train_time + time.time() - tick)
             for name, number in losses.items() | {"charts/iterations_per_second": speed}.items():
                 writer.add_scalar(name, number, iteration)
-            if args.track:
-                wandb.log(losses | {"charts/iterations_per_second": speed}, step=iteration)
+            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f} "
-                  f"| last normalized score {last_score:.1f}{watch.alarm()}")  # fmt: skip
+                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f}{score} "
+                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
             returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
-            last_score = float(scores.mean())
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": last_score, "normalized_std": float(scores.std()),
+                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
                 "mean_target": watch.check(iteration),
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", last_score, iteration)
-            if args.track:
-                wandb.log({"charts/return": returns.mean(), "charts/normalized_score": last_score}, step=iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {last_score:.1f} (D4RL 0-100)")  # fmt: skip
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # the policy and results.json after every evaluation, so that an interrupted run keeps them
+            policy = {  # README, "Loading a trained policy"
+                "actor": actor.state_dict(),
+                "act_dim": act_dim,
+                "obs_mean": obs_mean,
+                "obs_std": obs_std,
+                "eval_env": dataset.eval_env,
+            }
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {
+                "algorithm": algorithm,
+                "dataset": dataset.name,
+                "eval_env": dataset.eval_env,
+                "config": vars(args) | {"rtg": rtg},
+                "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
+                "iterations_done": iteration,
+                "evaluations": evaluations,
+                "final_normalized_mean": evaluations[-1]["normalized_mean"],
+                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
+                "iterations_per_second": iteration / train_time,
+                "wall_time_s": time.time() - start_time,
+                "cache_build_s": cache_build_s,
+                **watch.report(),
+            }
+            write_json_atomically(results, run_dir / "results.json")
             tick = time.time()
 
-    policy = {"actor": actor.state_dict(), "obs_mean": obs_mean, "obs_std": obs_std, "eval_env": dataset.eval_env}
-    save_atomically(policy, run_dir / "policy.pt")
-    results = {
-        "algorithm": algorithm,
-        "dataset": dataset.name,
-        "eval_env": dataset.eval_env,
-        "config": vars(args) | {"rtg": rtg},
-        "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
-        "evaluations": evaluations,
-        "final_normalized_mean": evaluations[-1]["normalized_mean"],
-        "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
-        "iterations_per_second": args.num_iterations / train_time,
-        "wall_time_s": time.time() - start_time,
-        "cache_build_s": cache_build_s,
-        **watch.report(),
-    }
-    write_json_atomically(results, run_dir / "results.json")
     writer.close()
     print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")

@@ -7,6 +7,11 @@ on the same held-out windows (paper App. E, prediction error analysis).
 
     python onestep_mve.py --env hopper-medium-v2 --algo iql --horizon 3
     python onestep_mve.py --env hopper-medium-v2 --study      # needs the DWM checkpoint of train_dwm.py
+
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
+Reading map: the `# --- copied block` sections (data loading, the DWM's network and sampler for `--study`,
+run utilities, training windows) can be skipped on a first read. The baseline starts at `# ALGO LOGIC:
+OneStep-MVE` (`GaussianDynamics`, `imagined_rollout`, the three learners), and the loop is in `__main__`.
 """
 
 import copy
@@ -32,6 +37,7 @@ import torch
 import torch.nn.functional as F
 import tyro
 from torch import nn
+from torch.distributions import TanhTransform, TransformedDistribution
 from torch.utils.tensorboard import SummaryWriter
 
 
@@ -53,25 +59,25 @@ class Args:
 
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and reward scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
     dataset_path: str | None = None
     """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (default from --env: Hopper-v4, Walker2d-v4, HalfCheetah-v4)"""
+    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
     holdout_fraction: float = 0.0
     """fraction of episodes the dynamics model does not train on, the same ones as train_dwm.py's"""
 
     # --- one-step dynamics model (paper App. B) ---
     model_checkpoint: str | None = None
-    """one-step model checkpoint, trained here when missing (default {output-dir}/onestep/{dataset}.pt)"""
+    """one-step model checkpoint, trained here when missing (None: {output-dir}/onestep/{dataset}.pt)"""
     model_iterations: int = 1_000_000
-    """training iterations of the dynamics model (paper: 1e6)"""
+    """training iterations of the dynamics model (the paper's value)"""
     model_batch_size: int = 256
     """transitions per dynamics-model batch (paper: not given)"""
     model_learning_rate: float = 1e-4
-    """Adam learning rate of the dynamics model (paper: 1e-4)"""
+    """Adam learning rate of the dynamics model (the paper's value)"""
 
     # --- offline RL with MVE (paper App. C end, D.3) ---
     algo: Literal["td3bc", "iql", "pql"] = "iql"
@@ -81,27 +87,27 @@ class Args:
     num_iterations: int = 200_000
     """RL iterations (paper: 2e5 for one-step methods)"""
     batch_size: int = 128
-    """dataset pairs per iteration (paper: 128)"""
+    """dataset pairs per iteration (the paper's value)"""
     gamma: float = 0.99
-    """discount (paper: 0.99)"""
+    """discount (the paper's value)"""
     learning_rate: float = 3e-4
-    """Adam learning rate of actor, critics and value network (paper: 3e-4)"""
+    """Adam learning rate of actor, critics and value network (the paper's value)"""
     tau: float = 0.005
-    """target network EMA weight w (paper: 0.005)"""
+    """target network EMA rate (the paper's w: 0.005)"""
     policy_noise: float = 0.2
-    """TD3+BC: std of the target policy smoothing noise (paper: 0.2)"""
+    """TD3+BC: std of the target policy smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
-    """TD3+BC: clip C of the target policy smoothing noise (paper: 0.5)"""
+    """TD3+BC: clip C of the target policy smoothing noise (the paper's value)"""
     policy_frequency: int = 2
-    """TD3+BC: actor and target updates every this many iterations (paper: 2)"""
+    """TD3+BC: actor and target updates every this many iterations (the paper's value)"""
     alpha: float = 2.5
-    """TD3+BC: alpha, lambda = alpha / mean |Q| (paper: 2.5)"""
+    """TD3+BC: alpha, lambda = alpha / mean |Q| (the paper's value)"""
     expectile: float = 0.7
-    """IQL: expectile tau of the value loss (paper: 0.7); PQL uses an MSE value loss"""
+    """IQL: expectile of the value loss (the paper's tau: 0.7); PQL uses an MSE value loss"""
     beta: float = 3.0
-    """IQL and PQL: inverse temperature of the advantage weights (paper: 3.0)"""
+    """IQL and PQL: inverse temperature of the advantage weights (the paper's value)"""
     max_weight: float = 100.0
-    """IQL and PQL: clip of the advantage weights (paper: 100)"""
+    """IQL and PQL: clip of the advantage weights (the paper's value)"""
     kappa: float = 0.1
     """PQL: pessimism coefficient of the uncertainty penalty (paper searches 0.01, 0.1, 1.0)"""
 
@@ -114,7 +120,7 @@ class Args:
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
     eval_episodes: int = 10
-    """episodes per evaluation (paper: 10)"""
+    """episodes per evaluation (the paper's value)"""
     log_every: int = 1_000
     """print progress and log scalars every this many iterations"""
 
@@ -122,15 +128,15 @@ class Args:
     study: bool = False
     """instead of RL: per-step MSE of the one-step model and the DWM on the same held-out windows"""
     dwm_checkpoint: str | None = None
-    """DWM checkpoint for --study (default {output-dir}/dwm/{dataset}.pt)"""
+    """DWM checkpoint for --study (None: {output-dir}/dwm/{dataset}.pt)"""
     prediction_windows: int = 100
     """held-out windows for --study (paper: 100 sequences per model)"""
     guidance: float = 1.2
-    """DWM guidance weight w for --study"""
+    """DWM guidance weight omega for --study"""
     sampling_steps: int = 3
-    """DWM stride-sampling steps N for --study (paper: 3)"""
+    """DWM stride-sampling steps N for --study (the paper's value)"""
     temperature: float = 0.5
-    """DWM sampling temperature for --study (paper: 0.5)"""
+    """DWM sampling temperature for --study (the paper's value)"""
 
 
 # The range of every numeric flag, checked before any work (`check_args`).
@@ -149,11 +155,11 @@ ARG_INTERVALS = {
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 # Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the RTG reward scale of the paper (Appendix A).
+# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
 TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "reward_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "reward_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "reward_scale": 1200.0},
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
 }
 D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -519,12 +525,12 @@ class Futures(NamedTuple):
 
 
 def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
-    """N of the K steps, equally spaced with tau_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
+    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
 
-    Returns the pairs (tau_i, tau_{i-1}) from i = N down to 1, tau_0 = 0 (where alpha_bar = 1).
+    Returns the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1).
     """
-    taus = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
-    return list(zip(taus, taus[1:] + [0]))
+    steps = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
+    return list(zip(steps, steps[1:] + [0]))
 
 
 def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
@@ -552,11 +558,11 @@ def denoise(
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
     use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
-    for tau, tau_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
-        alpha_bar, alpha_bar_prev = model.alpha_bar[tau], model.alpha_bar[tau_previous]  # views: no copies
-        k = torch.full((2 * batch,), tau, device=x.device)
-        conditional, null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
-        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance
+    for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
+        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]  # views: no copies
+        step = torch.full((2 * batch,), k, device=x.device)
+        conditional, null = model.unet(x.repeat(2, 1, 1), step, rtg2, actions2, use_rtg).chunk(2)
+        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, weight omega
         x0 = model.estimate_x0(x, output, alpha_bar)
         mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
         x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
@@ -575,7 +581,7 @@ def sample_futures(
     """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
 
     states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
-    the reward scale. Returns dataset units.
+    the RTG scale. Returns dataset units.
     """
     known_values = model.known_values(model.normalize_states(states), actions)
     x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
@@ -658,7 +664,7 @@ class Windows(NamedTuple):
     actions: np.ndarray  # (rows, act_dim)
     rewards: np.ndarray  # (rows,)
     terminated: np.ndarray  # (rows,) bool
-    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the reward scale
+    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the RTG scale
 
 
 def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
@@ -669,7 +675,7 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
     terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
     windows that fit inside them are used.
     """
-    scale = TASKS[dataset.task]["reward_scale"]
+    rtg_scale = TASKS[dataset.task]["rtg_scale"]
     starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
     for episode, end in enumerate(dataset.episode_ends):
         length = end - begin
@@ -691,7 +697,7 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         episodes.append(np.full(count, episode))
         inside.append(np.arange(count) + horizon <= length)
         real = np.arange(length + pad) < length
-        tables.append((real, states, actions, rewards, terminated, rtg / scale))
+        tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
         row += length + pad
         begin = end
     columns = [np.concatenate(column) for column in zip(*tables)]
@@ -708,6 +714,9 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 # --- end copied block ---
+
+
+# ALGO LOGIC: OneStep-MVE (paper App. B and C) starts here; the copied blocks above are infrastructure.
 
 
 class Transitions(NamedTuple):
@@ -886,8 +895,9 @@ class TanhNormalActor(nn.Module):
         self.net = mlp(obs_dim, act_dim)
         self.log_std = nn.Parameter(torch.zeros(act_dim))
 
-    def distribution(self, obs: torch.Tensor) -> torch.distributions.Normal:
-        return torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
+    def distribution(self, obs: torch.Tensor) -> TransformedDistribution:
+        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
+        return TransformedDistribution(normal, TanhTransform(cache_size=1))
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables.
@@ -896,10 +906,10 @@ class TanhNormalActor(nn.Module):
         infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
         """
         action = action.clamp(-0.999, 0.999)
-        return (self.distribution(obs).log_prob(torch.atanh(action)) - torch.log1p(-action.pow(2))).sum(-1)
+        return self.distribution(obs).log_prob(action).sum(-1)
 
     def sample(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.distribution(obs).sample())
+        return self.distribution(obs).sample()
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action of evaluation: tanh of the mean."""
@@ -919,11 +929,11 @@ class Critic(nn.Module):
 
 
 def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
-    """L^tau(u) = |tau - 1(u < 0)| u^2 (paper Eq. C.4)."""
+    """L(u) = |expectile - 1(u < 0)| u^2, the paper's L^tau (Eq. C.4)."""
     return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
 
 
-def reward_scale(dataset: Dataset) -> float:
+def iql_reward_scale(dataset: Dataset) -> float:
     """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
@@ -1146,8 +1156,8 @@ if __name__ == "__main__":
 
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
-    scale = 1.0 if args.algo == "td3bc" else reward_scale(dataset)
-    watch = TargetWatch(data.rewards * scale, args.gamma, bound=args.target_bound == "data")
+    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
+    watch = TargetWatch(data.rewards * reward_scale, args.gamma, bound=args.target_bound == "data")
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -1173,10 +1183,10 @@ if __name__ == "__main__":
 
     run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.output_dir) / run_name
-    if args.track:
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, config=vars(args), name=run_name, save_code=True)
+        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
@@ -1184,7 +1194,7 @@ if __name__ == "__main__":
     algorithm = {"td3bc": "OneStep-TD3BC", "iql": "OneStep-IQL", "pql": "OneStep-PQL"}[args.algo]
     print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), H = {args.horizon}, device {device}")
 
-    evaluations, train_time, last_score = [], 0.0, float("nan")
+    evaluations, train_time = [], 0.0
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
     start_time = tick = time.time()
     for iteration in range(1, args.num_iterations + 1):
@@ -1196,7 +1206,7 @@ if __name__ == "__main__":
             rewards, continues, future_states, uncertainty = imagined_rollout(
                 dynamics, rollout_policy, batch.observations, batch.actions, args.horizon, dataset.task
             )
-            rewards = rewards * scale
+            rewards = rewards * reward_scale
             if args.algo == "pql":  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma|| of the one model
                 rewards = rewards - args.kappa * uncertainty
             last_obs = normalize(future_states[:, -1])
@@ -1250,46 +1260,50 @@ if __name__ == "__main__":
             speed = iteration / (train_time + time.time() - tick)
             for name, number in losses.items() | {"charts/iterations_per_second": speed}.items():
                 writer.add_scalar(name, number, iteration)
-            if args.track:
-                wandb.log(losses | {"charts/iterations_per_second": speed}, step=iteration)
+            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f} "
-                  f"| last normalized score {last_score:.1f}{watch.alarm()}")  # fmt: skip
+                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f}{score} "
+                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
             returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
-            last_score = float(scores.mean())
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": last_score, "normalized_std": float(scores.std()),
+                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
                 "mean_target": watch.check(iteration),
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", last_score, iteration)
-            if args.track:
-                wandb.log({"charts/return": returns.mean(), "charts/normalized_score": last_score}, step=iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {last_score:.1f} (D4RL 0-100)")  # fmt: skip
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # the policy and results.json after every evaluation, so that an interrupted run keeps them
+            policy = {  # README, "Loading a trained policy"
+                "actor": actor.state_dict(),
+                "act_dim": act_dim,
+                "obs_mean": obs_mean,
+                "obs_std": obs_std,
+                "eval_env": dataset.eval_env,
+            }
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {
+                "algorithm": algorithm,
+                "dataset": dataset.name,
+                "eval_env": dataset.eval_env,
+                "config": vars(args),
+                "model_checkpoint": str(model_path),
+                "dwm_checkpoint": None,
+                "iterations_done": iteration,
+                "evaluations": evaluations,
+                "final_normalized_mean": evaluations[-1]["normalized_mean"],
+                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
+                "iterations_per_second": iteration / train_time,
+                "wall_time_s": time.time() - start_time,
+                **watch.report(),
+            }
+            write_json_atomically(results, run_dir / "results.json")
             tick = time.time()
 
-    policy = {"actor": actor.state_dict(), "obs_mean": obs_mean, "obs_std": obs_std, "eval_env": dataset.eval_env}
-    save_atomically(policy, run_dir / "policy.pt")
-    results = {
-        "algorithm": algorithm,
-        "dataset": dataset.name,
-        "eval_env": dataset.eval_env,
-        "config": vars(args),
-        "model_checkpoint": str(model_path),
-        "dwm_checkpoint": None,
-        "evaluations": evaluations,
-        "final_normalized_mean": evaluations[-1]["normalized_mean"],
-        "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
-        "iterations_per_second": args.num_iterations / train_time,
-        "wall_time_s": time.time() - start_time,
-        **watch.report(),
-    }
-    write_json_atomically(results, run_dir / "results.json")
     writer.close()
     print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")

@@ -5,6 +5,12 @@ p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 
 
     python train_dwm.py --env hopper-medium-v2
     python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE on held-out windows
+
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
+Reading map: the DWM is the `dwm-network` block (`TemporalUnet`, and `DiffusionWorldModel` with its
+normalizers, inpainting and `diffusion_loss`, Alg. 1) and the `dwm-sampler` block (Alg. 2), which the RL
+scripts copy; `d4rl-data` and `run-utilities` can be skipped on a first read. Training windows and their
+RTG are in `dwm-windows` (`build_windows`), and the loop of Alg. 1 is in `__main__`.
 """
 
 import importlib.util
@@ -48,7 +54,7 @@ class Args:
     output_dir: str = "runs"
     """root folder of run directories and DWM checkpoints"""
     checkpoint: str | None = None
-    """DWM checkpoint to write (or read with --prediction-error); default {output-dir}/dwm/{dataset}.pt"""
+    """DWM checkpoint to write (or read with --prediction-error); None: {output-dir}/dwm/{dataset}.pt"""
     resume: bool = False
     """continue an interrupted run from the training state saved beside the checkpoint"""
     checkpoint_every: int = 10_000
@@ -58,44 +64,44 @@ class Args:
 
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and reward scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
     dataset_path: str | None = None
     """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (default from --env: Hopper-v4, Walker2d-v4, HalfCheetah-v4)"""
+    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
     holdout_fraction: float = 0.0
     """fraction of episodes kept out of training for --prediction-error (the paper trains on them all)"""
 
     # --- DWM (paper Appendix A) ---
     sequence_length: int = 8
-    """T, length of the modelled window (paper: 8)"""
+    """T, length of the modelled window (the paper's value)"""
     diffusion_steps: int = 5
-    """K, diffusion steps of training (paper: 5)"""
+    """K, diffusion steps of training (the paper's value)"""
     preset: Literal["paper", "small"] = "paper"
     """`paper`: the paper's DWM (U-Net dim 128, multipliers 1,4,8, as Decision Diffuser; noise prediction, CDF
     normalizer); `small`: a U-Net of dim 32, multipliers 1,2,4 for CPU, predicting x0 of standardized states"""
     prediction: Literal["epsilon", "x0", "v"] | None = None
     """what the U-Net predicts: the noise (paper Eq. 1), the clean window x0, or v (Salimans & Ho 2022);
-    default from --preset (paper: epsilon, small: x0)"""
+    None: from --preset (paper: epsilon, small: x0)"""
     state_normalizer: Literal["cdf", "gaussian"] | None = None
-    """states to the model's space by their marginal CDF (to [-1, 1]) or by mean and std; default from --preset
+    """states to the model's space by their marginal CDF (to [-1, 1]) or by mean and std; None: from --preset
     (paper: cdf, small: gaussian)"""
     p_uncond: float = 0.25
-    """probability of the null RTG condition in training, for classifier-free guidance (paper: 0.25)"""
+    """probability of the null RTG condition in training, for classifier-free guidance (the paper's value)"""
     gamma: float = 0.99
-    """discount of the return-to-go (paper: 0.99)"""
+    """discount of the return-to-go (the paper's value)"""
     batch_size: int = 64
-    """windows per training batch (paper: 64)"""
+    """windows per training batch (the paper's value)"""
     learning_rate: float = 1e-4
-    """Adam learning rate (paper: 1e-4)"""
+    """Adam learning rate (the paper's value)"""
     num_iterations: int = 2_000_000
-    """training iterations (paper: 2e6)"""
+    """training iterations (the paper's value)"""
     ema_every: int = 10
-    """update the EMA weights every this many iterations (paper: 10)"""
+    """update the EMA weights every this many iterations (the paper's value)"""
     ema_decay: float = 0.995
-    """EMA decay (paper: 0.995)"""
+    """EMA decay (the paper's value)"""
     ema_start: int = 2_000
     """the EMA copies the weights until this iteration (Decision Diffuser's step_start_ema; paper silent)"""
 
@@ -105,11 +111,11 @@ class Args:
     prediction_windows: int = 100
     """held-out windows to sample for --prediction-error (paper: 100 sequences per model)"""
     guidance: float = 1.2
-    """classifier-free guidance weight w for --prediction-error (Decision Diffuser's 1.2)"""
+    """classifier-free guidance weight omega for --prediction-error (Decision Diffuser's 1.2)"""
     sampling_steps: int = 3
-    """N, stride-sampling steps for --prediction-error (paper: 3)"""
+    """N, stride-sampling steps for --prediction-error (the paper's value)"""
     temperature: float = 0.5
-    """noise temperature alpha of sampling (paper: 0.5)"""
+    """noise temperature alpha of sampling (the paper's value)"""
 
 
 # The range of every numeric flag, checked before any work (`check_args`).
@@ -126,11 +132,11 @@ ARG_INTERVALS = {
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 # Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the RTG reward scale of the paper (Appendix A).
+# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
 TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "reward_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "reward_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "reward_scale": 1200.0},
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
 }
 D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -496,12 +502,12 @@ class Futures(NamedTuple):
 
 
 def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
-    """N of the K steps, equally spaced with tau_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
+    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
 
-    Returns the pairs (tau_i, tau_{i-1}) from i = N down to 1, tau_0 = 0 (where alpha_bar = 1).
+    Returns the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1).
     """
-    taus = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
-    return list(zip(taus, taus[1:] + [0]))
+    steps = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
+    return list(zip(steps, steps[1:] + [0]))
 
 
 def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
@@ -529,11 +535,11 @@ def denoise(
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
     use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
-    for tau, tau_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
-        alpha_bar, alpha_bar_prev = model.alpha_bar[tau], model.alpha_bar[tau_previous]  # views: no copies
-        k = torch.full((2 * batch,), tau, device=x.device)
-        conditional, null = model.unet(x.repeat(2, 1, 1), k, rtg2, actions2, use_rtg).chunk(2)
-        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance
+    for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
+        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]  # views: no copies
+        step = torch.full((2 * batch,), k, device=x.device)
+        conditional, null = model.unet(x.repeat(2, 1, 1), step, rtg2, actions2, use_rtg).chunk(2)
+        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, weight omega
         x0 = model.estimate_x0(x, output, alpha_bar)
         mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
         x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
@@ -552,7 +558,7 @@ def sample_futures(
     """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
 
     states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
-    the reward scale. Returns dataset units.
+    the RTG scale. Returns dataset units.
     """
     known_values = model.known_values(model.normalize_states(states), actions)
     x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
@@ -635,7 +641,7 @@ class Windows(NamedTuple):
     actions: np.ndarray  # (rows, act_dim)
     rewards: np.ndarray  # (rows,)
     terminated: np.ndarray  # (rows,) bool
-    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the reward scale
+    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the RTG scale
 
 
 def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
@@ -646,7 +652,7 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
     terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
     windows that fit inside them are used.
     """
-    scale = TASKS[dataset.task]["reward_scale"]
+    rtg_scale = TASKS[dataset.task]["rtg_scale"]
     starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
     for episode, end in enumerate(dataset.episode_ends):
         length = end - begin
@@ -668,7 +674,7 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         episodes.append(np.full(count, episode))
         inside.append(np.arange(count) + horizon <= length)
         real = np.arange(length + pad) < length
-        tables.append((real, states, actions, rewards, terminated, rtg / scale))
+        tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
         row += length + pad
         begin = end
     columns = [np.concatenate(column) for column in zip(*tables)]
@@ -840,7 +846,7 @@ if __name__ == "__main__":
         "state_normalizer": args.state_normalizer or state_normalizer,
         "num_quantiles": 1001,
         "gamma": args.gamma,
-        "reward_scale": TASKS[dataset.task]["reward_scale"],
+        "rtg_scale": TASKS[dataset.task]["rtg_scale"],
         "heldout_episodes": heldout.tolist(),
     }
     model = DiffusionWorldModel(config).to(device)
@@ -873,7 +879,7 @@ if __name__ == "__main__":
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, config=vars(args), name=run_name, save_code=True)
+        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
     writer = SummaryWriter(f"{args.output_dir}/{run_name}")
     writer.add_text(
         "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
@@ -924,8 +930,6 @@ if __name__ == "__main__":
             speed = (iteration - start_iteration) / (time.time() - start_time)
             writer.add_scalar("losses/diffusion", mean_loss, iteration)
             writer.add_scalar("charts/iterations_per_second", speed, iteration)
-            if args.track:
-                wandb.log({"losses/diffusion": mean_loss, "charts/iterations_per_second": speed}, step=iteration)
             eta = (args.num_iterations - iteration) / speed
             print(
                 f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | loss {mean_loss:.4f} | eta {eta / 60:.0f} min"

@@ -58,9 +58,19 @@ class Args:
     """where the runs and the JSON go"""
 
 
+def completed_run(folder: Path) -> Path | None:
+    """The results.json of a run that reached its last iteration (the scripts write one at every evaluation;
+    one written before `iterations_done` existed was written at the end)."""
+    for path in sorted(folder.glob("*/results.json")):
+        results = json.loads(path.read_text())
+        if results.get("iterations_done", results["config"]["num_iterations"]) == results["config"]["num_iterations"]:
+            return path
+    return None
+
+
 def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, world_model: str, seed: int, args: Args):
     folder = Path(args.output_dir) / name / f"{algorithm}-{world_model}-{seed}"
-    done = list(folder.glob("*/results.json"))
+    done = completed_run(folder)
     if not done:
         command = [sys.executable, str(ROOT / ALGORITHMS[algorithm]), "--dataset-path", path, "--eval-env", eval_env]
         command += ["--world-model", world_model, "--seed", str(seed), "--output-dir", str(folder)]
@@ -74,12 +84,12 @@ def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, wo
             log.write(" ".join(command) + "\n")
             log.flush()
             result = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, check=False)
-        done = list(folder.glob("*/results.json"))
+        done = completed_run(folder)
         if result.returncode != 0 or not done:
             print(f"FAILED {folder}: see {folder / 'log.txt'}", flush=True)
             return None
-    results = json.loads(done[0].read_text())
-    events = EventAccumulator(str(done[0].parent), size_guidance={"scalars": 0}).Reload()
+    results = json.loads(done.read_text())
+    events = EventAccumulator(str(done.parent), size_guidance={"scalars": 0}).Reload()
     last = {tag: events.Scalars(tag)[-1].value for tag in events.Tags()["scalars"]}
     scores = [e["normalized_mean"] for e in results["evaluations"]]
     row = {

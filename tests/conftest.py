@@ -96,5 +96,7 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
         }  # fmt: skip
         assert all(math.isfinite(value) for value in evaluation.values())
     assert results["iterations_per_second"] > 0 and results["wall_time_s"] > 0
-    assert "normalized score" in result.stdout and "it/s" in result.stdout
+    assert results["iterations_done"] == results["config"]["num_iterations"]
+    assert "normalized score" in result.stdout and "it/s" in result.stdout and "| eta " in result.stdout
+    assert "nan" not in result.stdout  # no score is printed before the first evaluation
     return results

@@ -22,8 +22,6 @@ SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_
 RL_SCRIPTS = ("dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py")
 KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 TYRO = "tyro"  # the expected message of a value that tyro itself refuses (a choice or a type)
-# Flags that have no wrong value: a switch that only turns on something always well defined.
-NO_BAD_VALUE = {("dwm_iql.py", "lambda_return")}
 
 # (flags, a fragment of the one-line error); {file}, {folder}, {checkpoint} and {d4rl} are filled in per case.
 COMMON = [
@@ -289,7 +287,7 @@ def test_every_argument_of_every_script_has_a_case():
     for script in SCRIPTS:
         fields = {field.name for field in dataclasses.fields(runpy.run_path(str(ROOT / script))["Args"])}
         flagged = {flag[2:].split("=")[0].replace("-", "_") for s, flags, _ in CASES if s == script for flag in flags}
-        missing = fields - flagged - {name for s, name in NO_BAD_VALUE if s == script}
+        missing = fields - flagged
         assert not missing, f"{script}: no bad-input case for {sorted(missing)}"
 
 

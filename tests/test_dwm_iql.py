@@ -61,7 +61,7 @@ def test_dwm_iql_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
         "dwm_iql.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "3",
         "--num-iterations", "200", "--eval-every", "200", "--batch-size", "64",
     )  # fmt: skip
-    assert results["algorithm"] == "DWM-IQL" and results["config"]["lambda_return"] is True
+    assert results["algorithm"] == "DWM-IQL" and results["config"]["lam"] == 0.95
     assert results["config"]["lam"] == 0.95
 
 

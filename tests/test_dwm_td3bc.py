@@ -1,12 +1,15 @@
 """dwm_td3bc.py: the Diff-MVE target, the CLI in both world-model modes, its errors."""
 
 import json
+import subprocess
+import sys
+import time
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import run_rl_script, run_script
+from conftest import ROOT, run_rl_script, run_script
 
 import dwm_td3bc
 
@@ -37,6 +40,43 @@ def test_model_free_td3bc_end_to_end(hopper_file, tmp_path):
     results = run_rl_script("dwm_td3bc.py", hopper_file, tmp_path, "--world-model", "none", "--num-iterations", "300",
                             "--eval-every", "300")  # fmt: skip
     assert results["algorithm"] == "TD3+BC" and results["dwm_checkpoint"] is None
+    (run_dir,) = tmp_path.glob("*/results.json")
+    assert "__td3bc__" in run_dir.parent.name  # named after the model-free algorithm
+
+
+def test_the_readme_loads_and_scores_a_trained_policy(hopper_file, tmp_path):
+    run_rl_script("dwm_td3bc.py", hopper_file, tmp_path, "--world-model", "none", "--num-iterations", "100",
+                  "--eval-every", "100")  # fmt: skip
+    (policy_path,) = tmp_path.glob("*/policy.pt")
+    readme = (ROOT / "README.md").read_text()
+    snippet = readme.split("### Loading a trained policy")[1].split("```python\n")[1].split("```")[0]
+    assert "runs/quickstart/RUN/policy.pt" in snippet and '"walker2d"' in snippet
+    snippet = snippet.replace("runs/quickstart/RUN/policy.pt", str(policy_path)).replace('"walker2d"', '"hopper"')
+    result = subprocess.run([sys.executable, "-c", snippet], cwd=ROOT, capture_output=True, text=True, check=False)
+    assert result.returncode == 0, result.stderr
+    episode_return, score = map(float, result.stdout.split())
+    assert np.isclose(score, dwm_td3bc.normalized_score("hopper", episode_return))
+
+
+def test_an_interrupted_run_keeps_its_policy_and_results(hopper_file, tmp_path):
+    """results.json and policy.pt are written at every evaluation: kill a long run after its first one."""
+    command = [sys.executable, str(ROOT / "dwm_td3bc.py"), "--dataset-path", str(hopper_file), "--world-model", "none",
+               "--output-dir", str(tmp_path), "--num-iterations", "1000000", "--eval-every", "50", "--eval-episodes", "1"]  # fmt: skip
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while not list(tmp_path.glob("*/results.json")) and time.time() < deadline:
+            time.sleep(0.5)
+    finally:
+        process.kill()
+        process.wait()
+    (results_path,) = tmp_path.glob("*/results.json")
+    results = json.loads(results_path.read_text())
+    assert (
+        results["iterations_done"] < 1_000_000 and results["evaluations"][-1]["iteration"] == results["iterations_done"]
+    )
+    policy = torch.load(results_path.parent / "policy.pt", weights_only=False)
+    assert set(policy) == {"actor", "act_dim", "obs_mean", "obs_std", "eval_env"}
 
 
 def test_missing_checkpoint_names_the_command_that_makes_it(hopper_file, tmp_path):
@@ -166,7 +206,7 @@ def test_a_cached_future_is_a_fresh_one_in_distribution(dwm_checkpoint, hopper_f
     args, m = dwm_td3bc.Args(horizon=5), 400
 
     def rollout(batch):
-        return dwm_td3bc.imagined_rollout(model, batch, 5, 0.7, args)
+        return dwm_td3bc.imagined_rollout(model, batch, 0.7, args)
 
     torch.manual_seed(0)
     cached_rewards, _, cached_states = dwm_td3bc.cache_futures(rollout, data, futures_per_pair=m, batch_size=1000)

@@ -17,7 +17,7 @@ def tiny_config(obs_dim=3, act_dim=2, horizon=4, diffusion_steps=5, prediction="
         "dataset": "toy", "task": "hopper", "eval_env": "Hopper-v4", "obs_dim": obs_dim, "act_dim": act_dim,
         "sequence_length": horizon, "diffusion_steps": diffusion_steps, "dim": 8, "dim_mults": [1, 2],
         "prediction": prediction, "state_normalizer": state_normalizer, "num_quantiles": 11, "gamma": 0.99,
-        "reward_scale": 400.0, "heldout_episodes": [],
+        "rtg_scale": 400.0, "heldout_episodes": [],
     }  # fmt: skip
 
 
@@ -341,7 +341,7 @@ def test_cli_writes_a_checkpoint_that_loads_and_samples(dwm_checkpoint, hopper_f
     data = dwm.load_dataset("hopper-medium-v2", str(hopper_file), "unused", None)
     model = dwm.load_dwm_checkpoint(dwm_checkpoint, data, torch.device("cpu"))
     assert model.config["dataset"] == "hopper-tiny-v2" and model.horizon == 8
-    assert model.config["reward_scale"] == 400.0 and len(model.config["heldout_episodes"]) > 0
+    assert model.config["rtg_scale"] == 400.0 and len(model.config["heldout_episodes"]) > 0
     states, actions = torch.as_tensor(data.observations[:16]), torch.as_tensor(data.actions[:16])
     futures = dwm.sample_futures(model, states, actions, torch.full((16,), 0.7), guidance=1.2)
     assert futures.states.shape == (16, 8, 11) and futures.rewards.shape == (16, 8)
