@@ -1,7 +1,7 @@
 """Where Diffusion-MVE bootstraps: how far the DWM's imagined s_hat_{t+H} lie from the data, and how often it ends
 an episode, against the data itself, per checkpoint, g_eval and H.
 
-For random dataset pairs (s_t, a_t) the DWM samples one future each (the scripts' sampler, w = 1.2, N = 3,
+For random dataset pairs (s_t, a_t) the DWM samples one future each (the scripts' sampler, omega = 1.2, N = 3,
 alpha = 0.5). In the RL scripts' normalized space (dataset mean and std, as TD3+BC and IQL see states):
 - the distance of s_hat_{t+H} to the nearest dataset state of another episode, against the same distance for the
   true s_{t+H} (where the episode lasts that long): the data's own spread;
