@@ -19,7 +19,6 @@ import torch
 from conftest import ROOT, run_script
 
 SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_mve.py")
-RL_SCRIPTS = ("dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py")
 KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 TYRO = "tyro"  # the expected message of a value that tyro itself refuses (a choice or a type)
 
@@ -38,21 +37,16 @@ COMMON = [
     (["--track", "--wandb-project-name", ""], "wandb"),
     (["--seed", "one"], TYRO),
 ]
-RL_COMMON = [
-    (["--world-model", "gan"], TYRO),
-    (["--checkpoint", "{folder}/none.pt"], "no DWM checkpoint at"),
-    (["--checkpoint", "{file}"], "is not a DWM checkpoint"),
-    (["--horizon", "0"], "--horizon must be in [1, inf), got 0"),
-    (["--checkpoint", "{checkpoint}", "--horizon", "8"], "--horizon 8 must be in [1, T) with T = 8"),
-    (["--rtg", "nan"], "--rtg must be in (-inf, inf), got nan"),
-    (["--rtg", "inf"], "--rtg must be in (-inf, inf), got inf"),
+SAMPLER = [  # the DWM's sampling flags (train_dwm.py --prediction-error, the RL scripts, onestep_mve.py --study)
     (["--guidance=-1"], "--guidance must be in [0, inf)"),
+    (["--guidance", "nan"], "--guidance must be in [0, inf), got nan"),
     (["--sampling-steps", "0"], "--sampling-steps must be in [1, inf)"),
-    (["--checkpoint", "{checkpoint}", "--sampling-steps", "6"], "--sampling-steps must be at most the checkpoint's K"),
     (["--temperature=-0.5"], "--temperature must be in [0, inf)"),
-    (["--futures-per-pair=-1"], "--futures-per-pair must be in [0, inf)"),
-    (["--checkpoint", "{checkpoint}", "--futures-per-pair", "1000000000"], "the rollout cache of --futures-per-pair"),
-    (["--cache-batch-size", "0"], "--cache-batch-size must be in [1, inf)"),
+    (["--prediction-windows", "0"], "--prediction-windows must be in [1, inf)"),
+]
+SAMPLER_RL = SAMPLER[:-1]  # the RL scripts sample futures but measure no prediction error
+LEARNER = [  # the offline RL loop of every RL script
+    (["--horizon", "0"], "--horizon must be in [1, inf), got 0"),
     (["--num-iterations", "0"], "--num-iterations must be in [1, inf)"),
     (["--batch-size", "0"], "--batch-size must be in [1, inf)"),
     (["--gamma", "1"], "--gamma must be in [0, 1), got 1.0"),
@@ -63,10 +57,34 @@ RL_COMMON = [
     (["--eval-every", "0"], "--eval-every must be in [1, inf)"),
     (["--eval-episodes", "0"], "--eval-episodes must be in [1, inf)"),
     (["--log-every", "0"], "--log-every must be in [1, inf)"),
+]
+DWM_MVE = [  # Diffusion-MVE's flags of the DWM scripts
+    (["--world-model", "gan"], TYRO),
+    (["--checkpoint", "{folder}/none.pt"], "no DWM checkpoint at"),
+    (["--checkpoint", "{file}"], "is not a DWM checkpoint"),
+    (["--checkpoint", "{checkpoint}", "--horizon", "8"], "--horizon 8 must be in [1, T) with T = 8"),
+    (["--rtg", "nan"], "--rtg must be in (-inf, inf), got nan"),
+    (["--rtg", "inf"], "--rtg must be in (-inf, inf), got inf"),
+    (["--checkpoint", "{checkpoint}", "--sampling-steps", "6"], "--sampling-steps must be at most the checkpoint's K"),
+    (["--futures-per-pair=-1"], "--futures-per-pair must be in [0, inf)"),
+    (["--checkpoint", "{checkpoint}", "--futures-per-pair", "1000000000"], "the rollout cache of --futures-per-pair"),
+    (["--cache-batch-size", "0"], "--cache-batch-size must be in [1, inf)"),
     (["--world-model", "none", "--batch-size", "0"], "--batch-size must be in [1, inf)"),
 ]
+TD3BC = [
+    (["--policy-noise=-0.2"], "--policy-noise must be in [0, inf)"),
+    (["--noise-clip=-0.5"], "--noise-clip must be in [0, inf)"),
+    (["--policy-frequency", "0"], "--policy-frequency must be in [1, inf)"),
+    (["--alpha=-2.5"], "--alpha must be in [0, inf)"),
+]
+AWR = [(["--beta=-3"], "--beta must be in [0, inf)"), (["--beta", "inf"], "--beta must be in [0, inf), got inf"),
+       (["--max-weight", "0"], "--max-weight must be in (0, inf)")]  # fmt: skip
+EXPECTILE = [(["--expectile", "2"], "--expectile must be in (0, 1), got 2.0"),
+             (["--expectile", "1"], "--expectile must be in (0, 1)"), (["--expectile", "0"], "must be in (0, 1)")]  # fmt: skip
+KAPPA = [(["--kappa=-1"], "--kappa must be in [0, inf), got -1.0")]
 OWN = {
-    "train_dwm.py": [
+    "train_dwm.py": SAMPLER
+    + [
         (["--checkpoint", "{folder}"], "is a folder"),
         (["--resume"], "--resume but no training state at"),
         (["--checkpoint-every", "0"], "--checkpoint-every must be in [1, inf)"),
@@ -91,32 +109,18 @@ OWN = {
         (["--ema-start=-1"], "--ema-start must be in [0, inf)"),
         (["--prediction-error"], "no DWM checkpoint at"),
         (["--prediction-error", "--checkpoint", "{checkpoint}", "--sampling-steps", "6"], "at most the checkpoint's K"),
-        (["--prediction-windows", "0"], "--prediction-windows must be in [1, inf)"),
-        (["--guidance", "nan"], "--guidance must be in [0, inf), got nan"),
-        (["--sampling-steps", "0"], "--sampling-steps must be in [1, inf)"),
-        (["--temperature=-1"], "--temperature must be in [0, inf)"),
         (["--log-every", "0"], "--log-every must be in [1, inf)"),
     ],
-    "dwm_td3bc.py": [
-        (["--policy-noise=-0.2"], "--policy-noise must be in [0, inf)"),
-        (["--noise-clip=-0.5"], "--noise-clip must be in [0, inf)"),
-        (["--policy-frequency", "0"], "--policy-frequency must be in [1, inf)"),
-        (["--alpha=-2.5"], "--alpha must be in [0, inf)"),
-    ],
-    "dwm_iql.py": [
-        (["--lam", "1.5"], "--lam must be in [0, 1]"),
-        (["--expectile", "2"], "--expectile must be in (0, 1), got 2.0"),
-        (["--expectile", "1"], "--expectile must be in (0, 1)"),
-        (["--beta=-3"], "--beta must be in [0, inf)"),
-        (["--max-weight", "0"], "--max-weight must be in (0, inf)"),
-    ],
-    "dwm_pql.py": [
-        (["--num-samples", "1"], "--num-samples must be in [2, inf)"),
-        (["--kappa=-1"], "--kappa must be in [0, inf), got -1.0"),
-        (["--beta", "inf"], "--beta must be in [0, inf), got inf"),
-        (["--max-weight", "0"], "--max-weight must be in (0, inf)"),
-    ],
-    "onestep_mve.py": [
+    "dwm_td3bc.py": SAMPLER_RL + LEARNER + DWM_MVE + TD3BC,
+    "dwm_iql.py": SAMPLER_RL + LEARNER + DWM_MVE + AWR + EXPECTILE + [(["--lam", "1.5"], "--lam must be in [0, 1]")],
+    "dwm_pql.py": SAMPLER_RL + LEARNER + DWM_MVE + AWR + KAPPA + [(["--num-samples", "1"], "must be in [2, inf)")],
+    "onestep_mve.py": SAMPLER
+    + LEARNER
+    + TD3BC
+    + AWR
+    + EXPECTILE
+    + KAPPA
+    + [
         (["--holdout-fraction", "1"], "--holdout-fraction must be in [0, 1)"),
         (["--model-checkpoint", "{folder}"], "is a folder"),
         (["--model-checkpoint", "{file}"], "is not a one-step model checkpoint"),
@@ -124,39 +128,13 @@ OWN = {
         (["--model-batch-size", "0"], "--model-batch-size must be in [1, inf)"),
         (["--model-learning-rate", "0"], "--model-learning-rate must be in (0, inf)"),
         (["--algo", "sac"], TYRO),
-        (["--horizon", "0"], "--horizon must be in [1, inf)"),
-        (["--num-iterations", "0"], "--num-iterations must be in [1, inf)"),
-        (["--batch-size", "0"], "--batch-size must be in [1, inf)"),
-        (["--gamma", "1"], "--gamma must be in [0, 1)"),
-        (["--learning-rate", "0"], "--learning-rate must be in (0, inf)"),
-        (["--tau", "0"], "--tau must be in (0, 1]"),
-        (["--policy-noise=-1"], "--policy-noise must be in [0, inf)"),
-        (["--noise-clip=-1"], "--noise-clip must be in [0, inf)"),
-        (["--policy-frequency", "0"], "--policy-frequency must be in [1, inf)"),
-        (["--alpha=-1"], "--alpha must be in [0, inf)"),
-        (["--expectile", "0"], "--expectile must be in (0, 1)"),
-        (["--beta=-1"], "--beta must be in [0, inf)"),
-        (["--max-weight", "0"], "--max-weight must be in (0, inf)"),
-        (["--kappa=-1"], "--kappa must be in [0, inf)"),
-        (["--target-bound", "tight"], TYRO),
-        (["--eval-every", "0"], "--eval-every must be in [1, inf)"),
-        (["--eval-episodes", "0"], "--eval-episodes must be in [1, inf)"),
-        (["--log-every", "0"], "--log-every must be in [1, inf)"),
         (["--study"], "no DWM checkpoint at"),
         (["--study", "--dwm-checkpoint", "{folder}/none.pt"], "no DWM checkpoint at"),
         (["--study", "--dwm-checkpoint", "{checkpoint_no_holdout}"], "holds out no episode to study"),
         (["--study", "--dwm-checkpoint", "{checkpoint}", "--sampling-steps", "6"], "at most the DWM's K"),
-        (["--prediction-windows", "0"], "--prediction-windows must be in [1, inf)"),
-        (["--guidance=-1"], "--guidance must be in [0, inf)"),
-        (["--sampling-steps", "0"], "--sampling-steps must be in [1, inf)"),
-        (["--temperature=-1"], "--temperature must be in [0, inf)"),
     ],
 }
-CASES = [
-    (script, flags, message)
-    for script in SCRIPTS
-    for flags, message in COMMON + (RL_COMMON if script in RL_SCRIPTS else []) + OWN[script]
-]
+CASES = [(script, flags, message) for script in SCRIPTS for flags, message in COMMON + OWN[script]]
 
 
 def bad_files(folder, good):

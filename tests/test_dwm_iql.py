@@ -33,16 +33,17 @@ def test_expectile_loss():
     assert math.isclose(dwm_iql.expectile_loss(torch.tensor([1.0]), 0.9).item(), 0.9, rel_tol=1e-6)
 
 
-def test_tanh_normal_log_prob_matches_torch_distributions():
+def test_tanh_normal_log_prob_is_the_change_of_variables_by_hand():
+    """log pi(a|s) = log N(atanh a; mu(s), sigma) - log(1 - a^2), summed over action dimensions."""
     torch.manual_seed(0)
     actor = dwm_iql.Actor(4, 3)
     with torch.no_grad():
         actor.log_std.copy_(torch.tensor([-0.5, 0.0, 0.3]))
     obs, actions = torch.randn(7, 4), torch.rand(7, 3) * 1.8 - 0.9
-    reference = torch.distributions.TransformedDistribution(
-        torch.distributions.Normal(actor.net(obs), actor.log_std.exp()), [torch.distributions.TanhTransform()]
-    )
-    assert torch.allclose(actor.log_prob(obs, actions), reference.log_prob(actions).sum(-1), atol=1e-4)
+    mean, std, u = actor.net(obs), actor.log_std.exp(), torch.atanh(actions)
+    gaussian = -((u - mean) ** 2) / (2 * std**2) - torch.log(std) - 0.5 * math.log(2 * math.pi)
+    by_hand = (gaussian - torch.log(1 - actions**2)).sum(-1)
+    assert torch.allclose(actor.log_prob(obs, actions), by_hand, atol=1e-4)
     assert torch.allclose(actor(obs), torch.tanh(actor.net(obs)))  # evaluation takes the mean action
 
 

@@ -63,7 +63,7 @@ class Args:
     env: str = "Hopper-v4"
     """gymnasium MuJoCo environment: Hopper-v4, Walker2d-v4 or HalfCheetah-v4 (D4RL v2's model)"""
     max_episode_steps: int | None = None
-    """time limit of every episode (default: the env's own, 1000, as in D4RL)"""
+    """time limit of every episode (None: the env's own, 1000, as in D4RL)"""
     splits: tuple[Split, ...] = SPLITS
     """splits to write"""
     random_size: int = 1_000_000
@@ -75,7 +75,7 @@ class Args:
     medium_replay_size: int = 0
     """0: the whole replay buffer up to the medium snapshot (D4RL); N: only its last episodes, at most N transitions"""
     medium_target: float | None = None
-    """evaluation return that makes the medium snapshot (default: a third of D4RL's expert return of the task)"""
+    """evaluation return that makes the medium snapshot (None: a third of D4RL's expert return of the task)"""
     compression: Literal["gzip", "none"] = "gzip"
     """HDF5 compression of the datasets (h5py reads gzip transparently; D4RL's own files are not compressed)"""
 
