@@ -78,6 +78,8 @@ class Args:
     """transitions per dynamics-model batch (paper: not given)"""
     model_learning_rate: float = 1e-4
     """Adam learning rate of the dynamics model (the paper's value)"""
+    model_only: bool = False
+    """train (or find) the dynamics model and stop: the first stage of benchmarks/sweep.py, before its RL runs"""
 
     # --- offline RL with MVE (paper App. C end, D.3) ---
     algo: Literal["td3bc", "iql", "pql"] = "iql"
@@ -1138,6 +1140,8 @@ if __name__ == "__main__":
         dynamics = train_dynamics(dataset, data, train, heldout, args)
         save_atomically({"config": dynamics.config, "model": dynamics.state_dict()}, model_path)
         print(f"wrote {model_path}")
+    if args.model_only:
+        sys.exit(0)
 
     if args.study:
         report = compounding_error_study(dynamics, dwm, build_windows(dataset, dwm.horizon, dwm.config["gamma"]), args)

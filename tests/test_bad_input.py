@@ -128,6 +128,7 @@ OWN = {
         (["--model-batch-size", "0"], "--model-batch-size must be in [1, inf)"),
         (["--model-learning-rate", "0"], "--model-learning-rate must be in (0, inf)"),
         (["--algo", "sac"], TYRO),
+        (["--model-only", "--model-iterations", "0"], "--model-iterations must be in [1, inf)"),
         (["--study"], "no DWM checkpoint at"),
         (["--study", "--dwm-checkpoint", "{folder}/none.pt"], "no DWM checkpoint at"),
         (["--study", "--dwm-checkpoint", "{checkpoint_no_holdout}"], "holds out no episode to study"),

@@ -1,0 +1,277 @@
+"""The paper's experiments as one command: a grid of the scripts' real command lines, run as Ray tasks.
+
+A grid has two stages. First the world models, one task per dataset: the DWM (`train_dwm.py`) and the
+one-step model (`onestep_mve.py --model-only`). Then the RL runs, each a task that waits for its dataset's model
+(a Ray object ref): DWM-TD3BC / -IQL / -PQL, OneStep-TD3BC / -IQL / -PQL and the model-free TD3+BC and IQL.
+Every run writes into `{output-dir}/{dataset}/{method}/{setting}/seed{seed}/`. A run whose results.json covers
+all its iterations is skipped, so an interrupted sweep continues where it stopped. A failed run is reported
+with the tail of its log and does not stop the others.
+
+    python benchmarks/sweep.py --grid local --output-dir runs/sweep            # Ray on this machine
+    python benchmarks/sweep.py --grid paper --address auto --gpus-per-run 0.25  # on a Ray cluster
+"""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import ray
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+# Files shipped in data/ (name: path, gymnasium env); any other dataset name is a D4RL one.
+LOCAL_DATA = {
+    "hopper-medium-local": ("data/hopper-medium-local.hdf5", "Hopper-v4"),
+    "walker2d-medium-local": ("data/walker2d-medium-local.hdf5", "Walker2d-v4"),
+}
+D4RL_LOCOMOTION = tuple(
+    f"{task}-{split}-v2"
+    for task in ("hopper", "walker2d", "halfcheetah")
+    for split in ("medium", "medium-replay", "medium-expert")
+)
+# The evaluation RTGs the paper searched per dataset (its hyperparameter table: "0.6-0.8" read as 0.6, 0.7, 0.8).
+PAPER_RTGS = {
+    **{
+        f"{task}-{split}-v2": (0.6, 0.7, 0.8)
+        for task in ("hopper", "walker2d")
+        for split in ("medium", "medium-replay")
+    },
+    "hopper-medium-expert-v2": (0.7, 0.8, 0.9),
+    "walker2d-medium-expert-v2": (0.8, 0.9, 1.0),
+    "halfcheetah-medium-v2": (0.4, 0.5, 0.6),
+    "halfcheetah-medium-replay-v2": (0.4, 0.5, 0.6),
+    "halfcheetah-medium-expert-v2": (0.6, 0.7, 0.8),
+}
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Datasets x algorithms x horizons x RTGs x seeds, and the budgets of every stage."""
+
+    datasets: tuple[str, ...]
+    dwm_algorithms: tuple[str, ...]  # of td3bc, iql, pql: DWM-* with Diffusion-MVE
+    dwm_horizons: tuple[int, ...]
+    rtgs: dict[str, tuple[float | None, ...]]  # per dataset; None takes the script's default
+    onestep_algorithms: tuple[str, ...]  # OneStep-* with MVE
+    onestep_horizons: tuple[int, ...]
+    model_free: tuple[str, ...]  # of td3bc, iql: the scripts with --world-model none
+    seeds: tuple[int, ...]
+    sequence_length: int  # T of the DWM
+    dwm_flags: tuple[str, ...]  # train_dwm.py: its budget and preset
+    onestep_model_iterations: int
+    dwm_rl_iterations: int
+    onestep_rl_iterations: int
+    model_free_iterations: int
+    rl_flags: tuple[str, ...]  # every RL run: its evaluation
+    futures_per_pair: int  # the rollout cache of the DWM runs (0: sampled on the fly, as in the paper)
+
+
+PAPER = Grid(  # the paper's protocol (App. D): 5 seeds, its budgets, H in {1, 3, 5, 7} and its RTG search
+    datasets=D4RL_LOCOMOTION, dwm_algorithms=("td3bc", "iql", "pql"), dwm_horizons=(1, 3, 5, 7), rtgs=PAPER_RTGS,
+    onestep_algorithms=("td3bc", "iql", "pql"), onestep_horizons=(1, 2, 3, 4, 5), model_free=("td3bc", "iql"),
+    seeds=(1, 2, 3, 4, 5), sequence_length=8, dwm_flags=("--num-iterations", "2000000"),
+    onestep_model_iterations=1_000_000, dwm_rl_iterations=500_000, onestep_rl_iterations=200_000,
+    model_free_iterations=1_000_000, rl_flags=(), futures_per_pair=0,
+)  # fmt: skip
+GRIDS = {
+    "paper": PAPER,
+    # the long-horizon study: a T = 32 DWM, H up to 31 (the paper's figure of return against H)
+    "paper-long-horizon": dataclasses.replace(
+        PAPER,
+        dwm_algorithms=("td3bc", "iql"),
+        dwm_horizons=(1, 3, 7, 15, 31),
+        onestep_algorithms=(),
+        model_free=(),
+        sequence_length=32,
+    ),
+    # the same shape on the shipped files at a budget for 2 CPU cores, the rollout cache on
+    "local": Grid(
+        datasets=tuple(LOCAL_DATA),
+        dwm_algorithms=("td3bc", "iql"),
+        dwm_horizons=(1, 5),
+        rtgs={},
+        onestep_algorithms=("td3bc", "iql"),
+        onestep_horizons=(1, 5),
+        model_free=("td3bc", "iql"),
+        seeds=(1, 2, 3),
+        sequence_length=8,
+        dwm_flags=("--preset", "small", "--num-iterations", "5000"),
+        onestep_model_iterations=20_000,
+        dwm_rl_iterations=10_000,
+        onestep_rl_iterations=10_000,
+        model_free_iterations=10_000,
+        rl_flags=("--eval-every", "2500"),
+        futures_per_pair=4,
+    ),
+    # a handful of tiny runs, for the test
+    "smoke": Grid(
+        datasets=("hopper-medium-local",),
+        dwm_algorithms=("td3bc",),
+        dwm_horizons=(3,),
+        rtgs={},
+        onestep_algorithms=("iql",),
+        onestep_horizons=(2,),
+        model_free=("iql",),
+        seeds=(1,),
+        sequence_length=4,
+        dwm_flags=("--preset", "small", "--num-iterations", "20", "--log-every", "10"),
+        onestep_model_iterations=20,
+        dwm_rl_iterations=20,
+        onestep_rl_iterations=20,
+        model_free_iterations=20,
+        rl_flags=("--eval-every", "20", "--eval-episodes", "1", "--log-every", "10"),
+        futures_per_pair=1,
+    ),
+}
+
+
+@dataclass
+class Args:
+    grid: str = "local"
+    """which grid of GRIDS: paper, paper-long-horizon, local or smoke"""
+    output_dir: str = "runs/sweep"
+    """where every model and run goes"""
+    address: str | None = None
+    """None starts Ray on this machine; `auto` or HOST:PORT joins a running Ray cluster"""
+    num_cpus: int | None = None
+    """CPUs of the Ray started on this machine (None: all of them)"""
+    cpus_per_run: float = 1.0
+    """CPUs Ray reserves for each task (its torch threads)"""
+    gpus_per_run: float = 0.0
+    """GPUs Ray reserves for each task: a fraction lets several runs share one GPU"""
+
+
+def dataset_flags(dataset: str) -> list[str]:
+    if dataset in LOCAL_DATA:
+        path, eval_env = LOCAL_DATA[dataset]
+        return ["--dataset-path", str(ROOT / path), "--eval-env", eval_env]
+    return ["--env", dataset]
+
+
+def completed(folder: Path) -> bool:
+    """Whether a run under `folder` reached its last iteration (the scripts rewrite results.json per evaluation)."""
+    for path in folder.glob("*/results.json"):
+        results = json.loads(path.read_text())
+        if results["iterations_done"] == results["config"]["num_iterations"]:
+            return True
+    return False
+
+
+def dwm_done(checkpoint: Path, iterations: int) -> bool:
+    return (
+        checkpoint.exists()
+        and torch.load(checkpoint, map_location="cpu", weights_only=False)["iteration"] >= iterations
+    )
+
+
+@ray.remote
+def run_task(name: str, command: list[str], log: str, done: bool, threads: int, *models: dict) -> dict:
+    """Run one command line, its output into `log`, unless it is already complete; after the model tasks it needs."""
+    failed = [model["name"] for model in models if model["status"] == "failed"]
+    if failed:
+        return {"name": name, "status": "failed", "seconds": 0.0, "log": f"its model {failed[0]} failed"}
+    if done:
+        return {"name": name, "status": "skipped", "seconds": 0.0, "log": ""}
+    log_path, start = Path(log), time.time()
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("w") as out:
+        out.write(" ".join(command) + "\n")
+        out.flush()
+        env = os.environ | {"OMP_NUM_THREADS": str(threads)}
+        result = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env, check=False)
+    status = "done" if result.returncode == 0 else "failed"
+    tail = "\n".join(log_path.read_text().splitlines()[-5:]) if status == "failed" else ""
+    return {"name": name, "status": status, "seconds": time.time() - start, "log": tail}
+
+
+def submit(grid: Grid, args: Args) -> list:
+    """Both stages of the grid as Ray tasks; an RL task receives its model task's ref, so Ray runs it after."""
+    out, python, threads = Path(args.output_dir), sys.executable, max(1, int(args.cpus_per_run))
+    task = run_task.options(num_cpus=args.cpus_per_run, num_gpus=args.gpus_per_run)
+    refs = []
+    for dataset in grid.datasets:
+        data = dataset_flags(dataset)
+        models = out / dataset / "models"
+        dwm = models / f"dwm-T{grid.sequence_length}.pt"
+        dwm_command = [python, str(ROOT / "train_dwm.py"), *data, "--sequence-length", str(grid.sequence_length)]
+        dwm_command += [*grid.dwm_flags, "--checkpoint", str(dwm), "--output-dir", str(models)]
+        dwm_command += ["--resume"] if dwm.with_suffix(".resume.pt").exists() else []
+        iterations = int(grid.dwm_flags[grid.dwm_flags.index("--num-iterations") + 1])
+        dwm_ref = task.remote(
+            f"{dataset} DWM", dwm_command, str(dwm.with_suffix(".log")), dwm_done(dwm, iterations), threads
+        )
+        onestep = models / "onestep.pt"
+        onestep_command = [python, str(ROOT / "onestep_mve.py"), *data, "--model-only", "--model-checkpoint"]
+        onestep_command += [str(onestep), "--model-iterations", str(grid.onestep_model_iterations)]
+        onestep_ref = None
+        if grid.onestep_algorithms:
+            log = str(onestep.with_suffix(".log"))
+            onestep_ref = task.remote(f"{dataset} one-step model", onestep_command, log, onestep.exists(), threads)
+        refs += [dwm_ref] + ([onestep_ref] if onestep_ref else [])
+
+        runs = []  # (method, setting, command, model ref or None)
+        for algorithm in grid.dwm_algorithms:
+            for horizon in grid.dwm_horizons:
+                for rtg in grid.rtgs.get(dataset, (None,)):
+                    flags = ["--checkpoint", str(dwm), "--horizon", str(horizon)]
+                    flags += ["--futures-per-pair", str(grid.futures_per_pair)]
+                    flags += ["--rtg", str(rtg)] if rtg is not None else []
+                    setting = f"H{horizon}" + (f"-rtg{rtg}" if rtg is not None else "")
+                    command = [python, str(ROOT / f"dwm_{algorithm}.py"), *flags]
+                    runs.append((f"DWM-{algorithm.upper()}", setting, command, grid.dwm_rl_iterations, dwm_ref))
+        for algorithm in grid.onestep_algorithms:
+            for horizon in grid.onestep_horizons:
+                command = [python, str(ROOT / "onestep_mve.py"), "--algo", algorithm, "--horizon", str(horizon)]
+                command += ["--model-checkpoint", str(onestep)]
+                runs.append(
+                    (f"OneStep-{algorithm.upper()}", f"H{horizon}", command, grid.onestep_rl_iterations, onestep_ref)
+                )
+        for algorithm in grid.model_free:
+            command = [python, str(ROOT / f"dwm_{algorithm}.py"), "--world-model", "none"]
+            runs.append((algorithm.upper(), "model-free", command, grid.model_free_iterations, None))
+        for method, setting, command, iterations, model_ref in runs:
+            for seed in grid.seeds:
+                folder = out / dataset / method / setting / f"seed{seed}"
+                command_line = [*command, *data, "--seed", str(seed), "--num-iterations", str(iterations)]
+                command_line += [*grid.rl_flags, "--output-dir", str(folder)]
+                name = f"{dataset} {method} {setting} seed {seed}"
+                models = [model_ref] if model_ref else []
+                log = str(folder / "log.txt")
+                refs.append(task.remote(name, command_line, log, completed(folder), threads, *models))
+    return refs
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    if args.grid not in GRIDS:
+        sys.exit(f"error: --grid {args.grid!r} is not one of {', '.join(GRIDS)}")
+    if args.cpus_per_run <= 0 or args.gpus_per_run < 0:
+        sys.exit("error: --cpus-per-run must be positive and --gpus-per-run at least 0")
+    ray.init(address=args.address, num_cpus=args.num_cpus if args.address is None else None, include_dashboard=False)
+    start = time.time()
+    pending = submit(GRIDS[args.grid], args)
+    total, finished = len(pending), []
+    print(f"{total} tasks of grid {args.grid} on Ray ({ray.cluster_resources().get('CPU', 0):.0f} CPUs)", flush=True)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        result = ray.get(ready[0])
+        finished.append(result)
+        ran = [r["seconds"] for r in finished if r["status"] == "done"]
+        slots = max(1, int(ray.cluster_resources().get("CPU", 1) / args.cpus_per_run))
+        eta = f"{sum(ran) / len(ran) * len(pending) / slots / 60:.0f} min" if ran else "-"
+        counts = {status: sum(r["status"] == status for r in finished) for status in ("done", "skipped", "failed")}
+        print(f"[{len(finished)}/{total}] {result['status']}: {result['name']} ({result['seconds']:.0f} s) | "
+              f"done {counts['done']}, skipped {counts['skipped']}, failed {counts['failed']}, "
+              f"queued or running {len(pending)} | eta {eta}", flush=True)  # fmt: skip
+        if result["status"] == "failed":
+            print("    " + result["log"].replace("\n", "\n    "), flush=True)
+    failed = [r["name"] for r in finished if r["status"] == "failed"]
+    print(f"sweep {args.grid}: {total - len(failed)} of {total} tasks complete in {(time.time() - start) / 60:.1f} min")
+    if failed:
+        sys.exit(f"error: {len(failed)} tasks failed, first {failed[0]}; rerun to retry only those")

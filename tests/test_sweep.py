@@ -1,0 +1,70 @@
+"""benchmarks/sweep.py: the smoke grid end to end through a real local Ray, resumption, and a failing run."""
+
+import dataclasses
+import json
+import runpy
+import subprocess
+import sys
+
+import pytest
+import ray
+from conftest import ROOT
+
+
+def run_sweep(output_dir, *flags):
+    command = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "sweep.py"),
+        "--grid",
+        "smoke",
+        "--output-dir",
+        str(output_dir),
+    ]
+    return subprocess.run([*command, "--num-cpus", "2", *flags], capture_output=True, text=True, cwd=ROOT, check=False)
+
+
+@pytest.fixture(scope="module")
+def smoke_sweep(tmp_path_factory):
+    output_dir = tmp_path_factory.mktemp("sweep")
+    return output_dir, run_sweep(output_dir)
+
+
+def test_the_smoke_grid_runs_models_then_rl_runs(smoke_sweep):
+    output_dir, result = smoke_sweep
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    assert "sweep smoke: 5 of 5 tasks complete" in result.stdout
+    lines = [line for line in result.stdout.splitlines() if line.startswith("[")]
+    order = [line.split(": ", 1)[1].split(" (")[0] for line in lines]
+    # every RL run finished after the model it needs
+    assert order.index("hopper-medium-local DWM") < order.index("hopper-medium-local DWM-TD3BC H3 seed 1")
+    assert order.index("hopper-medium-local one-step model") < order.index("hopper-medium-local OneStep-IQL H2 seed 1")
+    data = output_dir / "hopper-medium-local"
+    assert (data / "models" / "dwm-T4.pt").exists() and (data / "models" / "onestep.pt").exists()
+    for run in ("DWM-TD3BC/H3/seed1", "OneStep-IQL/H2/seed1", "IQL/model-free/seed1"):
+        (results_path,) = (data / run).glob("*/results.json")
+        results = json.loads(results_path.read_text())
+        assert results["iterations_done"] == results["config"]["num_iterations"] == 20
+    dwm_run = json.loads(next((data / "DWM-TD3BC/H3/seed1").glob("*/results.json")).read_text())
+    assert dwm_run["dwm_checkpoint"] == str(data / "models" / "dwm-T4.pt") and dwm_run["config"]["horizon"] == 3
+
+
+def test_a_second_call_skips_what_is_complete(smoke_sweep):
+    output_dir, _ = smoke_sweep
+    result = run_sweep(output_dir)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.count("] skipped: ") == 5 and "] done: " not in result.stdout
+
+
+def test_a_failed_run_is_reported_and_the_others_go_on(smoke_sweep):
+    output_dir, _ = smoke_sweep
+    sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
+    grid = dataclasses.replace(sweep["GRIDS"]["smoke"], dwm_horizons=(3, 4))  # H = 4 is not below T = 4
+    args = sweep["Args"](grid="smoke", output_dir=str(output_dir))
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        results = {result["name"]: result for result in ray.get(sweep["submit"](grid, args))}
+    finally:
+        ray.shutdown()
+    failed = results.pop("hopper-medium-local DWM-TD3BC H4 seed 1")
+    assert failed["status"] == "failed" and "error: --horizon 4 must be in [1, T) with T = 4" in failed["log"]
+    assert {result["status"] for result in results.values()} == {"skipped"}
