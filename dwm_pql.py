@@ -916,7 +916,7 @@ if __name__ == "__main__":
 
     algorithm = "DWM-PQL" if world_model else "PQL (no model)"
     setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, m = {args.num_samples}, kappa = {args.kappa}"
-    setting = setting if world_model else "dataset"
+    setting = setting if world_model else "dataset transitions"
     print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}")
 
     start_time, cache = time.time(), None
