@@ -978,6 +978,7 @@ def compounding_error_study(dynamics: GaussianDynamics, dwm: DiffusionWorldModel
     one_step_states = torch.stack(predicted_states[:-1], 1)  # (windows, T, obs_dim): s_t, s_hat_{t+1}, ...
     one_step_rewards = torch.stack(predicted_rewards, 1)  # (windows, T)
     report = {"dataset": dwm.config["dataset"], "windows": len(chosen), "units": "dataset units"}
+    report["window_starts"] = windows.starts[chosen].tolist()
     report["steps"] = list(range(1, dwm.horizon + 1))
     for name, (states_hat, rewards_hat) in {"one_step": (one_step_states, one_step_rewards),
                                             "dwm": (futures.states, futures.rewards)}.items():  # fmt: skip

@@ -777,6 +777,7 @@ def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, d
     return {
         "dataset": model.config["dataset"],
         "windows": len(chosen),
+        "window_starts": windows.starts[chosen].tolist(),
         "guidance": args.guidance,
         "sampling_steps": args.sampling_steps,
         "temperature": args.temperature,

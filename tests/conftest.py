@@ -100,3 +100,16 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
     assert "normalized score" in result.stdout and "it/s" in result.stdout and "| eta " in result.stdout
     assert "nan" not in result.stdout  # no score is printed before the first evaluation
     return results
+
+
+@pytest.fixture(scope="session")
+def transformer_checkpoint(hopper_file, tmp_path_factory) -> Path:
+    """A tiny Transformer world model trained for a few iterations by the real CLI, on the DWM's held-out split."""
+    output_dir = tmp_path_factory.mktemp("transformer_runs")
+    result = run_script(
+        "transformer_mve.py", "--dataset-path", hopper_file, "--output-dir", output_dir, "--preset", "small",
+        "--model-iterations", "20", "--model-batch-size", "16", "--warmup-steps", "5", "--log-every", "10",
+        "--holdout-fraction", "0.2", "--model-only",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    return output_dir / "transformer" / "hopper-tiny-v2.pt"

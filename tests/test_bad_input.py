@@ -18,7 +18,7 @@ import pytest
 import torch
 from conftest import ROOT, run_script
 
-SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_mve.py")
+SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_mve.py", "transformer_mve.py")
 KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 TYRO = "tyro"  # the expected message of a value that tyro itself refuses (a choice or a type)
 
@@ -134,6 +134,39 @@ OWN = {
         (["--study", "--dwm-checkpoint", "{checkpoint_no_holdout}"], "holds out no episode to study"),
         (["--study", "--dwm-checkpoint", "{checkpoint}", "--sampling-steps", "6"], "at most the DWM's K"),
     ],
+    "transformer_mve.py": LEARNER
+    + TD3BC
+    + AWR
+    + EXPECTILE
+    + KAPPA
+    + [
+        (["--holdout-fraction", "1"], "--holdout-fraction must be in [0, 1)"),
+        (["--holdout-fraction", "0.999"], "has no window of 8 steps to train on"),
+        (["--model-checkpoint", "{folder}"], "is a folder"),
+        (["--model-checkpoint", "{file}"], "is not a Transformer checkpoint"),
+        (["--model-checkpoint", "{checkpoint}"], "is another model's checkpoint, not a Transformer"),
+        (["--model-checkpoint", "{transformer}", "--horizon", "8"], "--horizon 8 must be in [1, T) with the"),
+        (["--sequence-length", "4", "--horizon", "4"], "--horizon 4 must be in [1, T) with the Transformer's T = 4"),
+        (["--sequence-length", "1"], "--sequence-length must be in [2, inf)"),
+        (["--preset", "huge"], TYRO),
+        (["--model-iterations", "0"], "--model-iterations must be in [1, inf)"),
+        (["--model-batch-size", "0"], "--model-batch-size must be in [1, inf)"),
+        (["--model-learning-rate", "0"], "--model-learning-rate must be in (0, inf)"),
+        (["--weight-decay=-1"], "--weight-decay must be in [0, inf)"),
+        (["--warmup-steps", "0"], "--warmup-steps must be in [1, inf)"),
+        (["--dropout", "1"], "--dropout must be in [0, 1)"),
+        (["--grad-clip", "0"], "--grad-clip must be in (0, inf)"),
+        (["--model-only", "--model-iterations", "0"], "--model-iterations must be in [1, inf)"),
+        (["--algo", "sac"], TYRO),
+        (["--rtg", "nan"], "--rtg must be in (-inf, inf), got nan"),
+        (["--futures-per-pair=-1"], "--futures-per-pair must be in [0, inf)"),
+        (["--model-checkpoint", "{transformer}", "--futures-per-pair", "1000000000"], "the rollout cache of"),
+        (["--cache-batch-size", "0"], "--cache-batch-size must be in [1, inf)"),
+        (["--lam", "1.5"], "--lam must be in [0, 1]"),
+        (["--num-samples", "1"], "--num-samples must be in [2, inf)"),
+        (["--study"], "--study measures on held-out episodes"),
+        (["--study", "--prediction-windows", "0"], "--prediction-windows must be in [1, inf)"),
+    ],
 }
 CASES = [(script, flags, message) for script in SCRIPTS for flags, message in COMMON + OWN[script]]
 
@@ -195,8 +228,9 @@ def bad_files(folder, good):
 
 
 @pytest.fixture(scope="module")
-def places(tmp_path_factory, hopper_file, dwm_checkpoint):
-    """The files the cases point at: a plain file, an empty folder, a DWM with and one without held-out episodes."""
+def places(tmp_path_factory, hopper_file, dwm_checkpoint, transformer_checkpoint):
+    """The files the cases point at: a plain file, an empty folder, a DWM with and one without held-out episodes,
+    a Transformer world model."""
     folder = tmp_path_factory.mktemp("bad_input")
     (folder / "file.txt").write_text("not a folder\n")
     (folder / "empty").mkdir()
@@ -213,6 +247,7 @@ def places(tmp_path_factory, hopper_file, dwm_checkpoint):
     return {
         "file": folder / "file.txt", "folder": folder / "empty", "checkpoint": dwm_checkpoint,
         "checkpoint_no_holdout": no_holdout, "timeouts_only": timeouts_only, "data": hopper_file,
+        "transformer": transformer_checkpoint,
     }  # fmt: skip
 
 

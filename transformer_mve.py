@@ -1,0 +1,1160 @@
+"""T-TD3BC / T-IQL / T-PQL: Diffusion-MVE with a Transformer world model in place of the DWM, and its study.
+
+The paper's ablation "Diffusion Model v.s. Transformer" (Sec. 5.3, App. "Algorithm with Transformer-based World
+Model"): a causal Transformer in the style of Online Decision Transformer predicts the same future state-reward
+sequence as the DWM from (s_t, a_t) and a target RTG, but autoregressively, one step at a time. The RL side is
+the DWM scripts' own (the Diff-MVE target of Definition 4.1, DWM-IQL's lambda-return, DWM-PQL's penalty), so
+that only the world model differs. `--study` gives the per-step prediction error on the held-out windows of
+`train_dwm.py --prediction-error` (paper App. E), for the compounding-error figure.
+
+    python transformer_mve.py --env hopper-medium-v2 --algo td3bc --horizon 5
+    python transformer_mve.py --env hopper-medium-v2 --study --holdout-fraction 0.1
+
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
+Reading map: the `# --- copied block` sections (data loading, run utilities, training windows, the target
+watch, the rollout cache, evaluation) can be skipped on a first read. The method starts at `# ALGO LOGIC:
+Transformer-MVE` (`TransformerWorldModel`, `sample_futures`, the targets), and the loop is in `__main__`.
+"""
+
+import copy
+import importlib.util
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+from torch import nn
+from torch.distributions import TanhTransform, TransformedDistribution
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    # --- experiment ---
+    exp_name: str = "transformer_mve"
+    """name of this experiment (part of the run directory's name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where to train: `auto` takes CUDA when it is available"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "dwm"
+    """the wandb project name"""
+    output_dir: str = "runs"
+    """root folder of run directories; Transformer checkpoints go to {output-dir}/transformer"""
+
+    # --- data ---
+    env: str = "hopper-medium-v2"
+    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    dataset_path: str | None = None
+    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    data_dir: str = "~/.d4rl/datasets"
+    """where D4RL files are found or downloaded to (D4RL's own cache)"""
+    eval_env: str | None = None
+    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
+    holdout_fraction: float = 0.0
+    """fraction of episodes the Transformer does not train on, the same ones as train_dwm.py's"""
+
+    # --- the Transformer world model (paper App. "Algorithm with Transformer-based World Model", ODT) ---
+    model_checkpoint: str | None = None
+    """Transformer checkpoint, trained here when missing (None: {output-dir}/transformer/{dataset}.pt)"""
+    preset: Literal["paper", "small"] = "paper"
+    """`paper`: embedding size 512 (Online Decision Transformer's); `small`: 128, for CPU; both 4 layers, 4 heads"""
+    sequence_length: int = 8
+    """T, steps of a training window: the DWM's, so that both models learn the same windows"""
+    model_iterations: int = 100_000
+    """training iterations of the Transformer (Decision Transformer's 10 x 10,000 on locomotion; README)"""
+    model_batch_size: int = 256
+    """windows per Transformer batch (ODT's value)"""
+    model_learning_rate: float = 1e-4
+    """peak AdamW learning rate of the Transformer (ODT's value)"""
+    weight_decay: float = 5e-4
+    """AdamW weight decay of the Transformer (ODT's value)"""
+    warmup_steps: int = 10_000
+    """linear learning-rate warmup of the Transformer (ODT's value)"""
+    dropout: float = 0.1
+    """dropout of the Transformer (ODT's value)"""
+    grad_clip: float = 0.25
+    """gradient-norm clip of the Transformer (ODT's value)"""
+    model_only: bool = False
+    """train (or find) the Transformer and stop: the first stage of benchmarks/sweep.py, before its RL runs"""
+
+    # --- Diffusion-MVE with the Transformer's futures (paper Alg. 2, App. D.3) ---
+    algo: Literal["td3bc", "iql", "pql"] = "td3bc"
+    """T-TD3BC, T-IQL or T-PQL"""
+    horizon: int = 5
+    """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
+    rtg: float | None = None
+    """the RTG the Transformer is conditioned on, over the RTG scale (None: Decision Transformer's target return,
+    3600/400, 5000/550, 6000/1200, as the paper takes it)"""
+    futures_per_pair: int = 0
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
+    0 samples them in every iteration"""
+    cache_batch_size: int = 4096
+    """futures per Transformer rollout while the cache is built (on a GPU, as many as its memory holds)"""
+    lam: float = 0.95
+    """T-IQL: lambda of the lambda-return, DWM-IQL's (paper App. E); 1 is plain Diff-MVE"""
+    num_samples: int = 4
+    """T-PQL: m, futures per pair for the uncertainty penalty (DWM-PQL's 4)"""
+    kappa: float = 0.1
+    """T-PQL: pessimism coefficient of the penalty (paper searches 0.01, 0.1, 1.0)"""
+
+    # --- offline RL (paper App. D, Table D.1) ---
+    num_iterations: int = 500_000
+    """RL iterations (paper: 5e5 for DWM methods)"""
+    batch_size: int = 128
+    """dataset pairs per iteration (the paper's value)"""
+    gamma: float = 0.99
+    """discount (the paper's value)"""
+    learning_rate: float = 3e-4
+    """Adam learning rate of actor, critics and value network (the paper's value)"""
+    tau: float = 0.005
+    """target network EMA rate (the paper's w: 0.005)"""
+    policy_noise: float = 0.2
+    """TD3+BC: std of the target policy smoothing noise (the paper's value)"""
+    noise_clip: float = 0.5
+    """TD3+BC: clip C of the target policy smoothing noise (the paper's value)"""
+    policy_frequency: int = 2
+    """TD3+BC: actor and target updates every this many iterations (the paper's value)"""
+    alpha: float = 2.5
+    """TD3+BC: alpha, lambda = alpha / mean |Q| (the paper's value)"""
+    expectile: float = 0.7
+    """IQL: expectile of the value loss (the paper's tau: 0.7); PQL uses an MSE value loss"""
+    beta: float = 3.0
+    """IQL and PQL: inverse temperature of the advantage weights (the paper's value)"""
+    max_weight: float = 100.0
+    """IQL and PQL: clip of the advantage weights (the paper's value)"""
+
+    # --- the TD target of every mode ---
+    target_bound: Literal["data", "none"] = "data"
+    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
+    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
+
+    # --- evaluation and logging ---
+    eval_every: int = 5_000
+    """evaluate the policy every this many iterations"""
+    eval_episodes: int = 10
+    """episodes per evaluation (the paper's value)"""
+    log_every: int = 1_000
+    """print progress and log scalars every this many iterations"""
+
+    # --- the compounding-error study (paper App. E) ---
+    study: bool = False
+    """instead of RL: per-step MSE of the Transformer on the held-out windows of train_dwm.py --prediction-error"""
+    prediction_windows: int = 100
+    """held-out windows for --study (paper: 100 sequences per model)"""
+
+
+# The range of every numeric flag, checked before any work (`check_args`).
+ARG_INTERVALS = {
+    "holdout_fraction": "[0, 1)", "sequence_length": "[2, inf)", "model_iterations": "[1, inf)",
+    "model_batch_size": "[1, inf)", "model_learning_rate": "(0, inf)", "weight_decay": "[0, inf)",
+    "warmup_steps": "[1, inf)", "dropout": "[0, 1)", "grad_clip": "(0, inf)", "horizon": "[1, inf)",
+    "rtg": "(-inf, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)", "lam": "[0, 1]",
+    "num_samples": "[2, inf)", "kappa": "[0, inf)", "num_iterations": "[1, inf)", "batch_size": "[1, inf)",
+    "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
+    "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)", "expectile": "(0, 1)",
+    "beta": "[0, inf)", "max_weight": "(0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
+    "log_every": "[1, inf)", "prediction_windows": "[1, inf)",
+}  # fmt: skip
+
+
+# --- copied block: d4rl-data (keep identical in every script) ---
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
+# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
+}
+D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
+D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+class Dataset(NamedTuple):
+    name: str  # D4RL name, or the file's stem for --dataset-path
+    task: str  # hopper, walker2d or halfcheetah
+    eval_env: str
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    rewards: np.ndarray  # (N,) float32
+    next_observations: np.ndarray  # (N, obs_dim) float32
+    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
+    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+
+
+def download_d4rl(name: str, path: Path) -> None:
+    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
+    url = D4RL_URL.format(file=path.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    print(f"downloading {url} to {path}")
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    try:
+        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
+            total, done = int(response.headers.get("Content-Length", 0)), 0
+            while chunk := response.read(1 << 20):
+                out.write(chunk)
+                done += len(chunk)
+                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+        print()
+        os.replace(tmp, path)
+    except (urllib.error.URLError, OSError) as error:
+        Path(tmp).unlink(missing_ok=True)
+        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+
+
+def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
+    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+    if dataset_path is None:
+        if env not in D4RL_NAMES:
+            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
+        name, task = env, env.split("-")[0]
+        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        if not path.exists():
+            download_d4rl(env, path)
+    else:
+        name, path = Path(dataset_path).stem, Path(dataset_path)
+        if not path.exists():
+            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
+        task = env.split("-")[0]
+    if eval_env is not None:
+        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
+        if not task:
+            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
+    if task not in TASKS:
+        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
+    eval_env = eval_env or TASKS[task]["eval_env"]
+    try:
+        with h5py.File(path, "r") as file:
+            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
+            if missing:
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
+            arrays = {key: file[key][()] for key in D4RL_KEYS}
+    except OSError as error:
+        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    for key, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
+        rank = 2 if key in ("observations", "actions", "next_observations") else 1
+        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
+            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
+            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        arrays[key] = array if rank == 2 else array.reshape(-1)
+    n = len(arrays["observations"])
+    if n == 0:
+        sys.exit(f"error: {path} holds no transitions")
+    for key, array in arrays.items():
+        if len(array) != n:
+            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    for key in ("terminals", "timeouts"):
+        if not np.isin(arrays[key], (0, 1)).all():
+            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
+    if arrays["observations"].shape != arrays["next_observations"].shape:
+        sys.exit(f"error: {path}: next_observations and observations have different shapes")
+    probe = gym.make(eval_env)
+    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+    probe.close()
+    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
+    if env_dims != data_dims:
+        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
+    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
+    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
+    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
+    return Dataset(
+        name=name,
+        task=task,
+        eval_env=eval_env,
+        observations=arrays["observations"].astype(np.float32),
+        actions=arrays["actions"].astype(np.float32),
+        rewards=arrays["rewards"].astype(np.float32),
+        next_observations=arrays["next_observations"].astype(np.float32),
+        terminals=arrays["terminals"].astype(bool),
+        episode_ends=ends,
+    )
+
+
+def normalized_score(task: str, episode_return: float) -> float:
+    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
+    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+
+
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
+# --- end copied block ---
+
+
+# --- copied block: run-utilities (keep identical in every script) ---
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+
+    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
+    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
+    experiment flags that every script has are checked here too.
+    """
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+        value = getattr(args, name)
+        if value is None:
+            continue
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        above = value > low or (interval[0] == "[" and value == low)
+        below = value < high or (interval[-1] == "]" and value == high)
+        if not (above and below and math.isfinite(value)):
+            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output_dir", "data_dir"):
+        folder = Path(getattr(args, flag)).expanduser().absolute()
+        existing = next(path for path in (folder, *folder.parents) if path.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK):
+            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
+    if args.track and not args.wandb_project_name:
+        sys.exit("error: --wandb-project-name must not be empty with --track")
+
+
+def resolve_device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def save_atomically(payload: dict, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_json_atomically(payload: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(handle, "w") as out:
+        json.dump(payload, out, indent=2)
+    os.replace(tmp, path)
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-windows (keep identical in every script) ---
+class Windows(NamedTuple):
+    """Length-T training windows of a dataset, as rows of a padded step table."""
+
+    starts: np.ndarray  # (num_windows,) first row of each window in the tables below
+    episodes: np.ndarray  # (num_windows,) episode index of each window
+    inside: np.ndarray  # (num_windows,) bool: all T steps are real (no padding after a terminal)
+    real: np.ndarray  # (rows,) bool: the row is a step of the data, not absorbing padding
+    states: np.ndarray  # (rows, obs_dim)
+    actions: np.ndarray  # (rows, act_dim)
+    rewards: np.ndarray  # (rows,)
+    terminated: np.ndarray  # (rows,) bool
+    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the RTG scale
+
+
+def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
+    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
+
+    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
+    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
+    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
+    windows that fit inside them are used.
+    """
+    rtg_scale = TASKS[dataset.task]["rtg_scale"]
+    starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
+    for episode, end in enumerate(dataset.episode_ends):
+        length = end - begin
+        terminal = bool(dataset.terminals[end - 1])
+        pad = horizon - 1 if terminal else 0
+        states = np.concatenate(
+            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+        )
+        rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
+        terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
+        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        rtg = np.zeros(length + pad, np.float64)
+        running = 0.0
+        for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
+            running = dataset.rewards[begin + t] + gamma * running
+            rtg[t] = running
+        count = length if terminal else max(length - horizon + 1, 0)
+        starts.append(row + np.arange(count))
+        episodes.append(np.full(count, episode))
+        inside.append(np.arange(count) + horizon <= length)
+        real = np.arange(length + pad) < length
+        tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
+        row += length + pad
+        begin = end
+    columns = [np.concatenate(column) for column in zip(*tables)]
+    return Windows(
+        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), *columns[:5],
+        columns[5].astype(np.float32),
+    )  # fmt: skip
+
+
+def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
+    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
+    count = round(fraction * num_episodes) if num_episodes > 1 else 0
+    return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
+
+
+# --- end copied block ---
+
+
+# ALGO LOGIC: Transformer-MVE (paper App. "Algorithm with Transformer-based World Model") starts here; the copied
+# blocks above are infrastructure.
+
+# The embedding size of each --preset; 4 layers and 4 heads in both (paper App., after ODT).
+PRESETS = {"paper": 512, "small": 128}
+# Decision Transformer's target returns, over the RTG scale as the paper takes them for the Transformer (App.).
+DEFAULT_RTG = {"hopper": 3600.0, "walker2d": 5000.0, "halfcheetah": 6000.0}
+
+
+class Transitions(NamedTuple):
+    """The dataset's transitions, on the device."""
+
+    observations: torch.Tensor  # (N, obs_dim), dataset units (the Transformer's input)
+    actions: torch.Tensor  # (N, act_dim)
+    rewards: torch.Tensor  # (N,)
+    next_observations: torch.Tensor  # (N, obs_dim)
+    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
+
+
+class Futures(NamedTuple):
+    states: torch.Tensor  # (batch, H + 1, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+H}, dataset units
+    rewards: torch.Tensor  # (batch, H): r_hat_t, ..., r_hat_{t+H-1}, dataset units
+    terminals: torch.Tensor  # (batch, H) bool: the episode has terminated at or before step t+h
+
+
+class TransformerWorldModel(nn.Module):
+    """p(r_t, d_t, s_{t+1}, r_{t+1}, ... | s_t, a_t, g): a causal Transformer over Decision Transformer's tokens.
+
+    Step h of a window gives four tokens, (R_{t+h}, s_{t+h}, a_{t+h}, (r_{t+h}, d_{t+h})): the RTG, the state,
+    the action, which is a_t at h = 0 and zero after (paper App.: "all the actions except for the first one are
+    masked out as zeros"), and the reward with the terminal flag d of the DWM. Each has its own linear embedding
+    plus a learned embedding of h, then a LayerNorm (DT and ODT). As ODT predicts the next state from the action's
+    token, the output at a_{t+h} gives a Gaussian over (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and
+    the logit of d_{t+h} (decision, README: the paper's Transformer predicts states and rewards; PQL needs the
+    spread of several samples, so it is a Gaussian, and Diff-MVE needs the terminal flag the DWM models).
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim, dim = config["obs_dim"], config["act_dim"], config["embed_dim"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, config["sequence_length"]
+        self.embed_rtg, self.embed_state = nn.Linear(1, dim), nn.Linear(obs_dim, dim)
+        self.embed_action, self.embed_reward = nn.Linear(act_dim, dim), nn.Linear(2, dim)
+        self.embed_step = nn.Embedding(self.horizon, dim)
+        self.embed_norm = nn.LayerNorm(dim)
+        layer = nn.TransformerEncoderLayer(
+            dim, config["heads"], 4 * dim, config["dropout"], activation="relu", batch_first=True, norm_first=True
+        )  # GPT-2's pre-LayerNorm block, ReLU as in ODT
+        self.transformer = nn.TransformerEncoder(layer, config["layers"], nn.LayerNorm(dim), enable_nested_tensor=False)
+        self.head = nn.Linear(dim, 2 * (obs_dim + 1) + 1)
+        self.register_buffer("state_mean", torch.zeros(obs_dim))
+        self.register_buffer("state_std", torch.ones(obs_dim))
+        self.register_buffer("reward_mean", torch.zeros(()))
+        self.register_buffer("reward_std", torch.ones(()))
+
+    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        return (states - self.state_mean) / self.state_std
+
+    def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        return states * self.state_std + self.state_mean
+
+    def forward(self, rtg, states, first_action, rewards, terminated):
+        """Predictions at every step's action token, each from the tokens up to it alone (a causal mask).
+
+        rtg (batch, L) over the RTG scale; states (batch, L, obs_dim) standardized; first_action (batch, act_dim)
+        is a_t, the only action shown; rewards (batch, L) standardized and terminated (batch, L) as 0 or 1 (the
+        last step's are not read by its own prediction). Returns the mean and log-std of (s_{t+h+1} - s_{t+h},
+        r_{t+h}), each (batch, L, obs_dim + 1), and the logit of d_{t+h}, (batch, L).
+        """
+        batch, length = rtg.shape
+        actions = first_action.new_zeros(batch, length, self.act_dim)
+        actions[:, 0] = first_action  # a_t, then zeros: the same input in training and in rollouts
+        embedded = [
+            self.embed_rtg(rtg[..., None]),
+            self.embed_state(states),
+            self.embed_action(actions),
+            self.embed_reward(torch.stack([rewards, terminated], dim=-1)),
+        ]
+        step = self.embed_step(torch.arange(length, device=rtg.device))[None, :, None]
+        tokens = torch.stack(embedded, dim=2) + step  # (batch, L, 4, dim)
+        tokens = self.embed_norm(tokens.reshape(batch, 4 * length, -1))  # R, s, a, r of step 0, then of step 1, ...
+        mask = nn.Transformer.generate_square_subsequent_mask(4 * length, device=rtg.device)
+        hidden = self.transformer(tokens, mask=mask, is_causal=True).reshape(batch, length, 4, -1)
+        mean, log_std, logit = self.head(hidden[:, :, 2]).split([self.obs_dim + 1, self.obs_dim + 1, 1], dim=-1)
+        return mean, log_std.clamp(-10, 2), logit.squeeze(-1)
+
+
+def world_model_loss(model: TransformerWorldModel, window: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Gaussian NLL of (s_{t+h+1} - s_{t+h}, r_{t+h}) and BCE of d_{t+h} at every step, teacher-forced (paper App.:
+    "state and reward prediction loss", not DT's action loss).
+
+    window: "rtg" (batch, T), "states" (batch, T, obs_dim), "actions" (batch, T, act_dim), "rewards" (batch, T),
+    "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the window's last step has
+    no next state, so it trains the reward and the flag alone.
+    """
+    states = model.normalize_states(window["states"])
+    rewards = (window["rewards"] - model.reward_mean) / model.reward_std
+    terminated = window["terminated"].float()
+    mean, log_std, logit = model(window["rtg"], states, window["actions"][:, 0], rewards, terminated)
+    target = torch.cat([states[:, 1:] - states[:, :-1], rewards[:, :-1, None]], dim=-1)  # steps 0..T-2
+    nll = 0.5 * ((target - mean[:, :-1]) / log_std[:, :-1].exp()).pow(2) + log_std[:, :-1]
+    last = 0.5 * ((rewards[:, -1] - mean[:, -1, -1]) / log_std[:, -1, -1].exp()).pow(2) + log_std[:, -1, -1]
+    reward_and_state = (nll.sum() + last.sum()) / (nll.numel() + last.numel())
+    return reward_and_state + F.binary_cross_entropy_with_logits(logit, terminated)
+
+
+def next_rtg(rtg: torch.Tensor, reward: torch.Tensor, rtg_scale: float) -> torch.Tensor:
+    """Decision Transformer's return-to-go after a step, R_{t+1} = R_t - r_t, over the RTG scale."""
+    return rtg - reward / rtg_scale
+
+
+@torch.no_grad()
+def sample_futures(
+    model: TransformerWorldModel, states: torch.Tensor, actions: torch.Tensor, rtg: torch.Tensor, horizon: int
+) -> Futures:
+    """Roll the Transformer out H steps from (s_t, a_t) and a target RTG, one step per call (paper App.).
+
+    At step h it reads every token up to a_{t+h} (zero for h > 0) and samples r_hat_{t+h}, d_{t+h} and
+    s_hat_{t+h+1}, which become the inputs of step h + 1 with R_{t+h+1} = R_{t+h} - r_hat_{t+h}: its own
+    predictions feed the next ones, which is where an autoregressive model compounds its errors. states
+    (batch, obs_dim) and actions (batch, act_dim) in dataset units, rtg (batch,) over the RTG scale.
+    """
+    placeholder = states.new_zeros(len(states))  # the reward token of the step being predicted, not read
+    rtgs, future, rewards, terminated = [rtg], [model.normalize_states(states)], [], []
+    for h in range(horizon):
+        mean, log_std, logit = model(
+            torch.stack(rtgs, 1), torch.stack(future, 1), actions,
+            torch.stack(rewards + [placeholder], 1), torch.stack(terminated + [placeholder], 1),
+        )  # fmt: skip
+        sample = mean[:, h] + log_std[:, h].exp() * torch.randn_like(mean[:, h])
+        future.append(future[-1] + sample[:, :-1])
+        rewards.append(sample[:, -1])
+        ended = (logit[:, h] > 0).float()
+        terminated.append(torch.maximum(terminated[-1], ended) if terminated else ended)  # terminal stays terminal
+        reward = sample[:, -1] * model.reward_std + model.reward_mean
+        rtgs.append(next_rtg(rtgs[-1], reward, model.config["rtg_scale"]))
+    return Futures(
+        torch.cat([states[:, None], model.unnormalize_states(torch.stack(future[1:], 1))], 1),
+        torch.stack(rewards, 1) * model.reward_std + model.reward_mean,
+        torch.stack(terminated, 1).bool(),
+    )
+
+
+def window_batch(windows: Windows, starts: np.ndarray, length: int, device: torch.device) -> dict[str, torch.Tensor]:
+    """The windows that begin at rows `starts` of the step table, as tensors (the input of `world_model_loss`)."""
+    rows = starts[:, None] + np.arange(length)  # (batch, T)
+    columns = {"rtg": windows.rtg, "states": windows.states, "actions": windows.actions}
+    columns |= {"rewards": windows.rewards, "terminated": windows.terminated}
+    return {name: torch.as_tensor(column[rows], device=device) for name, column in columns.items()}
+
+
+def train_world_model(dataset: Dataset, windows: Windows, train: np.ndarray, heldout: np.ndarray, args: Args, device):
+    """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its LAMB; README)."""
+    config = {
+        "dataset": dataset.name, "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
+        "sequence_length": args.sequence_length, "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4,
+        "dropout": args.dropout, "rtg_scale": TASKS[dataset.task]["rtg_scale"], "heldout_episodes": heldout.tolist(),
+    }  # fmt: skip
+    model = TransformerWorldModel(config).to(device)
+    states, rewards = windows.states[windows.real], windows.rewards[windows.real]
+    model.state_mean.copy_(torch.as_tensor(states.mean(0)))
+    model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
+    model.reward_mean.fill_(float(rewards.mean()))
+    model.reward_std.fill_(float(rewards.std()) + 1e-3)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.model_learning_rate, weight_decay=args.weight_decay)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
+    rng = np.random.default_rng(args.seed)
+    print(f"training the Transformer ({sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters) on "
+          f"{len(train)} windows of T = {args.sequence_length} ({len(heldout)} held-out episodes)")  # fmt: skip
+    start, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
+    for iteration in range(1, args.model_iterations + 1):
+        batch = window_batch(windows, rng.choice(train, args.model_batch_size), args.sequence_length, device)
+        loss = world_model_loss(model, batch)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
+        optimizer.step()
+        schedule.step()
+        loss_sum += loss.detach()
+        loss_count += 1
+        if iteration % args.log_every == 0 or iteration == args.model_iterations:
+            mean_loss = loss_sum.item() / loss_count
+            if not math.isfinite(mean_loss):
+                sys.exit(
+                    f"error: Transformer loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate"
+                )
+            speed = iteration / (time.time() - start)
+            eta = (args.model_iterations - iteration) / speed / 60
+            print(f"Transformer iteration {iteration}/{args.model_iterations} | {speed:.1f} it/s | loss "
+                  f"{mean_loss:.3f} | eta {eta:.0f} min")  # fmt: skip
+            loss_sum.zero_()
+            loss_count = 0
+    return model.eval().requires_grad_(False)
+
+
+def load_world_model(path: Path, dataset: Dataset, device: torch.device) -> TransformerWorldModel:
+    """Load a Transformer written by this script, refusing one of another dataset or other dimensions."""
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
+        sys.exit(f"error: {path} is not a Transformer checkpoint ({type(error).__name__}); delete it to retrain")
+    if "embed_dim" not in config:
+        sys.exit(f"error: {path} is another model's checkpoint, not a Transformer of this script; delete it to retrain")
+    if config["dataset"] != dataset.name:
+        sys.exit(f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint")
+    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    if (config["obs_dim"], config["act_dim"]) != dims:
+        sys.exit(f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}")
+    model = TransformerWorldModel(config).to(device)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval().requires_grad_(False)
+
+
+def prediction_error(model: TransformerWorldModel, windows: Windows, args: Args) -> dict:
+    """Per-step MSE of Transformer rollouts against held-out windows, in dataset units (paper App. E, Table E.1).
+
+    The windows are those of `train_dwm.py --prediction-error` and `onestep_mve.py --study` (the same held-out
+    episodes, T and --seed choose the same ones): the model is given s_t, the true a_t and the window's RTG and
+    rolls out T steps; step 1 is s_t itself (error 0) and r_t.
+    """
+    heldout = np.flatnonzero(np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside)
+    if len(heldout) == 0:
+        sys.exit("error: no held-out windows in this checkpoint; train it with --holdout-fraction above 0")
+    chosen = np.random.default_rng(args.seed).choice(heldout, min(args.prediction_windows, len(heldout)), replace=False)
+    truth = window_batch(windows, windows.starts[chosen], model.horizon, model.state_mean.device)
+    futures = sample_futures(model, truth["states"][:, 0], truth["actions"][:, 0], truth["rtg"][:, 0], model.horizon)
+    observation_mse = ((futures.states[:, : model.horizon] - truth["states"]) ** 2).mean(-1)  # (windows, T)
+    reward_mse = (futures.rewards - truth["rewards"]) ** 2
+    return {
+        "dataset": model.config["dataset"],
+        "windows": len(chosen),
+        "window_starts": windows.starts[chosen].tolist(),
+        "units": "dataset units",
+        "steps": list(range(1, model.horizon + 1)),
+        "transformer": {
+            "observation_mse": observation_mse.mean(0).tolist(), "observation_mse_std": observation_mse.std(0).tolist(),
+            "reward_mse": reward_mse.mean(0).tolist(), "reward_mse_std": reward_mse.std(0).tolist(),
+        },
+    }  # fmt: skip
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
+    """Three linear layers, 256 ReLU units (the original TD3+BC and IQL networks, paper App. D)."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+    )
+
+
+class DeterministicActor(nn.Module):
+    """TD3+BC's tanh policy on normalized observations."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class TanhNormalActor(nn.Module):
+    """IQL's Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) of dataset actions, with the tanh change of variables.
+
+        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
+        """
+        action = action.clamp(-0.999, 0.999)
+        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
+        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action of evaluation: tanh of the mean."""
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Twin Q networks (TD3's clipped double Q-learning)."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def diffusion_mve_target(
+    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Definition 4.1, Alg. 2).
+
+    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
+    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
+    bootstrap (batch,) is the value at s_{t+H}.
+    """
+    target = bootstrap
+    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
+        target = rewards[:, h] + gamma * continues[:, h] * target
+    return target
+
+
+def lambda_return(
+    rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
+) -> torch.Tensor:
+    """lambda-return of Diff-MVE, T-IQL's target as DWM-IQL's (paper App. E, Eq. E.1, read as the README does).
+
+    rewards, continues: (batch, H); values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} =
+    V(s_hat_{t+H}) back to h = 0: Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
+    """
+    target = values[:, -1]
+    for h in reversed(range(rewards.shape[1])):
+        target = rewards[:, h] + gamma * continues[:, h] * ((1 - lam) * values[:, h] + lam * target)
+    return target
+
+
+def penalized_rewards(rewards: torch.Tensor, next_states: torch.Tensor, kappa: float) -> torch.Tensor:
+    """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2) (paper Eq. C.7).
+
+    rewards (batch, m, H) and next_states (batch, m, H, obs_dim) of m futures, the states in the learner's
+    normalized units as in DWM-PQL; returns (batch, H).
+    """
+    reward_gaps = (rewards[:, :, None] - rewards[:, None]).pow(2)  # (batch, m, m, H)
+    state_gaps = (next_states[:, :, None] - next_states[:, None]).pow(2).sum(-1)  # (batch, m, m, H)
+    return rewards.mean(1) - kappa * (reward_gaps + state_gaps).amax(dim=(1, 2))
+
+
+def imagined_rollout(
+    model: TransformerWorldModel, batch: Transitions, rtg: float, args: Args, normalize, reward_scale: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Transformer futures from the dataset's (s_t, a_t): rewards r_t..r_{t+H-1} (scaled as the learner sees them,
+    penalized for T-PQL), continues and s_hat_{t+1..t+H} (normalized), (batch, H), (batch, H), (batch, H, obs_dim).
+
+    T-PQL samples m futures per pair and keeps the first one's states and terminals (as DWM-PQL); once a future
+    has terminated its continues are 0, so the target never bootstraps through a terminal.
+    """
+    size, m = len(batch.actions), args.num_samples if args.algo == "pql" else 1
+    futures = sample_futures(
+        model, batch.observations.repeat_interleave(m, 0), batch.actions.repeat_interleave(m, 0),
+        torch.full((size * m,), rtg, device=batch.actions.device), args.horizon,
+    )  # fmt: skip
+    states = normalize(futures.states[:, 1:]).reshape(size, m, args.horizon, -1)  # (batch, m, H, obs_dim)
+    rewards = (futures.rewards * reward_scale).reshape(size, m, args.horizon)
+    rewards = penalized_rewards(rewards, states, args.kappa) if args.algo == "pql" else rewards[:, 0]
+    continues = 1.0 - futures.terminals.reshape(size, m, args.horizon)[:, 0].float()
+    return rewards, continues, states[:, 0]
+
+
+def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
+    """L(u) = |expectile - 1(u < 0)| u^2, the paper's L^tau (Eq. C.4)."""
+    return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
+
+
+def iql_reward_scale(dataset: Dataset) -> float:
+    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
+    return 1000.0 / max(max(returns) - min(returns), 1e-6)
+
+
+def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for param, target_param in zip(net.parameters(), target_net.parameters()):
+            target_param.lerp_(param, tau)
+
+
+# --- copied block: target-watch (keep identical in every script) ---
+class TargetWatch:
+    """Bounds the TD target to the returns the data can produce, and raises the divergence alarm (README).
+
+    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
+    inside because an episode may end at any step, after which nothing is added. A target outside it is the
+    critic extrapolating where the data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}), and a
+    run whose mean target leaves it has diverged, whatever its evaluation score says.
+    """
+
+    def __init__(self, rewards: torch.Tensor, gamma: float, bound: bool):
+        self.low = min(rewards.min().item(), 0.0) / (1 - gamma)
+        self.high = max(rewards.max().item(), 0.0) / (1 - gamma)
+        self.bound, self.diverged_at, self.last = bound, None, float("nan")
+        self.total, self.window, self.outside = (torch.zeros((), device=rewards.device) for _ in range(3))
+        self.count = self.window_count = 0
+
+    def __call__(self, target: torch.Tensor) -> torch.Tensor:
+        """Record a batch of targets; return them clipped to the range with the bound on, else unchanged."""
+        self.outside += ((target < self.low) | (target > self.high)).float().mean()
+        target = target.clamp(self.low, self.high) if self.bound else target
+        mean = target.mean()
+        self.total += mean
+        self.window += mean
+        self.count, self.window_count = self.count + 1, self.window_count + 1
+        return target
+
+    def check(self, iteration: int) -> float:
+        """The mean target since the last check; the first iteration where it left the range is kept."""
+        if self.window_count:
+            self.last = self.window.item() / self.window_count
+            self.window.zero_()
+            self.window_count = 0
+        if self.diverged_at is None and not self.low <= self.last <= self.high:
+            self.diverged_at = iteration
+        return self.last
+
+    def alarm(self) -> str:
+        """What the progress line says once the run has diverged."""
+        if self.diverged_at is None:
+            return ""
+        return f" | DIVERGED at {self.diverged_at}: mean target left [{self.low:.1f}, {self.high:.1f}]"
+
+    def report(self) -> dict:
+        return {
+            "mean_target": self.total.item() / max(self.count, 1),
+            "feasible_target_range": [self.low, self.high],
+            "target_bound": self.bound,
+            "target_outside_fraction": self.outside.item() / max(self.count, 1),
+            "diverged": self.diverged_at is not None,
+            "diverged_at": self.diverged_at,
+        }
+
+
+# --- end copied block ---
+
+
+# --- copied block: rollout-cache (keep identical in every script) ---
+def free_memory(device: torch.device) -> int | None:
+    """Bytes free on the device: CUDA's own count, or Linux's MemAvailable; None where neither is known."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        meminfo = Path("/proc/meminfo").read_text().split()
+    except OSError:
+        return None
+    return int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if "MemAvailable:" in meminfo else None
+
+
+def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
+
+    The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
+    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
+    per-pair tensors; the cache holds each of them as (N, M, ...) on the device of `data`.
+    """
+    num_pairs, pairs_per_call = len(data.rewards), max(batch_size // futures_per_pair, 1)
+    one_future = rollout(Transitions(*(column[:1] for column in data)))
+    needed = 2 * num_pairs * futures_per_pair * sum(x.numel() * x.element_size() for x in one_future)  # chunks + cat
+    free = free_memory(data.rewards.device)
+    if free is not None and needed > free:
+        sys.exit(
+            f"error: the rollout cache of --futures-per-pair {futures_per_pair} needs {needed / 2**30:.1f} GiB and "
+            f"{data.rewards.device} has {free / 2**30:.1f} GiB free; lower it, or 0 samples on the fly"
+        )
+    chunks, start = [], time.time()
+    for first in range(0, num_pairs, pairs_per_call):
+        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=data.rewards.device)
+        batch = Transitions(*(column[index].repeat_interleave(futures_per_pair, 0) for column in data))
+        chunks.append([x.reshape(len(index), futures_per_pair, *x.shape[1:]) for x in rollout(batch)])
+        done = first + len(index)
+        print(f"\rcaching futures: {done}/{num_pairs} pairs, {done / (time.time() - start):.0f} pairs/s", end="")
+    cache = tuple(torch.cat(parts) for parts in zip(*chunks))
+    memory = sum(x.numel() * x.element_size() for x in cache) / 2**20
+    print(f"\ncached {futures_per_pair} futures per pair in {time.time() - start:.1f} s ({memory:.1f} MiB)")
+    return cache
+
+
+# --- end copied block ---
+
+
+# --- copied block: evaluation (keep identical in every script) ---
+def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
+    """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
+
+    Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
+    does after that no longer counts.
+    """
+    envs = gym.make_vec(eval_env, num_envs=episodes, vectorization_mode="sync")
+    obs, _ = envs.reset(seed=seed)
+    returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
+    while not done.all():
+        with torch.no_grad():
+            obs_tensor = (torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device) - obs_mean) / obs_std
+            actions = actor(obs_tensor).cpu().numpy()
+        obs, rewards, terminations, truncations, _ = envs.step(actions)
+        returns += np.where(done, 0.0, rewards)
+        done |= terminations | truncations
+    envs.close()
+    return returns
+
+
+# --- end copied block ---
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args, ARG_INTERVALS)
+    device = resolve_device(args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+
+    # the Transformer world model: loaded from disk when it exists, else trained once per dataset and saved
+    model_path = Path(args.model_checkpoint or Path(args.output_dir) / "transformer" / f"{dataset.name}.pt")
+    if model_path.is_dir():
+        sys.exit(f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write")
+    world_model = load_world_model(model_path, dataset, device) if model_path.exists() else None
+    sequence_length = world_model.horizon if world_model else args.sequence_length
+    if args.study and not world_model and args.holdout_fraction == 0:
+        sys.exit("error: --study measures on held-out episodes; train the Transformer with --holdout-fraction above 0")
+    if not (args.study or args.model_only) and args.horizon >= sequence_length:  # before any training
+        sys.exit(f"error: --horizon {args.horizon} must be in [1, T) with the Transformer's T = {sequence_length}")
+    # Decision Transformer's undiscounted return-to-go (gamma = 1): the paper conditions the Transformer on DT's
+    # target returns, over the same RTG scale as the DWM's.
+    windows = build_windows(dataset, sequence_length, gamma=1.0)
+    if world_model:
+        print(f"loaded the Transformer {model_path}")
+    else:
+        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+        train = np.flatnonzero(~np.isin(windows.episodes, heldout))
+        if len(train) == 0:
+            sys.exit(
+                f"error: {dataset.name} has no window of {sequence_length} steps to train on ({len(heldout)} of "
+                f"{len(dataset.episode_ends)} episodes held out, and one cut by a timeout must be at least T long); "
+                "lower --sequence-length or --holdout-fraction"
+            )
+        world_model = train_world_model(dataset, windows, windows.starts[train], heldout, args, device)
+        save_atomically({"config": world_model.config, "model": world_model.state_dict()}, model_path)
+        print(f"wrote {model_path}")
+    if args.model_only:
+        sys.exit(0)
+
+    if args.study:
+        report = prediction_error(world_model, windows, args) | {"model_checkpoint": str(model_path)}
+        study_path = model_path.with_suffix(".study.json")
+        write_json_atomically(report, study_path)
+        print(f"Transformer per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
+        print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
+        curves = report["transformer"]
+        for step, obs_mse, reward_mse in zip(report["steps"], curves["observation_mse"], curves["reward_mse"]):
+            print(f"{step:>4} {obs_mse:>16.4f} {reward_mse:>12.6f}")
+        print(f"wrote {study_path}; benchmarks/report.py draws it beside the DWM's and the one-step model's")
+        sys.exit(0)
+
+    rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task] / TASKS[dataset.task]["rtg_scale"]
+    data = Transitions(
+        torch.as_tensor(dataset.observations, device=device),
+        torch.as_tensor(dataset.actions, device=device),
+        torch.as_tensor(dataset.rewards, device=device),
+        torch.as_tensor(dataset.next_observations, device=device),
+        1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
+    )
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
+    # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
+    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
+    watch = TargetWatch(data.rewards * reward_scale, args.gamma, bound=args.target_bound == "data")
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
+    critic = Critic(obs_dim, act_dim).to(device)
+    critic_target = copy.deepcopy(critic)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    if args.algo == "td3bc":
+        actor = DeterministicActor(obs_dim, act_dim).to(device)
+        actor_target = copy.deepcopy(actor)
+    else:
+        actor = TanhNormalActor(obs_dim, act_dim).to(device)
+        value = mlp(obs_dim, 1).to(device)
+        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+
+    algorithm = {"td3bc": "T-TD3BC", "iql": "T-IQL", "pql": "T-PQL"}[args.algo]
+    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), Transformer {model_path}, "
+          f"H = {args.horizon}, g_eval = {rtg:.2f}, device {device}")  # fmt: skip
+    start_time, cache = time.time(), None
+    if args.futures_per_pair > 0:
+        cache = cache_futures(
+            lambda batch: imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale), data,
+            args.futures_per_pair, args.cache_batch_size,
+        )  # fmt: skip
+    cache_build_s = time.time() - start_time
+
+    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.output_dir) / run_name
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
+
+    evaluations, train_time, tick = [], 0.0, time.time()
+    actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
+    for iteration in range(1, args.num_iterations + 1):
+        # ALGO LOGIC (paper Alg. 2 with the Transformer): "Sample state-action pair (s_t, a_t) from D_offline"
+        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
+        batch = Transitions(*(column[index] for column in data))
+        obs = normalize(batch.observations)
+
+        with torch.no_grad():
+            # "Sample r_t, s_{t+1}, ..., s_{t+H}" from the Transformer, step by step (T-PQL: m of them, penalized)
+            if cache:  # one of the M cached futures of each pair
+                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
+                rewards, continues, future_obs = (x[index, choice] for x in cache)
+            else:
+                rewards, continues, future_obs = imagined_rollout(
+                    world_model, batch, rtg, args, normalize, reward_scale
+                )
+            last_obs = future_obs[:, -1]
+            # the DWM scripts' targets, bounded (README): TD3+BC's and PQL's H-step Diff-MVE, IQL's lambda-return
+            if args.algo == "td3bc":  # target policy smoothing (TD3)
+                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+                bootstrap = torch.min(*critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1)))
+                target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
+            elif args.algo == "iql":
+                future_values = value(future_obs).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
+                bootstrap = future_values[:, -1]
+                target = lambda_return(rewards, continues, future_values, args.gamma, args.lam)
+            else:
+                bootstrap = value(last_obs).squeeze(-1)
+                target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
+            target = watch(target)
+            if args.algo != "td3bc":
+                target_q = torch.min(*critic_target(obs, batch.actions))
+
+        if args.algo != "td3bc":  # V: expectile regression (IQL, Eq. C.4) or MSE (PQL) on min of the target Qs
+            v = value(obs).squeeze(-1)
+            value_loss = expectile_loss(target_q - v, args.expectile) if args.algo == "iql" else F.mse_loss(v, target_q)
+            value_optimizer.zero_grad(set_to_none=True)
+            value_loss.backward()
+            value_optimizer.step()
+
+        # "update the critic": both Q_phi_i regress to y
+        q1, q2 = critic(obs, batch.actions)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_optimizer.step()
+
+        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # TD3+BC's delayed actor and targets
+            policy_action = actor(obs)
+            q = critic(obs, policy_action)[0]
+            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(policy_action, batch.actions)
+            actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_optimizer.step()
+            soft_update(actor, actor_target, args.tau)
+            soft_update(critic, critic_target, args.tau)
+        elif args.algo != "td3bc":  # IQL's advantage-weighted regression (Eq. C.5), targets every iteration
+            with torch.no_grad():
+                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
+            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
+            actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_optimizer.step()
+            soft_update(critic, critic_target, args.tau)
+
+        if iteration % args.log_every == 0:
+            losses = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item()}
+            losses |= {"losses/value": value_loss.item(), "values/target": watch.check(iteration)}
+            losses |= {"values/bootstrap": bootstrap.mean().item(), "values/q_data": q1.mean().item()}
+            for name, number in losses.items():
+                if not math.isfinite(number):
+                    sys.exit(
+                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
+                    )
+            speed = iteration / (train_time + time.time() - tick)
+            for name, number in losses.items() | {"charts/iterations_per_second": speed}.items():
+                writer.add_scalar(name, number, iteration)
+            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
+                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f}{score} "
+                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
+            scores = np.array([normalized_score(dataset.task, r) for r in returns])
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "mean_target": watch.check(iteration),
+            })  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # the policy and results.json after every evaluation, so that an interrupted run keeps them
+            policy = {  # README, "Loading a trained policy"
+                "actor": actor.state_dict(),
+                "act_dim": act_dim,
+                "obs_mean": obs_mean,
+                "obs_std": obs_std,
+                "eval_env": dataset.eval_env,
+            }
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {
+                "algorithm": algorithm,
+                "dataset": dataset.name,
+                "eval_env": dataset.eval_env,
+                "config": vars(args) | {"rtg": rtg},
+                "model_checkpoint": str(model_path),
+                "dwm_checkpoint": None,
+                "iterations_done": iteration,
+                "evaluations": evaluations,
+                "final_normalized_mean": evaluations[-1]["normalized_mean"],
+                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
+                "iterations_per_second": iteration / train_time,
+                "wall_time_s": time.time() - start_time,
+                "cache_build_s": cache_build_s,
+                **watch.report(),
+            }
+            write_json_atomically(results, run_dir / "results.json")
+            tick = time.time()
+
+    writer.close()
+    print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")
