@@ -8,6 +8,9 @@ runs of one dataset, algorithm, H and g_eval are the seeds of one setting. Two p
   one noisy evaluation, flatters every method.
 Each score is the mean +- std over seeds (D4RL normalized, 0-100), with the runs' mean TD target beside it, so
 that a diverging critic shows in the table; for a D4RL dataset the paper's own number stands in a column beside.
+The per-step prediction-error studies under the folder (`train_dwm.py --prediction-error`, `onestep_mve.py
+--study`, `transformer_mve.py --study`) become one figure per dataset: the DWM, the one-step model and the
+Transformer on the same held-out windows, the paper's compounding-error comparison.
 
     python benchmarks/report.py runs/sweep_local      # writes runs/sweep_local/report.md and its PNGs
 """
@@ -28,24 +31,30 @@ import matplotlib.pyplot as plt
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from dwm_td3bc import DEFAULT_RTG  # the g_eval every DWM script takes by default
+from transformer_mve import DEFAULT_RTG as TRANSFORMER_RETURN  # DT's target return, the Transformer's default
+from transformer_mve import TASKS
 
 ONESTEP = ("OneStep-TD3BC", "OneStep-IQL", "OneStep-PQL")
 DWM = ("DWM-TD3BC", "DWM-IQL", "DWM-PQL")
+TRANSFORMER = ("T-TD3BC", "T-IQL", "T-PQL")
+SEQUENCE_MODELS = DWM + ONESTEP + TRANSFORMER  # the methods with a horizon H
 MODEL_FREE_TWIN = {"DWM-TD3BC": "TD3+BC", "DWM-IQL": "IQL"}
-# The paper's scores (its tables of one-step against DWM and DWM against model-free, normalized 0-1), per D4RL
-# dataset: OneStep-TD3BC, -IQL, -PQL, DWM-TD3BC, -IQL, -PQL, TD3+BC, IQL.
-PAPER_COLUMNS = (*ONESTEP, *DWM, "TD3+BC", "IQL")
+# The paper's scores (its tables of one-step against DWM, DWM against model-free and DWM against the Transformer,
+# normalized 0-1), per D4RL dataset: OneStep-TD3BC, -IQL, -PQL, DWM-TD3BC, -IQL, -PQL, TD3+BC, IQL, T-TD3BC, T-IQL.
+PAPER_COLUMNS = (*ONESTEP, *DWM, "TD3+BC", "IQL", "T-TD3BC", "T-IQL")
 PAPER_SCORES = {
-    "hopper-medium-v2": (0.39, 0.45, 0.63, 0.65, 0.54, 0.50, 0.58, 0.48),
-    "walker2d-medium-v2": (0.39, 0.52, 0.74, 0.70, 0.76, 0.79, 0.77, 0.75),
-    "halfcheetah-medium-v2": (0.44, 0.44, 0.45, 0.46, 0.44, 0.44, 0.47, 0.46),
-    "hopper-medium-replay-v2": (0.26, 0.25, 0.32, 0.53, 0.61, 0.39, 0.53, 0.25),
-    "walker2d-medium-replay-v2": (0.23, 0.24, 0.62, 0.46, 0.35, 0.35, 0.75, 0.48),
-    "halfcheetah-medium-replay-v2": (0.43, 0.42, 0.42, 0.43, 0.41, 0.43, 0.43, 0.44),
-    "hopper-medium-expert-v2": (0.31, 0.39, 0.43, 1.03, 0.90, 0.80, 0.90, 0.86),
-    "walker2d-medium-expert-v2": (0.60, 0.57, 0.61, 1.10, 1.04, 1.10, 1.08, 1.09),
-    "halfcheetah-medium-expert-v2": (0.27, 0.61, 0.61, 0.75, 0.71, 0.69, 0.73, 0.60),
+    "hopper-medium-v2": (0.39, 0.45, 0.63, 0.65, 0.54, 0.50, 0.58, 0.48, 0.58, 0.55),
+    "walker2d-medium-v2": (0.39, 0.52, 0.74, 0.70, 0.76, 0.79, 0.77, 0.75, 0.60, 0.72),
+    "halfcheetah-medium-v2": (0.44, 0.44, 0.45, 0.46, 0.44, 0.44, 0.47, 0.46, 0.42, 0.43),
+    "hopper-medium-replay-v2": (0.26, 0.25, 0.32, 0.53, 0.61, 0.39, 0.53, 0.25, 0.25, 0.26),
+    "walker2d-medium-replay-v2": (0.23, 0.24, 0.62, 0.46, 0.35, 0.35, 0.75, 0.48, 0.13, 0.23),
+    "halfcheetah-medium-replay-v2": (0.43, 0.42, 0.42, 0.43, 0.41, 0.43, 0.43, 0.44, 0.40, 0.39),
+    "hopper-medium-expert-v2": (0.31, 0.39, 0.43, 1.03, 0.90, 0.80, 0.90, 0.86, 0.66, 0.62),
+    "walker2d-medium-expert-v2": (0.60, 0.57, 0.61, 1.10, 1.04, 1.10, 1.08, 1.09, 0.58, 1.03),
+    "halfcheetah-medium-expert-v2": (0.27, 0.61, 0.61, 0.75, 0.71, 0.69, 0.73, 0.60, 0.36, 0.44),
 }
+# The models of the prediction-error studies, as their JSON files name them.
+STUDY_MODELS = {"dwm": "DWM", "one_step": "one-step model", "transformer": "Transformer"}
 
 
 @dataclass
@@ -53,7 +62,7 @@ class Args:
     folder: tyro.conf.Positional[str]
     """the folder of runs (searched for results.json at any depth)"""
     dwm_horizon: int = 5
-    """H of the DWM methods in the strict protocol"""
+    """H of the DWM and Transformer methods in the strict protocol"""
     onestep_horizon: int = 1
     """H of the one-step methods in the strict protocol"""
 
@@ -78,8 +87,8 @@ def load_runs(folder: Path) -> dict[tuple, Setting]:
         if results.get("iterations_done") != results["config"]["num_iterations"]:
             continue  # an unfinished run
         algorithm, config = results["algorithm"], results["config"]
-        horizon = config["horizon"] if algorithm in DWM + ONESTEP else None
-        rtg = config["rtg"] if algorithm in DWM else None
+        horizon = config["horizon"] if algorithm in SEQUENCE_MODELS else None
+        rtg = config["rtg"] if algorithm in DWM + TRANSFORMER else None
         scores = [e["normalized_mean"] for e in results["evaluations"]]
         setting = settings.setdefault((results["dataset"], algorithm, horizon, rtg), Setting([], [], []))
         setting.final.append(scores[-1])
@@ -88,8 +97,11 @@ def load_runs(folder: Path) -> dict[tuple, Setting]:
     return settings
 
 
-def default_rtg(dataset: str) -> float:
-    return DEFAULT_RTG[dataset.split("-")[0]][int("medium-expert" in dataset)]
+def default_rtg(dataset: str, algorithm: str) -> float:
+    task = dataset.split("-")[0]
+    if algorithm in TRANSFORMER:
+        return TRANSFORMER_RETURN[task] / TASKS[task]["rtg_scale"]
+    return DEFAULT_RTG[task][int("medium-expert" in dataset)]
 
 
 def paper_choice(settings: dict[tuple, Setting], dataset: str, algorithm: str) -> tuple | None:
@@ -100,8 +112,10 @@ def paper_choice(settings: dict[tuple, Setting], dataset: str, algorithm: str) -
 
 def strict_choice(settings: dict[tuple, Setting], dataset: str, algorithm: str, args: Args) -> tuple | None:
     """The strict protocol: one fixed H and the default g_eval for every dataset."""
-    horizon = args.dwm_horizon if algorithm in DWM else args.onestep_horizon if algorithm in ONESTEP else None
-    rtg = default_rtg(dataset) if algorithm in DWM else None
+    horizon = (
+        args.onestep_horizon if algorithm in ONESTEP else args.dwm_horizon if algorithm in SEQUENCE_MODELS else None
+    )
+    rtg = default_rtg(dataset, algorithm) if algorithm in DWM + TRANSFORMER else None
     key = (dataset, algorithm, horizon, rtg)
     return key if key in settings else None
 
@@ -135,7 +149,7 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
             else:
                 row += ["", ""]
             if any(d in PAPER_SCORES for d in datasets):
-                paper = PAPER_SCORES.get(dataset)
+                paper = PAPER_SCORES.get(dataset) if algorithm in PAPER_COLUMNS else None
                 row.append(f"{100 * paper[PAPER_COLUMNS.index(algorithm)]:.1f}" if paper else "")
         rows.append(row)
     average = ["average"]
@@ -147,7 +161,11 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
         average.append(f"{np.mean(strict):.1f} / {np.mean(last):.1f}" if len(strict) == len(datasets) else "")
         average.append("")
         if any(d in PAPER_SCORES for d in datasets):
-            known = [PAPER_SCORES[d][PAPER_COLUMNS.index(algorithm)] for d in datasets if d in PAPER_SCORES]
+            known = [
+                PAPER_SCORES[d][PAPER_COLUMNS.index(algorithm)]
+                for d in datasets
+                if d in PAPER_SCORES and algorithm in PAPER_COLUMNS
+            ]
             average.append(f"{100 * np.mean(known):.1f}" if len(known) == len(datasets) else "")
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows + [average]])
@@ -158,7 +176,7 @@ def plot_against(settings: dict[tuple, Setting], datasets: list[str], index: int
     figure, axis = plt.subplots(figsize=(7, 4))
     drawn = False
     for dataset in datasets:
-        for algorithm in DWM + ONESTEP:
+        for algorithm in SEQUENCE_MODELS:
             points = sorted(
                 (key[index], np.mean(s.final)) for key, s in settings.items() if key[:2] == (dataset, algorithm)
             )
@@ -176,12 +194,62 @@ def plot_against(settings: dict[tuple, Setting], datasets: list[str], index: int
     return drawn
 
 
+def load_studies(folder: Path) -> dict[str, list[dict]]:
+    """Per dataset, every model's per-step MSE curves found under the folder, with the windows they were taken on."""
+    curves: dict[str, list[dict]] = defaultdict(list)
+    for path in sorted([*folder.rglob("*.study.json"), *folder.rglob("*.prediction_error.json")]):
+        study = json.loads(path.read_text())
+        found = {"dwm": study} if "observation_mse" in study else study  # train_dwm.py's file is the DWM's alone
+        for model, name in STUDY_MODELS.items():
+            if model in found:
+                curve = {"model": name, "steps": study["steps"], "windows": study.get("window_starts"), "file": path}
+                curves[study["dataset"]].append(
+                    curve | {key: found[model][key] for key in ("observation_mse", "reward_mse")}
+                )
+    return curves
+
+
+def curve_label(curve: dict, curves: list[dict]) -> str:
+    """The model's name, and its file's where two files hold the same model."""
+    twins = sum(other["model"] == curve["model"] for other in curves)
+    return curve["model"] if twins == 1 else f"{curve['model']} ({curve['file'].name})"
+
+
+def prediction_error_section(dataset: str, curves: list[dict], path: Path) -> list[str]:
+    """The dataset's curves as a PNG (log axis) and a Markdown table, saying whether they share their windows."""
+    figure, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for axis, key, title in zip(axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")):
+        for curve in curves:
+            axis.plot(
+                curve["steps"][1:], curve[key][1:], marker="o", label=curve_label(curve, curves)
+            )  # step 1 is given
+        axis.set(xlabel="prediction step", ylabel=f"{title} (dataset units)", title=f"{title}, {dataset}", yscale="log")
+        axis.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    windows = {tuple(curve["windows"]) if curve["windows"] else None for curve in curves}
+    same = len(windows) == 1 and None not in windows
+    note = (
+        f"all on the same {len(next(iter(windows)))} held-out windows"
+        if same
+        else "not all on the same windows (the files differ in held-out episodes, T or --seed, or predate the check)"
+    )
+    steps = curves[0]["steps"]
+    lines = [f"### Per-step prediction error, {dataset}\n", f"Observation MSE per step, {note}.\n"]
+    lines += ["| model | " + " | ".join(map(str, steps)) + " |", "|" + " --- |" * (len(steps) + 1)]
+    lines += [
+        f"| {curve_label(c, curves)} | " + " | ".join(f"{x:.3g}" for x in c["observation_mse"]) + " |" for c in curves
+    ]
+    return lines + ["", f"![per-step prediction error, {dataset}]({path.name})\n"]
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     folder = Path(args.folder)
-    settings = load_runs(folder)
-    if not settings:
-        sys.exit(f"error: no complete results.json under {folder}; run benchmarks/sweep.py first")
+    settings, studies = load_runs(folder), load_studies(folder)
+    if not settings and not studies:
+        sys.exit(f"error: no complete results.json or study under {folder}; run benchmarks/sweep.py first")
     datasets = sorted({key[0] for key in settings})
     runs = sum(len(s.final) for s in settings.values())
     present = {key[1] for key in settings}
@@ -189,7 +257,7 @@ if __name__ == "__main__":
         f"# Results of {folder}\n",
         f"{runs} complete runs, {len(settings)} settings, {len(datasets)} datasets. D4RL normalized scores (0-100),",
         "mean ± std over seeds. The paper's protocol takes per dataset the (H, g_eval) with the best mean final score;",
-        f"the strict one takes H = {args.dwm_horizon} (DWM), H = {args.onestep_horizon} (one-step) and the default",
+        f"the strict one takes H = {args.dwm_horizon} (DWM, Transformer), H = {args.onestep_horizon} (one-step) and the default",
         "g_eval everywhere. The mean target is the strict setting's mean TD target over the run.\n",
     ]
     onestep_vs_dwm = tuple(a for a in ONESTEP + DWM if a in present)
@@ -198,12 +266,20 @@ if __name__ == "__main__":
     pairs = tuple(a for dwm in MODEL_FREE_TWIN for a in (MODEL_FREE_TWIN[dwm], dwm) if a in present)
     if pairs:
         parts += ["## DWM against its model-free counterparts\n", table(settings, datasets, pairs, args), ""]
+    transformer_vs_dwm = tuple(a for a in TRANSFORMER + DWM if a in present)
+    if any(a in present for a in TRANSFORMER):
+        parts += ["## DWM against the Transformer world model\n", table(settings, datasets, transformer_vs_dwm, args)]
+        parts += [""]
     for index, label, name in (
         (2, "simulation horizon H", "return_vs_horizon.png"),
         (3, "g_eval", "return_vs_rtg.png"),
     ):
         if plot_against(settings, datasets, index, label, folder / name):
             parts += [f"![score against {label}]({name})\n"]
+    if studies:
+        parts += ["## The world models' prediction error\n"]
+    for dataset, curves in sorted(studies.items()):
+        parts += prediction_error_section(dataset, curves, folder / f"prediction_error_{dataset}.png")
     report = folder / "report.md"
     report.write_text("\n".join(parts))
     print(f"wrote {report} ({runs} runs)")

@@ -1,8 +1,9 @@
 """The paper's experiments as one command: a grid of the scripts' real command lines, run as Ray tasks.
 
 A grid has two stages. First the world models, one task per dataset: the DWM (`train_dwm.py`) and the
-one-step model (`onestep_mve.py --model-only`). Then the RL runs, each a task that waits for its dataset's model
-(a Ray object ref): DWM-TD3BC / -IQL / -PQL, OneStep-TD3BC / -IQL / -PQL and the model-free TD3+BC and IQL.
+one-step model (`onestep_mve.py --model-only`) and the Transformer (`transformer_mve.py --model-only`). Then the RL
+runs, each a task that waits for its dataset's model (a Ray object ref): DWM-TD3BC / -IQL / -PQL, OneStep-TD3BC /
+-IQL / -PQL, T-TD3BC / -IQL and the model-free TD3+BC and IQL.
 Every run writes into `{output-dir}/{dataset}/{method}/{setting}/seed{seed}/`. A run whose results.json covers
 all its iterations is skipped, so an interrupted sweep continues where it stopped. A failed run is reported
 with the tail of its log and does not stop the others.
@@ -60,24 +61,30 @@ class Grid:
     rtgs: dict[str, tuple[float | None, ...]]  # per dataset; None takes the script's default
     onestep_algorithms: tuple[str, ...]  # OneStep-* with MVE
     onestep_horizons: tuple[int, ...]
+    transformer_algorithms: tuple[str, ...]  # T-* with Diffusion-MVE from the Transformer (the paper's ablation)
+    transformer_horizons: tuple[int, ...]
     model_free: tuple[str, ...]  # of td3bc, iql: the scripts with --world-model none
     seeds: tuple[int, ...]
     sequence_length: int  # T of the DWM
     dwm_flags: tuple[str, ...]  # train_dwm.py: its budget and preset
     onestep_model_iterations: int
+    transformer_flags: tuple[str, ...]  # transformer_mve.py's model: its budget and preset
     dwm_rl_iterations: int
     onestep_rl_iterations: int
+    transformer_rl_iterations: int
     model_free_iterations: int
     rl_flags: tuple[str, ...]  # every RL run: its evaluation
-    futures_per_pair: int  # the rollout cache of the DWM runs (0: sampled on the fly, as in the paper)
+    futures_per_pair: int  # the rollout cache of the DWM and Transformer runs (0: sampled on the fly, as in the paper)
 
 
 PAPER = Grid(  # the paper's protocol (App. D): 5 seeds, its budgets, H in {1, 3, 5, 7} and its RTG search
     datasets=D4RL_LOCOMOTION, dwm_algorithms=("td3bc", "iql", "pql"), dwm_horizons=(1, 3, 5, 7), rtgs=PAPER_RTGS,
-    onestep_algorithms=("td3bc", "iql", "pql"), onestep_horizons=(1, 2, 3, 4, 5), model_free=("td3bc", "iql"),
+    onestep_algorithms=("td3bc", "iql", "pql"), onestep_horizons=(1, 2, 3, 4, 5),
+    transformer_algorithms=("td3bc", "iql"), transformer_horizons=(1, 3, 5, 7), model_free=("td3bc", "iql"),
     seeds=(1, 2, 3, 4, 5), sequence_length=8, dwm_flags=("--num-iterations", "2000000"),
-    onestep_model_iterations=1_000_000, dwm_rl_iterations=500_000, onestep_rl_iterations=200_000,
-    model_free_iterations=1_000_000, rl_flags=(), futures_per_pair=0,
+    onestep_model_iterations=1_000_000, transformer_flags=(), dwm_rl_iterations=500_000,
+    onestep_rl_iterations=200_000, transformer_rl_iterations=500_000, model_free_iterations=1_000_000, rl_flags=(),
+    futures_per_pair=0,
 )  # fmt: skip
 GRIDS = {
     "paper": PAPER,
@@ -87,6 +94,7 @@ GRIDS = {
         dwm_algorithms=("td3bc", "iql"),
         dwm_horizons=(1, 3, 7, 15, 31),
         onestep_algorithms=(),
+        transformer_algorithms=(),
         model_free=(),
         sequence_length=32,
     ),
@@ -98,13 +106,26 @@ GRIDS = {
         rtgs={},
         onestep_algorithms=("td3bc", "iql"),
         onestep_horizons=(1, 3),
+        transformer_algorithms=("td3bc",),
+        transformer_horizons=(5,),
         model_free=("td3bc", "iql"),
         seeds=(1, 2, 3),
         sequence_length=8,
         dwm_flags=("--preset", "small", "--num-iterations", "5000"),
         onestep_model_iterations=20_000,
+        transformer_flags=(
+            "--preset",
+            "small",
+            "--model-iterations",
+            "5000",
+            "--model-batch-size",
+            "64",
+            "--warmup-steps",
+            "500",
+        ),
         dwm_rl_iterations=6_000,
         onestep_rl_iterations=6_000,
+        transformer_rl_iterations=6_000,
         model_free_iterations=6_000,
         rl_flags=("--eval-every", "2000"),
         futures_per_pair=4,
@@ -117,16 +138,31 @@ GRIDS = {
         rtgs={},
         onestep_algorithms=("iql",),
         onestep_horizons=(2,),
+        transformer_algorithms=("td3bc",),
+        transformer_horizons=(2,),
         model_free=("iql",),
         seeds=(1,),
         sequence_length=4,
         dwm_flags=("--preset", "small", "--num-iterations", "20", "--log-every", "10"),
         onestep_model_iterations=20,
+        transformer_flags=(
+            "--preset",
+            "small",
+            "--model-iterations",
+            "5",
+            "--model-batch-size",
+            "8",
+            "--warmup-steps",
+            "2",
+            "--log-every",
+            "5",
+        ),
         dwm_rl_iterations=20,
         onestep_rl_iterations=20,
+        transformer_rl_iterations=20,
         model_free_iterations=20,
         rl_flags=("--eval-every", "20", "--eval-episodes", "1", "--log-every", "10"),
-        futures_per_pair=1,
+        futures_per_pair=0,  # on the fly: 20 iterations need 2,560 futures, a cache all 20,000 pairs
     ),
 }
 
@@ -213,7 +249,17 @@ def submit(grid: Grid, args: Args) -> list:
         if grid.onestep_algorithms:
             log = str(onestep.with_suffix(".log"))
             onestep_ref = task.remote(f"{dataset} one-step model", onestep_command, log, onestep.exists(), threads)
-        refs += [dwm_ref] + ([onestep_ref] if onestep_ref else [])
+        transformer = models / f"transformer-T{grid.sequence_length}.pt"
+        transformer_command = [python, str(ROOT / "transformer_mve.py"), *data, "--model-only"]
+        transformer_command += ["--sequence-length", str(grid.sequence_length), *grid.transformer_flags]
+        transformer_command += ["--model-checkpoint", str(transformer)]
+        transformer_ref = None
+        if grid.transformer_algorithms:
+            log = str(transformer.with_suffix(".log"))
+            transformer_ref = task.remote(
+                f"{dataset} Transformer", transformer_command, log, transformer.exists(), threads
+            )
+        refs += [ref for ref in (dwm_ref, onestep_ref, transformer_ref) if ref]
 
         runs = []  # (method, setting, command, model ref or None)
         for algorithm in grid.dwm_algorithms:
@@ -231,6 +277,13 @@ def submit(grid: Grid, args: Args) -> list:
                 command += ["--model-checkpoint", str(onestep)]
                 runs.append(
                     (f"OneStep-{algorithm.upper()}", f"H{horizon}", command, grid.onestep_rl_iterations, onestep_ref)
+                )
+        for algorithm in grid.transformer_algorithms:
+            for horizon in grid.transformer_horizons:
+                command = [python, str(ROOT / "transformer_mve.py"), "--algo", algorithm, "--horizon", str(horizon)]
+                command += ["--model-checkpoint", str(transformer), "--futures-per-pair", str(grid.futures_per_pair)]
+                runs.append(
+                    (f"T-{algorithm.upper()}", f"H{horizon}", command, grid.transformer_rl_iterations, transformer_ref)
                 )
         for algorithm in grid.model_free:
             command = [python, str(ROOT / f"dwm_{algorithm}.py"), "--world-model", "none"]

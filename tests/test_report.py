@@ -45,4 +45,31 @@ def test_both_protocols_and_the_paper_column_on_hand_computed_numbers(tmp_path):
 
 def test_an_empty_folder_is_a_one_line_error(tmp_path):
     result = run_script("benchmarks/report.py", tmp_path)
-    assert result.returncode == 1 and result.stderr.startswith("error: no complete results.json under")
+    assert result.returncode == 1 and result.stderr.startswith("error: no complete results.json or study under")
+
+
+def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
+    write_run(tmp_path, "DWM-TD3BC", 1, [40, 50, 60], 100.0)
+    write_run(tmp_path, "T-TD3BC", 1, [10, 20, 30], 80.0, rtg=9.0)  # DT's 3600 over hopper's scale 400
+    write_run(tmp_path, "T-TD3BC", 2, [30, 40, 50], 120.0, rtg=9.0)
+    studies = tmp_path / "models"
+    studies.mkdir()
+    steps, windows = [1, 2, 3], [5, 17, 40]
+    curve = {"observation_mse": [0.0, 0.1, 0.2], "reward_mse": [0.01, 0.02, 0.03]}
+    onestep = {"dataset": "hopper-medium-v2", "steps": steps, "window_starts": windows, "one_step": curve, "dwm": curve}
+    transformer = {"dataset": "hopper-medium-v2", "steps": steps, "window_starts": windows}
+    transformer["transformer"] = {"observation_mse": [0.0, 0.3, 0.9], "reward_mse": [0.01, 0.02, 0.03]}
+    (studies / "onestep.study.json").write_text(json.dumps(onestep))
+    (studies / "transformer.study.json").write_text(json.dumps(transformer))
+    result = run_script("benchmarks/report.py", tmp_path)
+    assert result.returncode == 0, result.stderr
+    report = (tmp_path / "report.md").read_text()
+    section = report.split("## DWM against the Transformer world model")[1].split("##")[0]
+    (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    # T-TD3BC at H = 5 and g_eval 9.0: final 30, 50; last three 20, 40; mean target 100; the paper's 0.58
+    assert cells[1:5] == ["40.0 ± 10.0 (H 5)", "40.0 ± 10.0 / 30.0 ± 10.0", "100.0", "58.0"]
+    assert cells[5:9] == ["60.0 ± 0.0 (H 5)", "60.0 ± 0.0 / 50.0 ± 0.0", "100.0", "65.0"]
+    assert "all on the same 3 held-out windows" in report
+    assert "| Transformer | 0 | 0.3 | 0.9 |" in report and "| one-step model | 0 | 0.1 | 0.2 |" in report
+    assert (tmp_path / "prediction_error_hopper-medium-v2.png").read_bytes()[:4] == b"\x89PNG"
