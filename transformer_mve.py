@@ -492,6 +492,12 @@ class TransformerWorldModel(nn.Module):
     def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
         return states * self.state_std + self.state_mean
 
+    def normalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        return (rewards - self.reward_mean) / self.reward_std
+
+    def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        return rewards * self.reward_std + self.reward_mean
+
     def forward(self, rtg, states, first_action, rewards, terminated):
         """Predictions at every step's action token, each from the tokens up to it alone (a causal mask).
 
@@ -526,15 +532,15 @@ def world_model_loss(model: TransformerWorldModel, window: dict[str, torch.Tenso
     "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the window's last step has
     no next state, so it trains the reward and the flag alone.
     """
-    states = model.normalize_states(window["states"])
-    rewards = (window["rewards"] - model.reward_mean) / model.reward_std
+    states, rewards = model.normalize_states(window["states"]), model.normalize_rewards(window["rewards"])
     terminated = window["terminated"].float()
     mean, log_std, logit = model(window["rtg"], states, window["actions"][:, 0], rewards, terminated)
-    target = torch.cat([states[:, 1:] - states[:, :-1], rewards[:, :-1, None]], dim=-1)  # steps 0..T-2
-    nll = 0.5 * ((target - mean[:, :-1]) / log_std[:, :-1].exp()).pow(2) + log_std[:, :-1]
-    last = 0.5 * ((rewards[:, -1] - mean[:, -1, -1]) / log_std[:, -1, -1].exp()).pow(2) + log_std[:, -1, -1]
-    reward_and_state = (nll.sum() + last.sum()) / (nll.numel() + last.numel())
-    return reward_and_state + F.binary_cross_entropy_with_logits(logit, terminated)
+    next_states = torch.cat([states[:, 1:], states[:, -1:]], dim=1)  # the last step's is unknown, masked below
+    target = torch.cat([next_states - states, rewards[..., None]], dim=-1)  # (batch, T, obs_dim + 1)
+    known = torch.ones_like(target)
+    known[:, -1, :-1] = 0
+    nll = (0.5 * ((target - mean) / log_std.exp()).pow(2) + log_std) * known  # -log N, up to a constant
+    return nll.sum() / known.sum() + F.binary_cross_entropy_with_logits(logit, terminated)
 
 
 def next_rtg(rtg: torch.Tensor, reward: torch.Tensor, rtg_scale: float) -> torch.Tensor:
@@ -565,11 +571,10 @@ def sample_futures(
         rewards.append(sample[:, -1])
         ended = (logit[:, h] > 0).float()
         terminated.append(torch.maximum(terminated[-1], ended) if terminated else ended)  # terminal stays terminal
-        reward = sample[:, -1] * model.reward_std + model.reward_mean
-        rtgs.append(next_rtg(rtgs[-1], reward, model.config["rtg_scale"]))
+        rtgs.append(next_rtg(rtgs[-1], model.unnormalize_rewards(sample[:, -1]), model.config["rtg_scale"]))
     return Futures(
         torch.cat([states[:, None], model.unnormalize_states(torch.stack(future[1:], 1))], 1),
-        torch.stack(rewards, 1) * model.reward_std + model.reward_mean,
+        model.unnormalize_rewards(torch.stack(rewards, 1)),
         torch.stack(terminated, 1).bool(),
     )
 
