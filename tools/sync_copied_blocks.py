@@ -12,7 +12,15 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("train_dwm.py", "dwm_td3bc.py")  # where each block is edited; the first one holding it wins
-SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_mve.py", "transformer_mve.py")
+SCRIPTS = (
+    "train_dwm.py",
+    "dwm_td3bc.py",
+    "dwm_iql.py",
+    "dwm_pql.py",
+    "onestep_mve.py",
+    "transformer_mve.py",
+    "decision_diffuser.py",
+)
 BLOCK = re.compile(
     r"(# --- copied block: ([\w-]+) \(keep identical in every script\) ---\n)(.*?)(# --- end copied block ---)",
     re.DOTALL,

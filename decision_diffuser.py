@@ -1,0 +1,1009 @@
+"""Decision Diffuser (DD), the paper's diffusion-planning baseline: plan a state sequence, act by inverse dynamics.
+
+A return-conditioned diffusion model over T = 32 future states s_t, ..., s_{t+T-1} given s_t, and an inverse
+dynamics model a_t = f(s_t, s_hat_{t+1}); at every environment step DD samples a whole plan and takes its first
+action (Ajay et al. 2023, as the paper configures it in App. D, "MF algorithms"; compared in Sec. 5, the table of
+DWM-TD3BC against DD). It needs the diffusion model at inference time, which is the cost the paper measures.
+
+    python decision_diffuser.py --env walker2d-medium-v2
+    python decision_diffuser.py --dataset-path data/walker2d-medium-local.hdf5 --eval-env Walker2d-v4 --preset small
+
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
+Reading map: the `# --- copied block` sections (data loading, the DWM's U-Net and sampler, run utilities, the
+training windows, the evaluation; identical in every script) can be skipped on a first read. DD starts at
+`# ALGO LOGIC: Decision Diffuser`: `DecisionDiffuser` puts the DWM's `TemporalUnet` over state sequences and is
+sampled by the DWM's own `denoise`; `Planner` replans at every step; the training loop is in `__main__`.
+"""
+
+import copy
+import importlib.util
+import itertools
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, NamedTuple
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+from torch import nn
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    # --- experiment ---
+    exp_name: str = "decision_diffuser"
+    """name of this experiment (part of the run directory's name)"""
+    seed: int = 1
+    """seed of the experiment"""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """where to train: `auto` takes CUDA when it is available"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project_name: str = "dwm"
+    """the wandb project name"""
+    output_dir: str = "runs"
+    """root folder of run directories"""
+
+    # --- data ---
+    env: str = "hopper-medium-v2"
+    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    dataset_path: str | None = None
+    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    data_dir: str = "~/.d4rl/datasets"
+    """where D4RL files are found or downloaded to (D4RL's own cache)"""
+    eval_env: str | None = None
+    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
+
+    # --- the diffusion model (paper App. D, "MF algorithms"; the rest as train_dwm.py, App. A) ---
+    sequence_length: int = 32
+    """T, length of the planned state sequence (the paper's DD value)"""
+    diffusion_steps: int = 5
+    """K, diffusion steps of training (the paper's DD value)"""
+    preset: Literal["paper", "small"] = "paper"
+    """the U-Net, prediction target and state normalizer of train_dwm.py's preset of that name: `paper` (dim 128,
+    multipliers 1,4,8, noise prediction, CDF states), `small` (dim 32, multipliers 1,2,4, x0, standardized states)"""
+    p_uncond: float = 0.25
+    """probability of the null return condition in training, for classifier-free guidance (as the DWM)"""
+    gamma: float = 0.99
+    """discount of the return-to-go (as the DWM)"""
+    batch_size: int = 64
+    """windows per training batch (as the DWM)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate of the U-Net and the inverse dynamics model (as the DWM)"""
+    num_iterations: int = 2_000_000
+    """training iterations of the diffusion model and the inverse dynamics model, together (the paper's value)"""
+    ema_every: int = 10
+    """update the EMA weights every this many iterations (as the DWM)"""
+    ema_decay: float = 0.995
+    """EMA decay (as the DWM)"""
+    ema_start: int = 2_000
+    """the EMA copies the weights until this iteration (Decision Diffuser's step_start_ema)"""
+
+    # --- acting: a plan at every step (paper App. D) ---
+    rtg: float | None = None
+    """g_eval, the return the plans are conditioned on (None: the DWM scripts' default, the middle of the paper's
+    searched range, which the paper searches for DD too)"""
+    guidance: float = 1.2
+    """classifier-free guidance weight omega (Decision Diffuser's 1.2)"""
+    sampling_steps: int = 3
+    """N, stride-sampling steps of each plan (the paper's value for DD, as for the DWM)"""
+    temperature: float = 0.5
+    """noise temperature alpha of sampling (as the DWM)"""
+
+    # --- evaluation and logging ---
+    eval_every: int = 200_000
+    """evaluate the planner every this many iterations"""
+    eval_episodes: int = 10
+    """episodes per evaluation (the paper's value)"""
+    log_every: int = 1_000
+    """print progress and log scalars every this many iterations"""
+
+
+# The range of every numeric flag, checked before any work (`check_args`).
+ARG_INTERVALS = {
+    "sequence_length": "[2, inf)", "diffusion_steps": "[1, inf)", "p_uncond": "[0, 1]", "gamma": "[0, 1]",
+    "batch_size": "[1, inf)", "learning_rate": "(0, inf)", "num_iterations": "[1, inf)", "ema_every": "[1, inf)",
+    "ema_decay": "[0, 1]", "ema_start": "[0, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)",
+    "sampling_steps": "[1, inf)", "temperature": "[0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
+    "log_every": "[1, inf)",
+}  # fmt: skip
+
+
+# --- copied block: d4rl-data (keep identical in every script) ---
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
+# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
+}
+D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
+D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+class Dataset(NamedTuple):
+    name: str  # D4RL name, or the file's stem for --dataset-path
+    task: str  # hopper, walker2d or halfcheetah
+    eval_env: str
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    rewards: np.ndarray  # (N,) float32
+    next_observations: np.ndarray  # (N, obs_dim) float32
+    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
+    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+
+
+def download_d4rl(name: str, path: Path) -> None:
+    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
+    url = D4RL_URL.format(file=path.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    print(f"downloading {url} to {path}")
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    try:
+        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
+            total, done = int(response.headers.get("Content-Length", 0)), 0
+            while chunk := response.read(1 << 20):
+                out.write(chunk)
+                done += len(chunk)
+                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+        print()
+        os.replace(tmp, path)
+    except (urllib.error.URLError, OSError) as error:
+        Path(tmp).unlink(missing_ok=True)
+        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+
+
+def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
+    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+    if dataset_path is None:
+        if env not in D4RL_NAMES:
+            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
+        name, task = env, env.split("-")[0]
+        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        if not path.exists():
+            download_d4rl(env, path)
+    else:
+        name, path = Path(dataset_path).stem, Path(dataset_path)
+        if not path.exists():
+            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
+        task = env.split("-")[0]
+    if eval_env is not None:
+        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
+        if not task:
+            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
+    if task not in TASKS:
+        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
+    eval_env = eval_env or TASKS[task]["eval_env"]
+    try:
+        with h5py.File(path, "r") as file:
+            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
+            if missing:
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
+            arrays = {key: file[key][()] for key in D4RL_KEYS}
+    except OSError as error:
+        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    for key, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
+        rank = 2 if key in ("observations", "actions", "next_observations") else 1
+        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
+            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
+            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        arrays[key] = array if rank == 2 else array.reshape(-1)
+    n = len(arrays["observations"])
+    if n == 0:
+        sys.exit(f"error: {path} holds no transitions")
+    for key, array in arrays.items():
+        if len(array) != n:
+            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    for key in ("terminals", "timeouts"):
+        if not np.isin(arrays[key], (0, 1)).all():
+            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
+    if arrays["observations"].shape != arrays["next_observations"].shape:
+        sys.exit(f"error: {path}: next_observations and observations have different shapes")
+    probe = gym.make(eval_env)
+    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+    probe.close()
+    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
+    if env_dims != data_dims:
+        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
+    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
+    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
+    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
+    return Dataset(
+        name=name,
+        task=task,
+        eval_env=eval_env,
+        observations=arrays["observations"].astype(np.float32),
+        actions=arrays["actions"].astype(np.float32),
+        rewards=arrays["rewards"].astype(np.float32),
+        next_observations=arrays["next_observations"].astype(np.float32),
+        terminals=arrays["terminals"].astype(bool),
+        episode_ends=ends,
+    )
+
+
+def normalized_score(task: str, episode_return: float) -> float:
+    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
+    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+
+
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-network (keep identical in every script) ---
+def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
+    """alpha_bar_k for k = 0..K of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas clipped at 0.999."""
+    k = torch.arange(diffusion_steps + 1, dtype=torch.float64)
+    f = torch.cos((k / diffusion_steps + s) / (1 + s) * math.pi / 2) ** 2
+    betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
+    return torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1 - betas, 0)])
+
+
+def interpolate(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
+    """Piecewise-linear interpolation per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
+    xt = x.T.contiguous()  # (D, N)
+    i = torch.searchsorted(xp, xt).clamp(1, xp.shape[1] - 1)
+    x0, x1, f0, f1 = xp.gather(1, i - 1), xp.gather(1, i), fp.gather(1, i - 1), fp.gather(1, i)
+    step = torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))
+    weight = ((xt - x0) / step).clamp(0, 1)
+    return (f0 + weight * (f1 - f0)).T
+
+
+class SinusoidalEmbedding(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, k: torch.Tensor) -> torch.Tensor:
+        frequencies = torch.exp(-math.log(10000) * torch.arange(self.dim // 2, device=k.device) / (self.dim // 2 - 1))
+        angles = k.float()[:, None] * frequencies[None]
+        return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+class ConvBlock(nn.Module):
+    """Temporal convolution, GroupNorm, Mish (Diffuser's Conv1dBlock)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5):
+        super().__init__()
+        self.conv = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
+        self.norm = nn.GroupNorm(8, out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.mish(self.norm(self.conv(x)))
+
+
+class ResidualBlock(nn.Module):
+    """Two temporal convolutions with the condition embedding added between them (paper App. A)."""
+
+    def __init__(self, in_channels: int, out_channels: int, embed_dim: int):
+        super().__init__()
+        self.block1 = ConvBlock(in_channels, out_channels)
+        self.block2 = ConvBlock(out_channels, out_channels)
+        self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, out_channels))
+        self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+
+    def forward(self, x: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x) + self.embed(embedding)[:, :, None]
+        return self.block2(h) + self.skip(x)
+
+
+class TemporalUnet(nn.Module):
+    """Noise predictor eps_theta(x_k, k, g, a_t): temporal U-Net of Diffuser / Decision Diffuser (paper App. A).
+
+    The diffusion step goes through a sinusoidal embedding and a 2-layer MLP, the RTG and the initial action
+    through 3-layer MLPs; the three embeddings are concatenated. The null condition of classifier-free
+    guidance zeroes the RTG embedding (as Decision Diffuser does); s_t and a_t are always given.
+    """
+
+    def __init__(self, transition_dim: int, act_dim: int, dim: int, dim_mults: tuple[int, ...]):
+        super().__init__()
+        self.step_mlp = nn.Sequential(
+            SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        self.rtg_mlp = nn.Sequential(
+            nn.Linear(1, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        self.action_mlp = nn.Sequential(
+            nn.Linear(act_dim, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+        )
+        embed_dim = 3 * dim
+        channels = [transition_dim] + [dim * m for m in dim_mults]
+        levels = list(itertools.pairwise(channels))
+        self.downs = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(levels):
+            last = i == len(levels) - 1
+            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
+            self.downs.append(
+                nn.ModuleList([ResidualBlock(c_in, c_out, embed_dim), ResidualBlock(c_out, c_out, embed_dim), resample])
+            )
+        self.mids = nn.ModuleList([ResidualBlock(channels[-1], channels[-1], embed_dim) for _ in range(2)])
+        self.ups = nn.ModuleList()
+        for c_in, c_out in reversed(levels[1:]):
+            upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
+            self.ups.append(
+                nn.ModuleList(
+                    [ResidualBlock(2 * c_out, c_in, embed_dim), ResidualBlock(c_in, c_in, embed_dim), upsample]
+                )
+            )
+        self.final = nn.Sequential(ConvBlock(dim, dim), nn.Conv1d(dim, transition_dim, 1))
+
+    def forward(self, x: torch.Tensor, k: torch.Tensor, rtg: torch.Tensor, action: torch.Tensor, use_rtg: torch.Tensor):
+        # x: (batch, T, transition_dim); k: (batch,); rtg: (batch, 1); action: (batch, act_dim); use_rtg: (batch, 1)
+        embedding = torch.cat([self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], dim=-1)
+        h, skips = x.transpose(1, 2), []  # (batch, channels, T)
+        for block1, block2, downsample in self.downs:
+            h = block2(block1(h, embedding), embedding)
+            skips.append(h)
+            h = downsample(h)
+        for block in self.mids:
+            h = block(h, embedding)
+        for block1, block2, upsample in self.ups:
+            h = torch.cat([h, skips.pop()], dim=1)
+            h = upsample(block2(block1(h, embedding), embedding))
+        return self.final(h).transpose(1, 2)
+
+
+class DiffusionWorldModel(nn.Module):
+    """U-Net, noise schedule and data normalizers in one module (so `.to(device)` moves all).
+
+    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
+    a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
+    In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
+    d is -1 or 1. The U-Net's output is read as the noise, as x0 or as v (config["prediction"]).
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.transition_dim = obs_dim + act_dim + 2
+        self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
+        self.unet = TemporalUnet(self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
+        self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
+        # Entries given at sampling (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
+        known = torch.zeros(horizon, self.transition_dim, dtype=torch.bool)
+        known[0, : obs_dim + act_dim] = True
+        known[1:, obs_dim : obs_dim + act_dim] = True
+        self.register_buffer("known", known)
+        num_quantiles = config["num_quantiles"]
+        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
+        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        self.register_buffer("state_mean", torch.zeros(obs_dim))
+        self.register_buffer("state_std", torch.ones(obs_dim))
+        self.register_buffer("reward_range", torch.zeros(2))
+        # The range of the training windows in the model's space, per entry: x0 estimates are clipped to it.
+        self.register_buffer("x0_low", -torch.ones(self.transition_dim))
+        self.register_buffer("x0_high", torch.ones(self.transition_dim))
+
+    # State CDF normalization (decision from SynthER) or standardization; reward min-max normalization.
+    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        if self.state_normalizer == "gaussian":
+            return (states - self.state_mean) / self.state_std
+        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
+            states.shape
+        )
+
+    def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        if self.state_normalizer == "gaussian":
+            return states * self.state_std + self.state_mean
+        return interpolate(states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles).reshape(
+            states.shape
+        )
+
+    def normalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        low, high = self.reward_range
+        return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
+
+    def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        low, high = self.reward_range
+        return (rewards + 1) / 2 * (high - low) + low
+
+    def known_values(self, normalized_states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0, zeros
+        elsewhere (future actions are never shown). Training and sampling both inpaint these (mask: `known`)."""
+        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.transition_dim)
+        values[:, 0, : self.obs_dim] = normalized_states
+        values[:, 0, self.obs_dim : self.obs_dim + self.act_dim] = actions
+        return values
+
+    def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
+        return torch.where(self.known, known_values, x)
+
+    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+        """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise (paper Eq. 1: noise)."""
+        if self.prediction == "epsilon":
+            return noise
+        if self.prediction == "x0":
+            return x0
+        return alpha_bar.sqrt() * noise - (1 - alpha_bar).sqrt() * x0  # v
+
+    def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+        """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
+        clip_denoised). Each reading is affine in the output, so guidance mixes outputs of any kind alike."""
+        if self.prediction == "epsilon":
+            x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
+        elif self.prediction == "x0":
+            x0 = output
+        else:
+            x0 = alpha_bar.sqrt() * x_k - (1 - alpha_bar).sqrt() * output
+        return x0.clamp(self.x0_low, self.x0_high)
+
+
+def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
+    """Load the EMA DWM that train_dwm.py wrote, refusing one made for another dataset or other dimensions."""
+    if not path.exists():
+        sys.exit(
+            f"error: no DWM checkpoint at {path}; make it with `python train_dwm.py --env {dataset.name}` (same --output-dir)"
+        )
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
+        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
+    if "optimizer" in checkpoint:
+        sys.exit(f"error: {path} is the training state of --resume, not the DWM; pass the .pt beside it")
+    if "prediction" not in config:
+        sys.exit(f"error: {path} was written before the future-action fix of train_dwm.py; retrain it")
+    if config["dataset"] != dataset.name:
+        sys.exit(
+            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
+        )
+    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    if (config["obs_dim"], config["act_dim"]) != dims:
+        sys.exit(
+            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}; retrain it"
+        )
+    model = DiffusionWorldModel(config).to(device)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval().requires_grad_(False)
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-sampler (keep identical in every script) ---
+class Futures(NamedTuple):
+    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}, dataset units
+    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}, dataset units
+    terminals: torch.Tensor  # (batch, T) bool: the episode has terminated at or before step t+h
+
+
+def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
+    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
+
+    Returns the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1).
+    """
+    steps = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
+    return list(zip(steps, steps[1:] + [0]))
+
+
+def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
+    """Mean and std of q(x_{k-1} | x_k, x0) over one (strided) step (paper App. A, Eq. A.1; Ho et al. eq. 7)."""
+    beta = 1 - alpha_bar / alpha_bar_prev
+    mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k) / (1 - alpha_bar)
+    return mean, (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
+
+
+@torch.no_grad()
+def denoise(
+    model: DiffusionWorldModel,
+    known_values: torch.Tensor,
+    actions: torch.Tensor,
+    rtg: torch.Tensor,
+    guidance: float,
+    sampling_steps: int,
+    temperature: float,
+) -> torch.Tensor:
+    """Guided reverse process with (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
+
+    One network call per step gives the conditional and the null-RTG predictions, batched together.
+    """
+    batch = len(known_values)
+    x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
+    actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
+    use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
+    for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
+        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]  # views: no copies
+        step = torch.full((2 * batch,), k, device=x.device)
+        conditional, null = model.unet(x.repeat(2, 1, 1), step, rtg2, actions2, use_rtg).chunk(2)
+        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, weight omega
+        x0 = model.estimate_x0(x, output, alpha_bar)
+        mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
+        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
+    return x
+
+
+def sample_futures(
+    model: DiffusionWorldModel,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    rtg: torch.Tensor,
+    guidance: float,
+    sampling_steps: int = 3,
+    temperature: float = 0.5,
+) -> Futures:
+    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
+
+    states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
+    the RTG scale. Returns dataset units.
+    """
+    known_values = model.known_values(model.normalize_states(states), actions)
+    x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
+    future_states = model.unnormalize_states(x[:, 1:, : model.obs_dim])
+    terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
+    return Futures(torch.cat([states[:, None], future_states], 1), model.unnormalize_rewards(x[..., -2]), terminated)
+
+
+# --- end copied block ---
+
+
+# --- copied block: run-utilities (keep identical in every script) ---
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+
+    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
+    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
+    experiment flags that every script has are checked here too.
+    """
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+        value = getattr(args, name)
+        if value is None:
+            continue
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        above = value > low or (interval[0] == "[" and value == low)
+        below = value < high or (interval[-1] == "]" and value == high)
+        if not (above and below and math.isfinite(value)):
+            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output_dir", "data_dir"):
+        folder = Path(getattr(args, flag)).expanduser().absolute()
+        existing = next(path for path in (folder, *folder.parents) if path.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK):
+            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
+    if args.track and not args.wandb_project_name:
+        sys.exit("error: --wandb-project-name must not be empty with --track")
+
+
+def resolve_device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def save_atomically(payload: dict, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_json_atomically(payload: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(handle, "w") as out:
+        json.dump(payload, out, indent=2)
+    os.replace(tmp, path)
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-windows (keep identical in every script) ---
+class Windows(NamedTuple):
+    """Length-T training windows of a dataset, as rows of a padded step table."""
+
+    starts: np.ndarray  # (num_windows,) first row of each window in the tables below
+    episodes: np.ndarray  # (num_windows,) episode index of each window
+    inside: np.ndarray  # (num_windows,) bool: all T steps are real (no padding after a terminal)
+    real: np.ndarray  # (rows,) bool: the row is a step of the data, not absorbing padding
+    states: np.ndarray  # (rows, obs_dim)
+    actions: np.ndarray  # (rows, act_dim)
+    rewards: np.ndarray  # (rows,)
+    terminated: np.ndarray  # (rows,) bool
+    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the RTG scale
+
+
+def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
+    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
+
+    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
+    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
+    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
+    windows that fit inside them are used.
+    """
+    rtg_scale = TASKS[dataset.task]["rtg_scale"]
+    starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
+    for episode, end in enumerate(dataset.episode_ends):
+        length = end - begin
+        terminal = bool(dataset.terminals[end - 1])
+        pad = horizon - 1 if terminal else 0
+        states = np.concatenate(
+            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+        )
+        rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
+        terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
+        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        rtg = np.zeros(length + pad, np.float64)
+        running = 0.0
+        for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
+            running = dataset.rewards[begin + t] + gamma * running
+            rtg[t] = running
+        count = length if terminal else max(length - horizon + 1, 0)
+        starts.append(row + np.arange(count))
+        episodes.append(np.full(count, episode))
+        inside.append(np.arange(count) + horizon <= length)
+        real = np.arange(length + pad) < length
+        tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
+        row += length + pad
+        begin = end
+    columns = [np.concatenate(column) for column in zip(*tables)]
+    return Windows(
+        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), *columns[:5],
+        columns[5].astype(np.float32),
+    )  # fmt: skip
+
+
+def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
+    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
+    count = round(fraction * num_episodes) if num_episodes > 1 else 0
+    return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
+
+
+# --- end copied block ---
+
+
+# ALGO LOGIC: Decision Diffuser (paper App. D, "MF algorithms") starts here; the copied blocks are infrastructure.
+
+# U-Net dim and multipliers, prediction target and state normalizer: train_dwm.py's presets, so that DD and the
+# DWM it is compared with have the same network (the paper gives DD no other).
+PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
+# The evaluation RTG by default, as the DWM scripts take it: the middle of the paper's searched range (App. D).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
+INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT = 1024, 0.1  # paper App. D: 3-layer MLP, 1024 ReLU units, 0.1
+
+
+class DecisionDiffuser(nn.Module):
+    """p(s_{t+1}, ..., s_{t+T-1} | s_t, g) with the DWM's U-Net over states alone, and the inverse dynamics model.
+
+    A plan x is (batch, T, obs_dim) in the model's space (states CDF-normalized to [-1, 1] or standardized, as the
+    DWM's); s_t is inpainted at every denoising step (Decision Diffuser's conditioning). The U-Net's action input
+    gets a constant zero: DD conditions on s_t and the return only. The attributes `unet`, `alpha_bar`, `inpaint`
+    and `estimate_x0` are what the DWM's sampler (`denoise`) uses, so the same code samples both models.
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
+        self.unet = TemporalUnet(obs_dim, 1, config["dim"], tuple(config["dim_mults"]))
+        self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
+        known = torch.zeros(horizon, obs_dim, dtype=torch.bool)
+        known[0] = True  # s_t, the only given entry
+        self.register_buffer("known", known)
+        num_quantiles = config["num_quantiles"]
+        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
+        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        self.register_buffer("state_mean", torch.zeros(obs_dim))
+        self.register_buffer("state_std", torch.ones(obs_dim))
+        self.register_buffer("x0_low", -torch.ones(obs_dim))  # x0 estimates are clipped to the data's range
+        self.register_buffer("x0_high", torch.ones(obs_dim))
+        hidden = INVERSE_DYNAMICS_UNITS
+        self.inverse_dynamics = nn.Sequential(  # a_t = f(s_t, s_{t+1}), both in the model's space
+            nn.Linear(2 * obs_dim, hidden), nn.ReLU(), nn.Dropout(INVERSE_DYNAMICS_DROPOUT),
+            nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(INVERSE_DYNAMICS_DROPOUT), nn.Linear(hidden, act_dim),
+        )  # fmt: skip
+
+    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        if self.state_normalizer == "gaussian":
+            return (states - self.state_mean) / self.state_std
+        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
+            states.shape
+        )
+
+    def known_values(self, normalized_states: torch.Tensor) -> torch.Tensor:
+        """(batch, T, obs_dim): s_t at step 0, zeros elsewhere (the mask `known` keeps only step 0)."""
+        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.obs_dim)
+        values[:, 0] = normalized_states
+        return values
+
+    def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
+        return torch.where(self.known, known_values, x)
+
+    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        return noise if self.prediction == "epsilon" else x0
+
+    def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+        """x0 from the U-Net's output, clipped to the training states' range (Decision Diffuser's clip_denoised)."""
+        x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt() if self.prediction == "epsilon" else output
+        return x0.clamp(self.x0_low, self.x0_high)
+
+    def null_action(self, batch: int) -> torch.Tensor:
+        """The U-Net's action input: one constant zero per plan (DD is not conditioned on an action)."""
+        return self.alpha_bar.new_zeros(batch, 1)
+
+    def act(self, states: torch.Tensor, rtg: float, guidance: float, sampling_steps: int, temperature: float):
+        """Plan s_t..s_{t+T-1} from s_t (dataset units, (batch, obs_dim)) and return a_t = f(s_t, s_hat_{t+1})."""
+        normalized = self.normalize_states(states)
+        rtg_batch = torch.full((len(states),), rtg, device=states.device)
+        plan = denoise(
+            self, self.known_values(normalized), self.null_action(len(states)), rtg_batch, guidance, sampling_steps,
+            temperature,
+        )  # fmt: skip  # (batch, T, obs_dim)
+        return self.inverse_dynamics(torch.cat([normalized, plan[:, 1]], dim=-1)).clamp(-1, 1)
+
+
+def fit_normalizers(model: DecisionDiffuser, windows: Windows) -> torch.Tensor:
+    """Quantiles and mean / std of the data's real states (not the absorbing padding), and the range of the
+    training states in the model's space; returns the whole state table in that space, (rows, obs_dim)."""
+    states = windows.states[windows.real]
+    levels = np.linspace(0, 1, model.state_quantiles.shape[1])
+    model.state_quantiles.copy_(torch.as_tensor(np.quantile(states, levels, axis=0).T))
+    model.state_mean.copy_(torch.as_tensor(states.mean(0)))
+    model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
+    rows = model.normalize_states(torch.as_tensor(windows.states, device=model.state_mean.device))
+    model.x0_low.copy_(rows.min(0).values)
+    model.x0_high.copy_(rows.max(0).values)
+    return rows
+
+
+def diffusion_loss(model: DecisionDiffuser, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float) -> torch.Tensor:
+    """Denoising loss on state sequences with classifier-free guidance, s_t inpainted as sampling does (App. A)."""
+    batch = len(x0)
+    k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
+    alpha_bar = model.alpha_bar[k][:, None, None]
+    noise = torch.randn_like(x0)
+    x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, model.known_values(x0[:, 0]))
+    use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p_uncond)
+    output = model.unet(x_k, k, rtg[:, None], model.null_action(batch), use_rtg)
+    return ((output - model.regression_target(x0, noise)) ** 2)[:, ~model.known].mean()
+
+
+def inverse_dynamics_loss(model: DecisionDiffuser, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """MSE of a_t = f(s_t, s_{t+1}) on the first pair of each window, the pair DD asks it about when acting.
+
+    states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at a real step,
+    so its first pair is a transition of the data (after a terminal s_{t+1} is the terminal state itself).
+    Decision Diffuser fits every pair of the window; one pair costs about a tenth of the time on a CPU (README, decisions).
+    """
+    predicted = model.inverse_dynamics(torch.cat([states[:, 0], states[:, 1]], dim=-1))
+    return F.mse_loss(predicted, actions[:, 0])
+
+
+class Planner(nn.Module):
+    """The acting policy for `evaluate`: a fresh plan at every environment step (paper Sec. 5), its time recorded.
+
+    `evaluate` gives it observations normalized by (0, 1), i.e. in dataset units; DD normalizes them itself.
+    """
+
+    def __init__(self, model: DecisionDiffuser, rtg: float, args: Args):
+        super().__init__()
+        self.model, self.rtg, self.args = model, rtg, args
+        self.seconds: list[float] = []  # one entry per action (one plan for the whole batch of observations)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        start = time.perf_counter()
+        actions = self.model.act(obs, self.rtg, self.args.guidance, self.args.sampling_steps, self.args.temperature)
+        if actions.is_cuda:
+            torch.cuda.synchronize()
+        self.seconds.append(time.perf_counter() - start)
+        return actions
+
+
+def load_policy(path: Path, device: torch.device) -> tuple[DecisionDiffuser, dict]:
+    """The EMA model and the run's settings from a policy.pt that this script wrote."""
+    policy = torch.load(path, map_location=device, weights_only=True)
+    model = DecisionDiffuser(policy["config"]).to(device)
+    model.load_state_dict(policy["model"])
+    return model.eval().requires_grad_(False), policy
+
+
+# --- copied block: evaluation (keep identical in every script) ---
+def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
+    """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
+
+    Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
+    does after that no longer counts.
+    """
+    envs = gym.make_vec(eval_env, num_envs=episodes, vectorization_mode="sync")
+    obs, _ = envs.reset(seed=seed)
+    returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
+    while not done.all():
+        with torch.no_grad():
+            obs_tensor = (torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device) - obs_mean) / obs_std
+            actions = actor(obs_tensor).cpu().numpy()
+        obs, rewards, terminations, truncations, _ = envs.step(actions)
+        returns += np.where(done, 0.0, rewards)
+        done |= terminations | truncations
+    envs.close()
+    return returns
+
+
+# --- end copied block ---
+
+
+def evaluate_planner(planner: Planner, eval_env: str, episodes: int, seed: int) -> tuple[np.ndarray, list, list]:
+    """Returns, inference seconds per episode and per action, one episode at a time (as an agent acts).
+
+    Episode i is `evaluate`'s episode i (reset with seed + i); alone, each plan is one sample, as in the paper's
+    inference-time measurement, rather than one batched over the evaluation's episodes.
+    """
+    device = planner.model.alpha_bar.device
+    zero, one = torch.zeros(planner.model.obs_dim, device=device), torch.ones(planner.model.obs_dim, device=device)
+    returns, per_episode, per_action = [], [], []
+    for episode in range(episodes):
+        planner.seconds = []
+        returns.append(evaluate(planner, eval_env, 1, seed + episode, zero, one)[0])
+        per_episode.append(sum(planner.seconds))
+        per_action += planner.seconds
+    return np.array(returns), per_episode, per_action
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args, ARG_INTERVALS)
+    resolutions = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often, then doubles it
+    if args.sequence_length % resolutions:
+        sys.exit(f"error: --sequence-length must be a multiple of {resolutions} for the {args.preset} U-Net")
+    if args.sampling_steps > args.diffusion_steps:
+        sys.exit(f"error: --sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
+    device = resolve_device(args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    windows = build_windows(dataset, args.sequence_length, args.gamma)
+    if len(windows.starts) == 0:
+        sys.exit(
+            f"error: {dataset.name} has no window of {args.sequence_length} steps to train on (an episode cut by a "
+            "timeout must be at least T long); lower --sequence-length"
+        )
+    dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
+    config = {
+        "dataset": dataset.name, "task": dataset.task, "eval_env": dataset.eval_env,
+        "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
+        "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps, "dim": dim,
+        "dim_mults": list(dim_mults), "prediction": prediction, "state_normalizer": state_normalizer,
+        "num_quantiles": 1001, "gamma": args.gamma, "rtg_scale": TASKS[dataset.task]["rtg_scale"],
+    }  # fmt: skip
+    model = DecisionDiffuser(config).to(device)
+    state_rows = fit_normalizers(model, windows)
+    ema = copy.deepcopy(model).requires_grad_(False).eval()  # eval: no dropout in the plans of evaluations
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
+    action_rows = torch.as_tensor(windows.actions, device=device)
+    rtg_rows = torch.as_tensor(windows.rtg, device=device)
+    starts = torch.as_tensor(windows.starts, device=device)
+    offsets = torch.arange(args.sequence_length, device=device)
+    planner = Planner(ema, rtg, args)
+
+    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path(args.output_dir) / run_name
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text(
+        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+    )
+    num_parameters = sum(p.numel() for p in model.unet.parameters()) / 1e6
+    print(f"DD on {dataset.name}: {len(starts)} windows of T = {args.sequence_length}, {num_parameters:.2f}M U-Net "
+          f"parameters ({args.preset} preset), g_eval = {rtg}, device {device}")  # fmt: skip
+
+    start_time, train_time, tick, evaluations = time.time(), 0.0, time.time(), []
+    loss_sums, loss_count = torch.zeros(2, device=device), 0
+    for iteration in range(1, args.num_iterations + 1):
+        # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
+        rows = starts[torch.randint(len(starts), (args.batch_size,), device=device)][:, None] + offsets
+        states = state_rows[rows]  # (batch, T, obs_dim)
+        # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (classifier-free guidance)
+        state_loss = diffusion_loss(model, states, rtg_rows[rows[:, 0]], args.p_uncond)
+        # "inverse dynamics loss on (s_t, s_{t+1}) -> a_t", trained with it in the same step
+        action_loss = inverse_dynamics_loss(model, states, action_rows[rows])
+        optimizer.zero_grad(set_to_none=True)
+        (state_loss + action_loss).backward()
+        optimizer.step()
+        loss_sums += torch.stack([state_loss.detach(), action_loss.detach()])
+        loss_count += 1
+
+        if iteration % args.ema_every == 0:  # EMA of the weights, as the DWM (paper App. A)
+            with torch.no_grad():
+                decay = 0.0 if iteration < args.ema_start else args.ema_decay
+                for ema_param, param in zip(ema.parameters(), model.parameters()):
+                    ema_param.lerp_(param, 1 - decay)
+
+        if iteration % args.log_every == 0 or iteration == args.num_iterations:
+            diffusion, inverse = (loss_sums / loss_count).tolist()
+            for name, number in (("diffusion", diffusion), ("inverse dynamics", inverse)):
+                if not math.isfinite(number):
+                    sys.exit(f"error: the {name} loss is {number} at iteration {iteration}; lower --learning-rate")
+            speed = iteration / (train_time + time.time() - tick)
+            writer.add_scalar("losses/diffusion", diffusion, iteration)
+            writer.add_scalar("losses/inverse_dynamics", inverse, iteration)
+            writer.add_scalar("charts/iterations_per_second", speed, iteration)
+            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | diffusion {diffusion:.4f} "
+                  f"| inverse dynamics {inverse:.4f}{score} | eta {(args.num_iterations - iteration) / speed / 60:.0f} min")  # fmt: skip
+            loss_sums.zero_()
+            loss_count = 0
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            # ALGO LOGIC: act by replanning at every step: a_t = f(s_t, s_hat_{t+1}) of a fresh plan from s_t
+            returns, per_episode, per_action = evaluate_planner(
+                planner, dataset.eval_env, args.eval_episodes, args.seed
+            )
+            scores = np.array([normalized_score(dataset.task, r) for r in returns])
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "inference_s_per_episode_mean": float(np.mean(per_episode)),
+                "inference_s_per_episode_std": float(np.std(per_episode)),
+                "inference_s_per_action_mean": float(np.mean(per_action)),
+                "inference_s_per_action_std": float(np.std(per_action)),
+            })  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            writer.add_scalar("charts/inference_s_per_action", np.mean(per_action), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, normalized score "
+                  f"{scores.mean():.1f} (D4RL 0-100); inference {np.mean(per_episode):.2f} s per episode, "
+                  f"{1000 * np.mean(per_action):.1f} ms per action")  # fmt: skip
+            # the model and results.json after every evaluation, so that an interrupted run keeps them
+            policy = {"config": config, "model": ema.state_dict(), "rtg": rtg, "iteration": iteration}
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {
+                "algorithm": "DD",
+                "dataset": dataset.name,
+                "eval_env": dataset.eval_env,
+                "config": vars(args) | {"rtg": rtg},
+                "iterations_done": iteration,
+                "evaluations": evaluations,
+                "final_normalized_mean": evaluations[-1]["normalized_mean"],
+                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
+                "iterations_per_second": iteration / train_time,
+                "wall_time_s": time.time() - start_time,
+                **{key: value for key, value in evaluations[-1].items() if key.startswith("inference_")},
+            }
+            write_json_atomically(results, run_dir / "results.json")
+            tick = time.time()
+
+    writer.close()
+    print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")
