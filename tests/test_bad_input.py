@@ -18,7 +18,8 @@ import pytest
 import torch
 from conftest import ROOT, run_script
 
-SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_mve.py", "transformer_mve.py")
+SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_mve.py", "transformer_mve.py",
+           "decision_diffuser.py")  # fmt: skip
 KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 TYRO = "tyro"  # the expected message of a value that tyro itself refuses (a choice or a type)
 
@@ -166,6 +167,27 @@ OWN = {
         (["--num-samples", "1"], "--num-samples must be in [2, inf)"),
         (["--study"], "--study measures on held-out episodes"),
         (["--study", "--prediction-windows", "0"], "--prediction-windows must be in [1, inf)"),
+    ],
+    "decision_diffuser.py": SAMPLER_RL
+    + [
+        (["--sequence-length", "1"], "--sequence-length must be in [2, inf)"),
+        (["--sequence-length", "30"], "--sequence-length must be a multiple of 4 for the paper U-Net"),
+        (["--dataset-path", "{timeouts_only}", "--sequence-length", "64"], "has no window of 64 steps to train on"),
+        (["--diffusion-steps", "0"], "--diffusion-steps must be in [1, inf)"),
+        (["--diffusion-steps", "2"], "--sampling-steps 3 must be at most --diffusion-steps"),
+        (["--preset", "huge"], TYRO),
+        (["--p-uncond", "1.5"], "--p-uncond must be in [0, 1]"),
+        (["--gamma", "1.01"], "--gamma must be in [0, 1]"),
+        (["--batch-size", "0"], "--batch-size must be in [1, inf)"),
+        (["--learning-rate=-1e-4"], "--learning-rate must be in (0, inf)"),
+        (["--num-iterations", "0"], "--num-iterations must be in [1, inf)"),
+        (["--ema-every", "0"], "--ema-every must be in [1, inf)"),
+        (["--ema-decay", "1.1"], "--ema-decay must be in [0, 1]"),
+        (["--ema-start=-1"], "--ema-start must be in [0, inf)"),
+        (["--rtg", "nan"], "--rtg must be in (-inf, inf), got nan"),
+        (["--eval-every", "0"], "--eval-every must be in [1, inf)"),
+        (["--eval-episodes", "0"], "--eval-episodes must be in [1, inf)"),
+        (["--log-every", "0"], "--log-every must be in [1, inf)"),
     ],
 }
 CASES = [(script, flags, message) for script in SCRIPTS for flags, message in COMMON + OWN[script]]
