@@ -4,8 +4,8 @@
    time against H): the DWM (T = 8) samples the whole window in one sampler call, so its time does not depend on
    H; autoregressive diffusion (AD) is a one-step diffusion model, the DWM's U-Net at the same size over
    (s_t, a_t) -> (r_t, s_{t+1}), rolled out H times with the policy's actions, so its time grows with H. Both
-   with N = 3 sampling steps and guidance, as the DWM scripts sample. AD's window is T = 4, the shortest the
-   U-Net takes (it halves the window twice); only its first transition is used.
+   with N = 3 sampling steps and guidance, as the DWM scripts sample. AD's window is T = 4 by default, the
+   shortest the U-Net takes (it halves the window twice); only its first transition is used.
 2. Acting (paper Sec. 5, the table of DD against DWM-TD3BC): Decision Diffuser samples a T = 32 plan at every
    environment step; DWM-TD3BC's policy is one MLP call. Seconds per action and per episode, one episode at a
    time, in the real environment.
@@ -56,6 +56,9 @@ class Args:
     """futures per sample (the paper's 128, the RL batch size)"""
     horizons: tuple[int, ...] = HORIZONS
     """H of the sampling table, each below the DWM's T = 8 (the paper's 1, 3, 5, 7)"""
+    ad_sequence_length: int = 4
+    """T of AD's one-step model: 4, the shortest window the U-Net takes, or 8, the DWM's own call (on a CPU the
+    paper's network runs slower at T = 4 than at 8, BENCHMARKS.md)"""
     repeats: int = 20
     """timed samples per method and H, after one untimed warm-up (the paper averages 100)"""
     episodes: int = 3
@@ -89,7 +92,7 @@ def dwm_config(dataset: train_dwm.Dataset, preset: str, sequence_length: int) ->
 
 
 def make_dwm(dataset: train_dwm.Dataset, preset: str, sequence_length: int, device: torch.device):
-    """An untrained DWM with the data's normalizers (T = 8: the DWM; T = 4: AD's one-step model)."""
+    """An untrained DWM with the data's normalizers (T = 8: the DWM; AD's one-step model: --ad-sequence-length)."""
     model = train_dwm.DiffusionWorldModel(dwm_config(dataset, preset, sequence_length)).to(device)
     train_dwm.fit_normalizers(model, train_dwm.build_windows(dataset, sequence_length, 0.99))
     return model.eval().requires_grad_(False)
@@ -204,10 +207,15 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     if any(not 1 <= h < 8 for h in args.horizons) or min(args.batch_size, args.repeats, args.episodes) < 1:
         sys.exit("error: every --horizons must be in [1, 8), and --batch-size, --repeats, --episodes at least 1")
+    if args.ad_sequence_length not in (4, 8):
+        sys.exit("error: --ad-sequence-length must be 4 or 8 (a window the U-Net can halve twice)")
     torch.manual_seed(args.seed)
     device = train_dwm.resolve_device(args.device)
     dataset = train_dwm.load_dataset("unused", args.dataset_path, "unused", args.eval_env)
-    dwm, ad_model = make_dwm(dataset, args.preset, 8, device), make_dwm(dataset, args.preset, 4, device)
+    dwm, ad_model = (
+        make_dwm(dataset, args.preset, 8, device),
+        make_dwm(dataset, args.preset, args.ad_sequence_length, device),
+    )
     actor = dwm_td3bc.Actor(dataset.observations.shape[1], dataset.actions.shape[1]).to(device).eval()
     obs_mean, obs_std = dwm.state_mean, dwm.state_std
     rows = torch.as_tensor(
@@ -254,7 +262,7 @@ if __name__ == "__main__":
     report = {
         "machine": machine, "dataset_path": args.dataset_path, "preset": args.preset,
         "unet_parameters": parameters, "batch_size": args.batch_size, "repeats": args.repeats,
-        "sampling_steps": args.sampling_steps, "dwm_sequence_length": 8, "ad_sequence_length": 4,
+        "sampling_steps": args.sampling_steps, "dwm_sequence_length": 8, "ad_sequence_length": args.ad_sequence_length,
         "sampling": sampling, "acting": acting, "episodes": args.episodes, "dd_policy": args.dd_policy,
         "td3bc_policy": args.td3bc_policy,
         "paper": {"dwm_s": PAPER_DWM_S, "ad_s": PAPER_AD_S, "dd_episode_s": PAPER_DD_EPISODE_S,
@@ -272,7 +280,7 @@ if __name__ == "__main__":
         "AD, paper (A6000)": [f"{PAPER_AD_S[h]:.3f}" if h in PAPER_AD_S else "-" for h in args.horizons],
         "AD / DWM, paper": [f"{PAPER_AD_S[h] / PAPER_DWM_S[h]:.2f}" if h in PAPER_AD_S else "-" for h in args.horizons],
         "DWM (T = 8), ours": [f"{sampling[h]['dwm_s']['mean']:.4f}" for h in args.horizons],
-        "AD (T = 4), ours": [f"{sampling[h]['ad_s']['mean']:.4f}" for h in args.horizons],
+        f"AD (T = {args.ad_sequence_length}), ours": [f"{sampling[h]['ad_s']['mean']:.4f}" for h in args.horizons],
         "AD / DWM, ours": [f"{sampling[h]['ad_s']['mean'] / sampling[h]['dwm_s']['mean']:.2f}" for h in args.horizons],
     }
     for name, cells in lines.items():
