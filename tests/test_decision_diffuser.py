@@ -62,8 +62,7 @@ def test_a_plan_starts_at_s_t_and_every_step_replans(hopper_file):
     returns, per_episode, per_action = decision_diffuser.evaluate_planner(planner, "Hopper-v4", 2, 0)
     assert returns.shape == (2,) and len(per_episode) == 2
     assert np.isclose(sum(per_episode), sum(per_action)) and len(per_action) >= 2  # one plan per step
-    again, _, _ = decision_diffuser.evaluate_planner(planner, "Hopper-v4", 2, 0)
-    assert len(again) == 2
+    assert all(seconds > 0 for seconds in per_episode)
 
 
 def test_the_cli_trains_evaluates_and_writes_results(hopper_file, tmp_path):
