@@ -1,7 +1,7 @@
 """What a grid of benchmarks/sweep.py costs on this machine's device: every kind of run timed briefly, multiplied out.
 
-Each kind of task of the grid (the DWM, the one-step model and the Transformer; DWM-*, OneStep-*, T-* and the
-model-free runs) runs once through its real command line with the grid's flags for a few iterations, and its
+Each kind of task of the grid (the DWM, the one-step model and the Transformer; DWM-*, OneStep-*, T-*, the
+model-free runs and Decision Diffuser) runs once through its real command line with the grid's flags for a few iterations, and its
 measured speed is multiplied by the grid's budgets and counts: models at their iterations per second, RL runs
 at theirs plus the rollout cache's build and one evaluation per `--eval-every` iterations. The RL probes use
 the largest `H` of the grid (the one-step and Transformer rollouts grow with `H`, so their cost is an upper
@@ -23,7 +23,7 @@ import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from sweep import GRIDS, Grid, dataset_flags  # the grids are sweep.py's
+from sweep import GRIDS, Grid, dataset_flags, flag_value  # the grids are sweep.py's
 
 SPEED = re.compile(r"\| ([\d.]+) it/s \|")
 
@@ -59,10 +59,6 @@ class Kind:
     def hours(self) -> float:
         """One task's hours."""
         return (self.iterations / self.speed + self.fixed_s + self.evaluations * self.evaluation_s) / 3600
-
-
-def flag_value(flags: tuple[str, ...], name: str, default: int) -> int:
-    return int(flags[flags.index(name) + 1]) if name in flags else default
 
 
 def probe(command: list[str], log: Path) -> str:
@@ -147,6 +143,13 @@ def grid_cost(grid: Grid, args: Args) -> list[Kind]:
         count = datasets * len(grid.transformer_horizons) * seeds
         kinds.append(rl_kind(f"T-{algorithm.upper()}", count, grid.transformer_rl_iterations, folder, eval_every))
 
+    if grid.decision_diffuser:
+        folder = out / "DD"
+        command = [python, str(ROOT / "decision_diffuser.py"), *data, *grid.decision_diffuser_flags, *rl_flags]
+        probe([*command, "--output-dir", str(folder)], folder / "log.txt")
+        count = sum(len(grid.rtgs.get(d, (None,))) for d in grid.datasets) * seeds
+        iterations = flag_value(grid.decision_diffuser_flags, "--num-iterations", 2_000_000)
+        kinds.append(rl_kind("DD", count, iterations, folder, eval_every))
     for algorithm in grid.model_free:
         folder = out / f"model-free-{algorithm}"
         command = [python, str(ROOT / f"dwm_{algorithm}.py"), *data, "--world-model", "none", *rl_flags]

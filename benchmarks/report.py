@@ -38,20 +38,22 @@ ONESTEP = ("OneStep-TD3BC", "OneStep-IQL", "OneStep-PQL")
 DWM = ("DWM-TD3BC", "DWM-IQL", "DWM-PQL")
 TRANSFORMER = ("T-TD3BC", "T-IQL", "T-PQL")
 SEQUENCE_MODELS = DWM + ONESTEP + TRANSFORMER  # the methods with a horizon H
+RTG_CONDITIONED = DWM + TRANSFORMER + ("DD",)  # the methods with a g_eval
 MODEL_FREE_TWIN = {"DWM-TD3BC": "TD3+BC", "DWM-IQL": "IQL"}
 # The paper's scores (its tables of one-step against DWM, DWM against model-free and DWM against the Transformer,
-# normalized 0-1), per D4RL dataset: OneStep-TD3BC, -IQL, -PQL, DWM-TD3BC, -IQL, -PQL, TD3+BC, IQL, T-TD3BC, T-IQL.
-PAPER_COLUMNS = (*ONESTEP, *DWM, "TD3+BC", "IQL", "T-TD3BC", "T-IQL")
+# normalized 0-1), per D4RL dataset: OneStep-TD3BC, -IQL, -PQL, DWM-TD3BC, -IQL, -PQL, TD3+BC, IQL, T-TD3BC, T-IQL,
+# and its table of DWM-TD3BC against Decision Diffuser: DD.
+PAPER_COLUMNS = (*ONESTEP, *DWM, "TD3+BC", "IQL", "T-TD3BC", "T-IQL", "DD")
 PAPER_SCORES = {
-    "hopper-medium-v2": (0.39, 0.45, 0.63, 0.65, 0.54, 0.50, 0.58, 0.48, 0.58, 0.55),
-    "walker2d-medium-v2": (0.39, 0.52, 0.74, 0.70, 0.76, 0.79, 0.77, 0.75, 0.60, 0.72),
-    "halfcheetah-medium-v2": (0.44, 0.44, 0.45, 0.46, 0.44, 0.44, 0.47, 0.46, 0.42, 0.43),
-    "hopper-medium-replay-v2": (0.26, 0.25, 0.32, 0.53, 0.61, 0.39, 0.53, 0.25, 0.25, 0.26),
-    "walker2d-medium-replay-v2": (0.23, 0.24, 0.62, 0.46, 0.35, 0.35, 0.75, 0.48, 0.13, 0.23),
-    "halfcheetah-medium-replay-v2": (0.43, 0.42, 0.42, 0.43, 0.41, 0.43, 0.43, 0.44, 0.40, 0.39),
-    "hopper-medium-expert-v2": (0.31, 0.39, 0.43, 1.03, 0.90, 0.80, 0.90, 0.86, 0.66, 0.62),
-    "walker2d-medium-expert-v2": (0.60, 0.57, 0.61, 1.10, 1.04, 1.10, 1.08, 1.09, 0.58, 1.03),
-    "halfcheetah-medium-expert-v2": (0.27, 0.61, 0.61, 0.75, 0.71, 0.69, 0.73, 0.60, 0.36, 0.44),
+    "hopper-medium-v2": (0.39, 0.45, 0.63, 0.65, 0.54, 0.50, 0.58, 0.48, 0.58, 0.55, 0.49),
+    "walker2d-medium-v2": (0.39, 0.52, 0.74, 0.70, 0.76, 0.79, 0.77, 0.75, 0.60, 0.72, 0.67),
+    "halfcheetah-medium-v2": (0.44, 0.44, 0.45, 0.46, 0.44, 0.44, 0.47, 0.46, 0.42, 0.43, 0.49),
+    "hopper-medium-replay-v2": (0.26, 0.25, 0.32, 0.53, 0.61, 0.39, 0.53, 0.25, 0.25, 0.26, 0.66),
+    "walker2d-medium-replay-v2": (0.23, 0.24, 0.62, 0.46, 0.35, 0.35, 0.75, 0.48, 0.13, 0.23, 0.44),
+    "halfcheetah-medium-replay-v2": (0.43, 0.42, 0.42, 0.43, 0.41, 0.43, 0.43, 0.44, 0.40, 0.39, 0.38),
+    "hopper-medium-expert-v2": (0.31, 0.39, 0.43, 1.03, 0.90, 0.80, 0.90, 0.86, 0.66, 0.62, 1.06),
+    "walker2d-medium-expert-v2": (0.60, 0.57, 0.61, 1.10, 1.04, 1.10, 1.08, 1.09, 0.58, 1.03, 0.99),
+    "halfcheetah-medium-expert-v2": (0.27, 0.61, 0.61, 0.75, 0.71, 0.69, 0.73, 0.60, 0.36, 0.44, 0.91),
 }
 # The models of the prediction-error studies, as their JSON files name them.
 STUDY_MODELS = {"dwm": "DWM", "one_step": "one-step model", "transformer": "Transformer"}
@@ -73,7 +75,7 @@ class Setting:
 
     final: list[float]
     last_three: list[float]
-    mean_target: list[float]
+    mean_target: list[float | None]  # None for Decision Diffuser, which has no critic
 
     def cell(self, scores: list[float]) -> str:
         return f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
@@ -88,12 +90,12 @@ def load_runs(folder: Path) -> dict[tuple, Setting]:
             continue  # an unfinished run
         algorithm, config = results["algorithm"], results["config"]
         horizon = config["horizon"] if algorithm in SEQUENCE_MODELS else None
-        rtg = config["rtg"] if algorithm in DWM + TRANSFORMER else None
+        rtg = config["rtg"] if algorithm in RTG_CONDITIONED else None
         scores = [e["normalized_mean"] for e in results["evaluations"]]
         setting = settings.setdefault((results["dataset"], algorithm, horizon, rtg), Setting([], [], []))
         setting.final.append(scores[-1])
         setting.last_three.append(float(np.mean(scores[-3:])))
-        setting.mean_target.append(results["mean_target"])
+        setting.mean_target.append(results.get("mean_target"))
     return settings
 
 
@@ -115,7 +117,7 @@ def strict_choice(settings: dict[tuple, Setting], dataset: str, algorithm: str, 
     horizon = (
         args.onestep_horizon if algorithm in ONESTEP else args.dwm_horizon if algorithm in SEQUENCE_MODELS else None
     )
-    rtg = default_rtg(dataset, algorithm) if algorithm in DWM + TRANSFORMER else None
+    rtg = default_rtg(dataset, algorithm) if algorithm in RTG_CONDITIONED else None
     key = (dataset, algorithm, horizon, rtg)
     return key if key in settings else None
 
@@ -143,7 +145,7 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
             if strict_key:
                 strict = settings[strict_key]
                 row.append(f"{strict.cell(strict.final)} / {strict.cell(strict.last_three)}")
-                row.append(f"{np.mean(strict.mean_target):.1f}")
+                row.append(f"{np.mean(strict.mean_target):.1f}" if None not in strict.mean_target else "")
                 columns[algorithm, "strict"].append(np.mean(strict.final))
                 columns[algorithm, "strict last three"].append(np.mean(strict.last_three))
             else:
@@ -270,6 +272,9 @@ if __name__ == "__main__":
     if any(a in present for a in TRANSFORMER):
         parts += ["## DWM against the Transformer world model\n", table(settings, datasets, transformer_vs_dwm, args)]
         parts += [""]
+    if "DD" in present:
+        planners = tuple(a for a in ("DD", "DWM-TD3BC") if a in present)
+        parts += ["## DWM-TD3BC against Decision Diffuser\n", table(settings, datasets, planners, args), ""]
     for index, label, name in (
         (2, "simulation horizon H", "return_vs_horizon.png"),
         (3, "g_eval", "return_vs_rtg.png"),

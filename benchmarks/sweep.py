@@ -3,7 +3,7 @@
 A grid has two stages. First the world models, one task per dataset: the DWM (`train_dwm.py`) and the
 one-step model (`onestep_mve.py --model-only`) and the Transformer (`transformer_mve.py --model-only`). Then the RL
 runs, each a task that waits for its dataset's model (a Ray object ref): DWM-TD3BC / -IQL / -PQL, OneStep-TD3BC /
--IQL / -PQL, T-TD3BC / -IQL and the model-free TD3+BC and IQL.
+-IQL / -PQL, T-TD3BC / -IQL, the model-free TD3+BC and IQL, and Decision Diffuser (which trains and acts in one run).
 Every run writes into `{output-dir}/{dataset}/{method}/{setting}/seed{seed}/`. A run whose results.json covers
 all its iterations is skipped, so an interrupted sweep continues where it stopped. A failed run is reported
 with the tail of its log and does not stop the others.
@@ -64,6 +64,8 @@ class Grid:
     transformer_algorithms: tuple[str, ...]  # T-* with Diffusion-MVE from the Transformer (the paper's ablation)
     transformer_horizons: tuple[int, ...]
     model_free: tuple[str, ...]  # of td3bc, iql: the scripts with --world-model none
+    decision_diffuser: bool  # Decision Diffuser over the grid's RTGs (it trains and acts in one run)
+    decision_diffuser_flags: tuple[str, ...]  # decision_diffuser.py: its budget, preset and evaluation
     seeds: tuple[int, ...]
     sequence_length: int  # T of the DWM
     dwm_flags: tuple[str, ...]  # train_dwm.py: its budget and preset
@@ -81,6 +83,7 @@ PAPER = Grid(  # the paper's protocol (App. D): 5 seeds, its budgets, H in {1, 3
     datasets=D4RL_LOCOMOTION, dwm_algorithms=("td3bc", "iql", "pql"), dwm_horizons=(1, 3, 5, 7), rtgs=PAPER_RTGS,
     onestep_algorithms=("td3bc", "iql", "pql"), onestep_horizons=(1, 2, 3, 4, 5),
     transformer_algorithms=("td3bc", "iql"), transformer_horizons=(1, 3, 5, 7), model_free=("td3bc", "iql"),
+    decision_diffuser=True, decision_diffuser_flags=(),
     seeds=(1, 2, 3, 4, 5), sequence_length=8, dwm_flags=("--num-iterations", "2000000"),
     onestep_model_iterations=1_000_000, transformer_flags=(), dwm_rl_iterations=500_000,
     onestep_rl_iterations=200_000, transformer_rl_iterations=500_000, model_free_iterations=1_000_000, rl_flags=(),
@@ -96,6 +99,7 @@ GRIDS = {
         onestep_algorithms=(),
         transformer_algorithms=(),
         model_free=(),
+        decision_diffuser=False,
         sequence_length=32,
     ),
     # the same shape on the shipped files at a budget for 2 CPU cores (about an hour), the rollout cache on
@@ -109,6 +113,8 @@ GRIDS = {
         transformer_algorithms=("td3bc",),
         transformer_horizons=(5,),
         model_free=("td3bc", "iql"),
+        decision_diffuser=False,  # 12 minutes a seed here: BENCHMARKS.md has its own runs
+        decision_diffuser_flags=(),
         seeds=(1, 2, 3),
         sequence_length=8,
         dwm_flags=("--preset", "small", "--num-iterations", "5000"),
@@ -133,6 +139,8 @@ GRIDS = {
         transformer_algorithms=("td3bc",),
         transformer_horizons=(2,),
         model_free=("iql",),
+        decision_diffuser=True,
+        decision_diffuser_flags=("--preset", "small", "--sequence-length", "8", "--num-iterations", "5"),
         seeds=(1,),
         sequence_length=4,
         dwm_flags=("--preset", "small", "--num-iterations", "20", "--log-every", "10"),
@@ -163,6 +171,11 @@ class Args:
     """CPUs Ray reserves for each task (its torch threads)"""
     gpus_per_run: float = 0.0
     """GPUs Ray reserves for each task: a fraction lets several runs share one GPU"""
+
+
+def flag_value(flags: tuple[str, ...], name: str, default: int) -> int:
+    """The value of `name` among a grid's flags, or the script's default."""
+    return int(flags[flags.index(name) + 1]) if name in flags else default
 
 
 def dataset_flags(dataset: str) -> list[str]:
@@ -220,7 +233,7 @@ def submit(grid: Grid, args: Args) -> list:
         dwm_command = [python, str(ROOT / "train_dwm.py"), *data, "--sequence-length", str(grid.sequence_length)]
         dwm_command += [*grid.dwm_flags, "--checkpoint", str(dwm), "--output-dir", str(models)]
         dwm_command += ["--resume"] if dwm.with_suffix(".resume.pt").exists() else []
-        iterations = int(grid.dwm_flags[grid.dwm_flags.index("--num-iterations") + 1])
+        iterations = flag_value(grid.dwm_flags, "--num-iterations", 2_000_000)
         dwm_ref = task.remote(
             f"{dataset} DWM", dwm_command, str(dwm.with_suffix(".log")), dwm_done(dwm, iterations), threads
         )
@@ -270,6 +283,12 @@ def submit(grid: Grid, args: Args) -> list:
         for algorithm in grid.model_free:
             command = [python, str(ROOT / f"dwm_{algorithm}.py"), "--world-model", "none"]
             runs.append((algorithm.upper(), "model-free", command, grid.model_free_iterations, None))
+        if grid.decision_diffuser:
+            for rtg in grid.rtgs.get(dataset, (None,)):
+                command = [python, str(ROOT / "decision_diffuser.py"), *grid.decision_diffuser_flags]
+                command += ["--rtg", str(rtg)] if rtg is not None else []
+                iterations = flag_value(grid.decision_diffuser_flags, "--num-iterations", 2_000_000)
+                runs.append(("DD", f"rtg{rtg}" if rtg is not None else "default-rtg", command, iterations, None))
         for method, setting, command, iterations, model_ref in runs:
             for seed in grid.seeds:
                 folder = out / dataset / method / setting / f"seed{seed}"

@@ -52,6 +52,7 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
     write_run(tmp_path, "DWM-TD3BC", 1, [40, 50, 60], 100.0)
     write_run(tmp_path, "T-TD3BC", 1, [10, 20, 30], 80.0, rtg=9.0)  # DT's 3600 over hopper's scale 400
     write_run(tmp_path, "T-TD3BC", 2, [30, 40, 50], 120.0, rtg=9.0)
+    write_run(tmp_path, "DD", 1, [15, 25], None, horizon=None)  # Decision Diffuser: no horizon, no critic
     studies = tmp_path / "models"
     studies.mkdir()
     steps, windows = [1, 2, 3], [5, 17, 40]
@@ -70,6 +71,15 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
     # T-TD3BC at H = 5 and g_eval 9.0: final 30, 50; last three 20, 40; mean target 100; the paper's 0.58
     assert cells[1:5] == ["40.0 ± 10.0 (H 5)", "40.0 ± 10.0 / 30.0 ± 10.0", "100.0", "58.0"]
     assert cells[5:9] == ["60.0 ± 0.0 (H 5)", "60.0 ± 0.0 / 50.0 ± 0.0", "100.0", "65.0"]
+    section = report.split("## DWM-TD3BC against Decision Diffuser")[1].split("##")[0]
+    (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
+    # DD at the default g_eval 0.7: final 25, last three 20, no mean target; the paper's 0.49
+    assert [cell.strip() for cell in row.strip("|").split("|")][1:5] == [
+        "25.0 ± 0.0",
+        "25.0 ± 0.0 / 20.0 ± 0.0",
+        "",
+        "49.0",
+    ]
     assert "all on the same 3 held-out windows" in report
     assert "| Transformer | 0 | 0.3 | 0.9 |" in report and "| one-step model | 0 | 0.1 | 0.2 |" in report
     assert (tmp_path / "prediction_error_hopper-medium-v2.png").read_bytes()[:4] == b"\x89PNG"

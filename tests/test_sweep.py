@@ -32,7 +32,7 @@ def smoke_sweep(tmp_path_factory):
 def test_the_smoke_grid_runs_models_then_rl_runs(smoke_sweep):
     output_dir, result = smoke_sweep
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
-    assert "sweep smoke: 7 of 7 tasks complete" in result.stdout
+    assert "sweep smoke: 8 of 8 tasks complete" in result.stdout
     lines = [line for line in result.stdout.splitlines() if line.startswith("[")]
     order = [line.split(": ", 1)[1].split(" (")[0] for line in lines]
     # every RL run finished after the model it needs
@@ -42,10 +42,11 @@ def test_the_smoke_grid_runs_models_then_rl_runs(smoke_sweep):
     data = output_dir / "hopper-medium-local"
     for model in ("dwm-T4.pt", "onestep.pt", "transformer-T4.pt"):
         assert (data / "models" / model).exists()
-    for run in ("DWM-TD3BC/H3/seed1", "OneStep-IQL/H2/seed1", "T-TD3BC/H2/seed1", "IQL/model-free/seed1"):
+    runs = ("DWM-TD3BC/H3/seed1", "OneStep-IQL/H2/seed1", "T-TD3BC/H2/seed1", "IQL/model-free/seed1")
+    for run in (*runs, "DD/default-rtg/seed1"):
         (results_path,) = (data / run).glob("*/results.json")
         results = json.loads(results_path.read_text())
-        assert results["iterations_done"] == results["config"]["num_iterations"] == 20
+        assert results["iterations_done"] == results["config"]["num_iterations"] == (5 if "DD" in run else 20)
     dwm_run = json.loads(next((data / "DWM-TD3BC/H3/seed1").glob("*/results.json")).read_text())
     assert dwm_run["dwm_checkpoint"] == str(data / "models" / "dwm-T4.pt") and dwm_run["config"]["horizon"] == 3
 
@@ -54,7 +55,7 @@ def test_a_second_call_skips_what_is_complete(smoke_sweep):
     output_dir, _ = smoke_sweep
     result = run_sweep(output_dir)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert result.stdout.count("] skipped: ") == 7 and "] done: " not in result.stdout
+    assert result.stdout.count("] skipped: ") == 8 and "] done: " not in result.stdout
 
 
 def test_a_failed_run_is_reported_and_the_others_go_on(smoke_sweep):
