@@ -730,21 +730,15 @@ class DecisionDiffuser(nn.Module):
             nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(INVERSE_DYNAMICS_DROPOUT), nn.Linear(hidden, act_dim),
         )  # fmt: skip
 
-    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
-        if self.state_normalizer == "gaussian":
-            return (states - self.state_mean) / self.state_std
-        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
-            states.shape
-        )
+    # the DWM's state normalizer and inpainting, on buffers of the same names
+    normalize_states = DiffusionWorldModel.normalize_states
+    inpaint = DiffusionWorldModel.inpaint
 
     def known_values(self, normalized_states: torch.Tensor) -> torch.Tensor:
         """(batch, T, obs_dim): s_t at step 0, zeros elsewhere (the mask `known` keeps only step 0)."""
         values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.obs_dim)
         values[:, 0] = normalized_states
         return values
-
-    def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
-        return torch.where(self.known, known_values, x)
 
     def regression_target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         return noise if self.prediction == "epsilon" else x0
