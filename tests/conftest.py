@@ -24,11 +24,14 @@ def write_d4rl_file(path: Path, env_id: str, num_steps: int, max_episode_steps: 
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
     rng = np.random.default_rng(seed)
     columns = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+    qpos, qvel = [], []  # D4RL's infos: the simulator state before each step
     obs, _ = env.reset(seed=seed)
     episode = 0
     for _ in range(num_steps):
         scale = 1.0 if episode % 2 == 0 else 0.05
         action = (scale * rng.uniform(-1, 1, env.action_space.shape)).astype(np.float32)
+        qpos.append(env.unwrapped.data.qpos.copy())
+        qvel.append(env.unwrapped.data.qvel.copy())
         next_obs, reward, terminated, truncated, _ = env.step(action)
         for key, value in zip(columns, (obs, action, reward, next_obs, terminated, truncated and not terminated)):
             columns[key].append(value)
@@ -41,7 +44,8 @@ def write_d4rl_file(path: Path, env_id: str, num_steps: int, max_episode_steps: 
     with h5py.File(path, "w") as file:
         for key, values in columns.items():
             file.create_dataset(key, data=np.asarray(values, dtype=dtypes.get(key, np.float32)))
-        file.create_dataset("infos/qpos", data=np.zeros((num_steps, 6), np.float32))
+        file.create_dataset("infos/qpos", data=np.asarray(qpos))
+        file.create_dataset("infos/qvel", data=np.asarray(qvel))
     return {key: np.asarray(values) for key, values in columns.items()}
 
 
