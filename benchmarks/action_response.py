@@ -67,7 +67,19 @@ def simulate_step(env, qpos: np.ndarray, qvel: np.ndarray, actions: np.ndarray) 
     return np.array(next_obs, np.float32), np.array(rewards, np.float32)
 
 
+def mean_next_step(model, states: np.ndarray, actions: np.ndarray, rtg: float, futures: int, seed: int):
+    """Mean s_hat_{t+1} and r_hat_t over M futures per pair; the same seed for any action (common noise)."""
+    torch.manual_seed(seed)
+    sampled = train_dwm.sample_futures(
+        model, torch.as_tensor(states).repeat(futures, 1), torch.as_tensor(actions).repeat(futures, 1),
+        torch.full((futures * len(states),), rtg), 1.2,
+    )  # fmt: skip
+    next_states = sampled.states[:, 1].reshape(futures, len(states), -1).mean(0).numpy()
+    return next_states, sampled.rewards[:, 0].reshape(futures, len(states)).mean(0).numpy()
+
+
 def slope_and_correlation(true_change: np.ndarray, model_change: np.ndarray) -> tuple[float, float]:
+    """Least-squares slope through 0 of the model's change on the true one, and their correlation."""
     true_change, model_change = true_change.ravel(), model_change.ravel()
     slope = float((true_change * model_change).sum() / (true_change * true_change).sum())
     return slope, float(np.corrcoef(true_change, model_change)[0, 1])
@@ -89,28 +101,21 @@ if __name__ == "__main__":
     env.reset(seed=args.seed)
     true_next, true_rewards = simulate_step(env, qpos[pairs], qvel[pairs], actions)
     perturbed_next, perturbed_rewards = simulate_step(env, qpos[pairs], qvel[pairs], perturbed)
-    mean, std = dataset.observations.mean(0), dataset.observations.std(0) + 1e-3  # the RL scripts' normalization
+    std = dataset.observations.std(0) + 1e-3  # the RL scripts' normalization (the mean cancels in changes)
     replay_error = float(np.abs((true_next - dataset.next_observations[pairs]) / std).max())
     if replay_error > 1e-2:
         sys.exit(f"error: replaying infos/qpos and infos/qvel in {args.eval_env} misses the file's next observations "
                  f"by {replay_error:.3g} std; pass the environment the data was collected in with --eval-env")  # fmt: skip
     true_change = (perturbed_next - true_next) / std
 
-    def mean_future(model, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mean s_hat_{t+1} and r_hat_t over M futures; the same seed for either action (common noise)."""
-        torch.manual_seed(args.seed)
-        futures = train_dwm.sample_futures(
-            model, torch.as_tensor(dataset.observations[pairs]).repeat(args.futures, 1),
-            torch.as_tensor(action).repeat(args.futures, 1), torch.full((args.futures * len(pairs),), args.rtg), 1.2,
-        )  # fmt: skip
-        next_states = futures.states[:, 1].reshape(args.futures, len(pairs), -1).mean(0).numpy()
-        return next_states, futures.rewards[:, 0].reshape(args.futures, len(pairs)).mean(0).numpy()
-
     rows = []
     for checkpoint in args.checkpoints:
         model = train_dwm.load_dwm_checkpoint(Path(checkpoint), dataset, torch.device("cpu"))
-        model_next, model_rewards = mean_future(model, actions)
-        model_perturbed_next, model_perturbed_rewards = mean_future(model, perturbed)
+        states = dataset.observations[pairs]
+        model_next, model_rewards = mean_next_step(model, states, actions, args.rtg, args.futures, args.seed)
+        model_perturbed_next, model_perturbed_rewards = mean_next_step(
+            model, states, perturbed, args.rtg, args.futures, args.seed
+        )
         state_slope, state_correlation = slope_and_correlation(true_change, (model_perturbed_next - model_next) / std)
         reward_slope, reward_correlation = slope_and_correlation(
             perturbed_rewards - true_rewards, model_perturbed_rewards - model_rewards
