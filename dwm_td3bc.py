@@ -709,53 +709,73 @@ def imagined_rollout(
 
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
-    """Bounds the TD target to the returns the data can produce, and raises the divergence alarm (README).
+    """Clips the TD targets to the returns the data can produce (the bound) and watches the raw ones (the alarm).
 
     Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
-    inside because an episode may end at any step, after which nothing is added. A target outside it is the
-    critic extrapolating where the data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}), and a
-    run whose mean target leaves it has diverged, whatever its evaluation score says.
+    inside because an episode may end at any step. A target outside it is the critic extrapolating where the
+    data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The watch measures the targets before the
+    clip: a mean taken after it could never leave the range, so an alarm on it could never fire. Per window
+    between two checks, the alarm says
+    - WARNING when more than 1% of the raw targets lie outside the range (the bound is changing what the critic
+      learns) or the raw mean is above the largest discounted return-to-go of the data (no policy's value,
+      averaged over the data's states, should exceed the best return the data ever saw; on walker2d this is
+      where an unbounded run's score had fallen, long before the range's top);
+    - DIVERGED when the raw mean leaves the range.
     """
 
-    def __init__(self, rewards: torch.Tensor, gamma: float, bound: bool):
+    def __init__(self, rewards: torch.Tensor, episode_ends: np.ndarray, gamma: float, bound: bool):
         self.low = min(rewards.min().item(), 0.0) / (1 - gamma)
         self.high = max(rewards.max().item(), 0.0) / (1 - gamma)
-        self.bound, self.diverged_at, self.last = bound, None, float("nan")
-        self.total, self.window, self.outside = (torch.zeros((), device=rewards.device) for _ in range(3))
-        self.count = self.window_count = 0
+        values, last_steps = rewards.tolist(), set((episode_ends - 1).tolist())
+        running, self.data_return_max = 0.0, -math.inf
+        for t in reversed(range(len(values))):  # g_t = r_t + gamma g_{t+1}, within each episode
+            running = values[t] + (0.0 if t in last_steps else gamma * running)
+            self.data_return_max = max(self.data_return_max, running)
+        self.bound, self.warned_at, self.diverged_at, self.warning = bound, None, None, ""
+        self.sums = torch.zeros(2, 2, device=rewards.device)  # rows: this window, the run; columns: mean, outside
+        self.batches = [0, 0]
+        self.last = (math.nan, math.nan)
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
-        """Record a batch of targets; return them clipped to the range with the bound on, else unchanged."""
-        self.outside += ((target < self.low) | (target > self.high)).float().mean()
-        target = target.clamp(self.low, self.high) if self.bound else target
-        mean = target.mean()
-        self.total += mean
-        self.window += mean
-        self.count, self.window_count = self.count + 1, self.window_count + 1
-        return target
+        """Record a batch of raw targets; return them clipped to the range with the bound on, else unchanged."""
+        outside = ((target < self.low) | (target > self.high)).float().mean()
+        self.sums += torch.stack([target.mean(), outside])
+        self.batches = [self.batches[0] + 1, self.batches[1] + 1]
+        return target.clamp(self.low, self.high) if self.bound else target
 
-    def check(self, iteration: int) -> float:
-        """The mean target since the last check; the first iteration where it left the range is kept."""
-        if self.window_count:
-            self.last = self.window.item() / self.window_count
-            self.window.zero_()
-            self.window_count = 0
-        if self.diverged_at is None and not self.low <= self.last <= self.high:
-            self.diverged_at = iteration
+    def check(self, iteration: int) -> tuple[float, float]:
+        """The raw mean target and the share outside the range since the last check (or the last window's)."""
+        if self.batches[0]:
+            self.last = mean, outside = tuple((self.sums[0] / self.batches[0]).tolist())
+            self.sums[0], self.batches[0] = 0.0, 0
+            if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
+                self.warned_at = iteration
+                self.warning = f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f}"
+            if self.diverged_at is None and not self.low <= mean <= self.high:
+                self.diverged_at = iteration
         return self.last
 
+    def level(self) -> int:
+        """The alarm for tensorboard: 0 quiet, 1 warned, 2 diverged."""
+        return 2 if self.diverged_at is not None else int(self.warned_at is not None)
+
     def alarm(self) -> str:
-        """What the progress line says once the run has diverged."""
-        if self.diverged_at is None:
-            return ""
-        return f" | DIVERGED at {self.diverged_at}: mean target left [{self.low:.1f}, {self.high:.1f}]"
+        """What the progress line says once the alarm has gone off."""
+        text = f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        if self.diverged_at is not None:
+            text += f" | DIVERGED at {self.diverged_at}: raw mean target left [{self.low:.1f}, {self.high:.1f}]"
+        return text
 
     def report(self) -> dict:
+        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()
         return {
-            "mean_target": self.total.item() / max(self.count, 1),
+            "mean_raw_target": mean,  # over the run, before the bound
+            "target_outside_fraction": outside,  # the share the bound clipped (or would have, with it off)
             "feasible_target_range": [self.low, self.high],
+            "data_return_max": self.data_return_max,
             "target_bound": self.bound,
-            "target_outside_fraction": self.outside.item() / max(self.count, 1),
+            "warned": self.warned_at is not None,
+            "warned_at": self.warned_at,
             "diverged": self.diverged_at is not None,
             "diverged_at": self.diverged_at,
         }
@@ -864,7 +884,7 @@ if __name__ == "__main__":
         1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
     )
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # TD3+BC's normalization
-    watch = TargetWatch(data.rewards, args.gamma, bound=args.target_bound == "data")
+    watch = TargetWatch(data.rewards, dataset.episode_ends, args.gamma, bound=args.target_bound == "data")
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -949,7 +969,6 @@ if __name__ == "__main__":
             losses = {
                 "losses/critic": critic_loss.item(),
                 "losses/actor": actor_loss.item(),
-                "values/target": watch.check(iteration),
                 "values/bootstrap": bootstrap.mean().item(),  # Q at s_hat_{t+H}, against ...
                 "values/q_data": q1.mean().item(),  # ... Q at the dataset's (s_t, a_t)
             }
@@ -959,21 +978,25 @@ if __name__ == "__main__":
                         f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
                     )
             speed = iteration / (train_time + time.time() - tick)
-            for name, number in losses.items() | {"charts/iterations_per_second": speed}.items():
+            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
+            scalars = losses | {"values/mean_raw_target": mean_target, "values/target_outside_fraction": outside}
+            scalars |= {"charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # alarm: 0, 1 warned, 2
+            for name, number in scalars.items():
                 writer.add_scalar(name, number, iteration)
             score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f}{score} "
+                  f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
                   f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
             returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
+            mean_target, outside = watch.check(iteration)
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
                 "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
-                "mean_target": watch.check(iteration),
+                "mean_raw_target": mean_target, "target_outside_fraction": outside,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)

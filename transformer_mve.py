@@ -760,15 +760,19 @@ def lambda_return(
     return target
 
 
-def penalized_rewards(rewards: torch.Tensor, next_states: torch.Tensor, kappa: float) -> torch.Tensor:
+def penalized_rewards(rewards: torch.Tensor, next_states: torch.Tensor, terminals: torch.Tensor, kappa: float):
     """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2) (paper Eq. C.7).
 
-    rewards (batch, m, H) and next_states (batch, m, H, obs_dim) of m futures, the states in the learner's
-    normalized units as in DWM-PQL; returns (batch, H).
+    rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals (batch, m, H) of m futures, the
+    states in the learner's normalized units; returns (batch, H). As in DWM-PQL, the mean and the max at step h
+    run over the futures still running there (not terminated before h).
     """
+    running = torch.cat([torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-1]], 2).float()  # (batch, m, H)
+    mean = (rewards * running).sum(1) / running.sum(1).clamp(min=1)
     reward_gaps = (rewards[:, :, None] - rewards[:, None]).pow(2)  # (batch, m, m, H)
     state_gaps = (next_states[:, :, None] - next_states[:, None]).pow(2).sum(-1)  # (batch, m, m, H)
-    return rewards.mean(1) - kappa * (reward_gaps + state_gaps).amax(dim=(1, 2))
+    both_running = running[:, :, None] * running[:, None]  # (batch, m, m, H)
+    return mean - kappa * ((reward_gaps + state_gaps) * both_running).amax(dim=(1, 2))
 
 
 def imagined_rollout(
@@ -786,9 +790,9 @@ def imagined_rollout(
         torch.full((size * m,), rtg, device=batch.actions.device), args.horizon,
     )  # fmt: skip
     states = normalize(futures.states[:, 1:]).reshape(size, m, args.horizon, -1)  # (batch, m, H, obs_dim)
-    rewards = (futures.rewards * reward_scale).reshape(size, m, args.horizon)
-    rewards = penalized_rewards(rewards, states, args.kappa) if args.algo == "pql" else rewards[:, 0]
-    continues = 1.0 - futures.terminals.reshape(size, m, args.horizon)[:, 0].float()
+    rewards, terminals = (futures.rewards * reward_scale).reshape(size, m, -1), futures.terminals.reshape(size, m, -1)
+    rewards = penalized_rewards(rewards, states, terminals, args.kappa) if args.algo == "pql" else rewards[:, 0]
+    continues = 1.0 - terminals[:, 0].float()
     return rewards, continues, states[:, 0]
 
 
@@ -811,53 +815,73 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
 
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
-    """Bounds the TD target to the returns the data can produce, and raises the divergence alarm (README).
+    """Clips the TD targets to the returns the data can produce (the bound) and watches the raw ones (the alarm).
 
     Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
-    inside because an episode may end at any step, after which nothing is added. A target outside it is the
-    critic extrapolating where the data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}), and a
-    run whose mean target leaves it has diverged, whatever its evaluation score says.
+    inside because an episode may end at any step. A target outside it is the critic extrapolating where the
+    data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The watch measures the targets before the
+    clip: a mean taken after it could never leave the range, so an alarm on it could never fire. Per window
+    between two checks, the alarm says
+    - WARNING when more than 1% of the raw targets lie outside the range (the bound is changing what the critic
+      learns) or the raw mean is above the largest discounted return-to-go of the data (no policy's value,
+      averaged over the data's states, should exceed the best return the data ever saw; on walker2d this is
+      where an unbounded run's score had fallen, long before the range's top);
+    - DIVERGED when the raw mean leaves the range.
     """
 
-    def __init__(self, rewards: torch.Tensor, gamma: float, bound: bool):
+    def __init__(self, rewards: torch.Tensor, episode_ends: np.ndarray, gamma: float, bound: bool):
         self.low = min(rewards.min().item(), 0.0) / (1 - gamma)
         self.high = max(rewards.max().item(), 0.0) / (1 - gamma)
-        self.bound, self.diverged_at, self.last = bound, None, float("nan")
-        self.total, self.window, self.outside = (torch.zeros((), device=rewards.device) for _ in range(3))
-        self.count = self.window_count = 0
+        values, last_steps = rewards.tolist(), set((episode_ends - 1).tolist())
+        running, self.data_return_max = 0.0, -math.inf
+        for t in reversed(range(len(values))):  # g_t = r_t + gamma g_{t+1}, within each episode
+            running = values[t] + (0.0 if t in last_steps else gamma * running)
+            self.data_return_max = max(self.data_return_max, running)
+        self.bound, self.warned_at, self.diverged_at, self.warning = bound, None, None, ""
+        self.sums = torch.zeros(2, 2, device=rewards.device)  # rows: this window, the run; columns: mean, outside
+        self.batches = [0, 0]
+        self.last = (math.nan, math.nan)
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
-        """Record a batch of targets; return them clipped to the range with the bound on, else unchanged."""
-        self.outside += ((target < self.low) | (target > self.high)).float().mean()
-        target = target.clamp(self.low, self.high) if self.bound else target
-        mean = target.mean()
-        self.total += mean
-        self.window += mean
-        self.count, self.window_count = self.count + 1, self.window_count + 1
-        return target
+        """Record a batch of raw targets; return them clipped to the range with the bound on, else unchanged."""
+        outside = ((target < self.low) | (target > self.high)).float().mean()
+        self.sums += torch.stack([target.mean(), outside])
+        self.batches = [self.batches[0] + 1, self.batches[1] + 1]
+        return target.clamp(self.low, self.high) if self.bound else target
 
-    def check(self, iteration: int) -> float:
-        """The mean target since the last check; the first iteration where it left the range is kept."""
-        if self.window_count:
-            self.last = self.window.item() / self.window_count
-            self.window.zero_()
-            self.window_count = 0
-        if self.diverged_at is None and not self.low <= self.last <= self.high:
-            self.diverged_at = iteration
+    def check(self, iteration: int) -> tuple[float, float]:
+        """The raw mean target and the share outside the range since the last check (or the last window's)."""
+        if self.batches[0]:
+            self.last = mean, outside = tuple((self.sums[0] / self.batches[0]).tolist())
+            self.sums[0], self.batches[0] = 0.0, 0
+            if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
+                self.warned_at = iteration
+                self.warning = f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f}"
+            if self.diverged_at is None and not self.low <= mean <= self.high:
+                self.diverged_at = iteration
         return self.last
 
+    def level(self) -> int:
+        """The alarm for tensorboard: 0 quiet, 1 warned, 2 diverged."""
+        return 2 if self.diverged_at is not None else int(self.warned_at is not None)
+
     def alarm(self) -> str:
-        """What the progress line says once the run has diverged."""
-        if self.diverged_at is None:
-            return ""
-        return f" | DIVERGED at {self.diverged_at}: mean target left [{self.low:.1f}, {self.high:.1f}]"
+        """What the progress line says once the alarm has gone off."""
+        text = f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        if self.diverged_at is not None:
+            text += f" | DIVERGED at {self.diverged_at}: raw mean target left [{self.low:.1f}, {self.high:.1f}]"
+        return text
 
     def report(self) -> dict:
+        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()
         return {
-            "mean_target": self.total.item() / max(self.count, 1),
+            "mean_raw_target": mean,  # over the run, before the bound
+            "target_outside_fraction": outside,  # the share the bound clipped (or would have, with it off)
             "feasible_target_range": [self.low, self.high],
+            "data_return_max": self.data_return_max,
             "target_bound": self.bound,
-            "target_outside_fraction": self.outside.item() / max(self.count, 1),
+            "warned": self.warned_at is not None,
+            "warned_at": self.warned_at,
             "diverged": self.diverged_at is not None,
             "diverged_at": self.diverged_at,
         }
@@ -998,7 +1022,9 @@ if __name__ == "__main__":
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
     reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
-    watch = TargetWatch(data.rewards * reward_scale, args.gamma, bound=args.target_bound == "data")
+    watch = TargetWatch(
+        data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound=args.target_bound == "data"
+    )
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -1105,7 +1131,7 @@ if __name__ == "__main__":
 
         if iteration % args.log_every == 0:
             losses = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item()}
-            losses |= {"losses/value": value_loss.item(), "values/target": watch.check(iteration)}
+            losses |= {"losses/value": value_loss.item()}
             losses |= {"values/bootstrap": bootstrap.mean().item(), "values/q_data": q1.mean().item()}
             for name, number in losses.items():
                 if not math.isfinite(number):
@@ -1113,21 +1139,25 @@ if __name__ == "__main__":
                         f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
                     )
             speed = iteration / (train_time + time.time() - tick)
-            for name, number in losses.items() | {"charts/iterations_per_second": speed}.items():
+            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
+            scalars = losses | {"values/mean_raw_target": mean_target, "values/target_outside_fraction": outside}
+            scalars |= {"charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # alarm: 0, 1 warned, 2
+            for name, number in scalars.items():
                 writer.add_scalar(name, number, iteration)
             score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean target {losses['values/target']:.1f}{score} "
+                  f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
                   f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
             returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
+            mean_target, outside = watch.check(iteration)
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
                 "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
-                "mean_target": watch.check(iteration),
+                "mean_raw_target": mean_target, "target_outside_fraction": outside,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)

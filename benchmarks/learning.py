@@ -2,7 +2,8 @@
 
 Each run goes through the real CLI (`--world-model dwm` with the rollout cache, and `--world-model none`) and
 is read back from its results.json: the final score, the mean of the last three evaluations, the mean TD
-target against the range that the data's returns allow, whether the alarm went off, and from tensorboard the
+target before the bound against the range that the data's returns allow, the share the bound clipped, when
+the alarm warned and when it declared divergence, and from tensorboard the
 critic's last value at the imagined s_hat_{t+H} against its value on dataset states. A run whose results.json
 exists is not run again, so an interrupted benchmark continues where it stopped.
 
@@ -26,6 +27,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 ROOT = Path(__file__).resolve().parents[1]
 ALGORITHMS = {"td3bc": "dwm_td3bc.py", "iql": "dwm_iql.py"}
 DATA_VALUE = {"td3bc": "values/q_data", "iql": "values/v_data"}  # the critic on dataset states
+WINDOW_TAGS = ("mean_raw_target", "target_outside_fraction")  # per logging window, before the bound
 
 
 @dataclass
@@ -92,16 +94,22 @@ def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, wo
     events = EventAccumulator(str(done.parent), size_guidance={"scalars": 0}).Reload()
     last = {tag: events.Scalars(tag)[-1].value for tag in events.Tags()["scalars"]}
     scores = [e["normalized_mean"] for e in results["evaluations"]]
+    window = {f"window_{tag}": [event.value for event in events.Scalars(f"values/{tag}")] for tag in WINDOW_TAGS}
     row = {
         "dataset": name, "algorithm": results["algorithm"], "seed": seed, "final": scores[-1],
-        "last_three": float(np.mean(scores[-3:])), "evaluations": scores, "mean_target": results["mean_target"],
-        "evaluation_mean_targets": [e["mean_target"] for e in results["evaluations"]],
-        "feasible_target_range": results["feasible_target_range"], "diverged": results["diverged"],
-        "target_outside_fraction": results["target_outside_fraction"], "bootstrap_value": last.get("values/bootstrap"),
-        "data_value": last.get(DATA_VALUE[algorithm]), "iterations_per_second": results["iterations_per_second"],
+        "last_three": float(np.mean(scores[-3:])), "evaluations": scores,
+        "mean_raw_target": results["mean_raw_target"], "target_outside_fraction": results["target_outside_fraction"],
+        "evaluation_mean_raw_targets": [e["mean_raw_target"] for e in results["evaluations"]],
+        "evaluation_outside_fractions": [e["target_outside_fraction"] for e in results["evaluations"]],
+        "window_iterations": [event.step for event in events.Scalars("values/mean_raw_target")], **window,
+        "feasible_target_range": results["feasible_target_range"], "data_return_max": results["data_return_max"],
+        "warned_at": results["warned_at"], "diverged_at": results["diverged_at"],
+        "bootstrap_value": last.get("values/bootstrap"), "data_value": last.get(DATA_VALUE[algorithm]),
+        "iterations_per_second": results["iterations_per_second"],
     }  # fmt: skip
+    alarm = f"warned at {row['warned_at']}, diverged at {row['diverged_at']}"
     print(f"{name} {row['algorithm']} seed {seed}: final {row['final']:.1f}, last three {row['last_three']:.1f}, "
-          f"mean target {row['mean_target']:.1f}, diverged {row['diverged']}", flush=True)  # fmt: skip
+          f"mean raw target {row['mean_raw_target']:.1f}, {alarm}", flush=True)  # fmt: skip
     return row
 
 
@@ -126,12 +134,15 @@ if __name__ == "__main__":
     output.write_text(json.dumps(report, indent=2))
 
     print(f"\n{args.num_iterations} iterations, seeds {list(args.seeds)}, {machine}")
-    print(f"{'dataset':<24}{'algorithm':<12}{'final':>14}{'last three':>14}{'mean target':>16}{'diverged':>10}")
+    print(f"{'dataset':<24}{'algorithm':<12}{'final':>14}{'last three':>14}{'raw target':>12}{'clipped':>9}"
+          f"{'warned':>8}{'diverged':>10}")  # fmt: skip
     for name, algorithm in dict.fromkeys((r["dataset"], r["algorithm"]) for r in rows):
         group = [r for r in rows if r["dataset"] == name and r["algorithm"] == algorithm]
         final, last_three = [r["final"] for r in group], [r["last_three"] for r in group]
         print(f"{name:<24}{algorithm:<12}{np.mean(final):>8.1f} ± {np.std(final):<4.1f}"
               f"{np.mean(last_three):>8.1f} ± {np.std(last_three):<4.1f}"
-              f"{np.mean([r['mean_target'] for r in group]):>16.1f}"
-              f"{sum(r['diverged'] for r in group):>7}/{len(group)}")  # fmt: skip
+              f"{np.mean([r['mean_raw_target'] for r in group]):>12.1f}"
+              f"{np.mean([r['target_outside_fraction'] for r in group]):>9.2%}"
+              f"{sum(r['warned_at'] is not None for r in group):>6}/{len(group)}"
+              f"{sum(r['diverged_at'] is not None for r in group):>8}/{len(group)}")  # fmt: skip
     print(f"wrote {output}")

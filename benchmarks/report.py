@@ -6,8 +6,8 @@ runs of one dataset, algorithm, H and g_eval are the seeds of one setting. Two p
 - a stricter one: one fixed H for every dataset (`--dwm-horizon`, `--onestep-horizon`) and the scripts' default
   g_eval, with the mean of the last three evaluations beside the final one, because selecting over a grid, or
   one noisy evaluation, flatters every method.
-Each score is the mean +- std over seeds (D4RL normalized, 0-100), with the runs' mean TD target beside it, so
-that a diverging critic shows in the table; for a D4RL dataset the paper's own number stands in a column beside.
+Each score is the mean +- std over seeds (D4RL normalized, 0-100), with the runs' mean raw TD target, the share the bound
+clipped and the alarm's counts beside it, so that a diverging critic shows in the table; for a D4RL dataset the paper's own number stands in a column beside.
 The per-step prediction-error studies under the folder (`train_dwm.py --prediction-error`, `onestep_mve.py
 --study`, `transformer_mve.py --study`) become one figure per dataset: the DWM, the one-step model and the
 Transformer on the same held-out windows, the paper's compounding-error comparison.
@@ -75,10 +75,23 @@ class Setting:
 
     final: list[float]
     last_three: list[float]
-    mean_target: list[float | None]  # None for Decision Diffuser, which has no critic
+    mean_target: list[float | None]  # the raw mean TD target; None for Decision Diffuser, which has no critic
+    clipped: list[float | None]  # the share of targets outside the feasible range, which the bound clipped
+    warned: list[bool]
+    diverged: list[bool]
 
     def cell(self, scores: list[float]) -> str:
         return f"{np.mean(scores):.1f} ± {np.std(scores):.1f}"
+
+    def alarm_cell(self) -> str:
+        """The mean raw target, the share clipped, and how many seeds warned and diverged."""
+        if None in self.mean_target:
+            return ""
+        seeds = len(self.mean_target)
+        return (
+            f"{np.mean(self.mean_target):.1f} ({np.mean(self.clipped):.2%}, {sum(self.warned)}/{seeds}, "
+            f"{sum(self.diverged)}/{seeds})"
+        )
 
 
 def load_runs(folder: Path) -> dict[tuple, Setting]:
@@ -92,10 +105,13 @@ def load_runs(folder: Path) -> dict[tuple, Setting]:
         horizon = config["horizon"] if algorithm in SEQUENCE_MODELS else None
         rtg = config["rtg"] if algorithm in RTG_CONDITIONED else None
         scores = [e["normalized_mean"] for e in results["evaluations"]]
-        setting = settings.setdefault((results["dataset"], algorithm, horizon, rtg), Setting([], [], []))
+        setting = settings.setdefault((results["dataset"], algorithm, horizon, rtg), Setting([], [], [], [], [], []))
         setting.final.append(scores[-1])
         setting.last_three.append(float(np.mean(scores[-3:])))
-        setting.mean_target.append(results.get("mean_target"))
+        setting.mean_target.append(results.get("mean_raw_target"))
+        setting.clipped.append(results.get("target_outside_fraction"))
+        setting.warned.append(bool(results.get("warned")))
+        setting.diverged.append(bool(results.get("diverged")))
     return settings
 
 
@@ -126,7 +142,8 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
     """Markdown: a row per dataset and the average row; per algorithm, both protocols and the mean targets."""
     header = ["dataset"]
     for algorithm in algorithms:
-        header += [f"{algorithm} paper's (final)", f"{algorithm} strict (final / last three)", "mean target"]
+        header += [f"{algorithm} paper's (final)", f"{algorithm} strict (final / last three)"]
+        header += ["mean raw target (clipped, warned, diverged)"]
         header += [f"{algorithm} in the paper"] if any(d in PAPER_SCORES for d in datasets) else []
     rows, columns = [], defaultdict(list)
     for dataset in datasets:
@@ -145,7 +162,7 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
             if strict_key:
                 strict = settings[strict_key]
                 row.append(f"{strict.cell(strict.final)} / {strict.cell(strict.last_three)}")
-                row.append(f"{np.mean(strict.mean_target):.1f}" if None not in strict.mean_target else "")
+                row.append(strict.alarm_cell())
                 columns[algorithm, "strict"].append(np.mean(strict.final))
                 columns[algorithm, "strict last three"].append(np.mean(strict.last_three))
             else:
@@ -260,7 +277,8 @@ if __name__ == "__main__":
         f"{runs} complete runs, {len(settings)} settings, {len(datasets)} datasets. D4RL normalized scores (0-100),",
         "mean ± std over seeds. The paper's protocol takes per dataset the (H, g_eval) with the best mean final score;",
         f"the strict one takes H = {args.dwm_horizon} (DWM, Transformer), H = {args.onestep_horizon} (one-step) and the default",
-        "g_eval everywhere. The mean target is the strict setting's mean TD target over the run.\n",
+        "g_eval everywhere. Beside it: the strict setting's mean raw TD target over the run (before the bound), the",
+        "share of targets the bound clipped, and how many seeds the alarm warned about and declared diverged.\n",
     ]
     onestep_vs_dwm = tuple(a for a in ONESTEP + DWM if a in present)
     if onestep_vs_dwm:

@@ -91,12 +91,12 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
     results = json.loads(results_path.read_text())
     assert (results_path.parent / "policy.pt").exists()
     assert {"config", "evaluations", "iterations_per_second", "wall_time_s", "dwm_checkpoint"} <= results.keys()
-    assert {"mean_target", "feasible_target_range", "target_outside_fraction", "diverged", "diverged_at"} <= set(
-        results
-    )
+    watch = {"mean_raw_target", "target_outside_fraction", "feasible_target_range", "data_return_max", "warned"}
+    assert watch | {"warned_at", "diverged", "diverged_at", "target_bound"} <= set(results)
     for evaluation in results["evaluations"]:
         assert set(evaluation) == {
-            "iteration", "return_mean", "return_std", "normalized_mean", "normalized_std", "mean_target",
+            "iteration", "return_mean", "return_std", "normalized_mean", "normalized_std", "mean_raw_target",
+            "target_outside_fraction",
         }  # fmt: skip
         assert all(math.isfinite(value) for value in evaluation.values())
     assert results["iterations_per_second"] > 0 and results["wall_time_s"] > 0

@@ -67,7 +67,11 @@ def test_splits_load_and_match_the_simulator(built, split):
     assert report["transitions"] == n and report["split"] == split and report["seed"] == 3
     assert report["sac_steps_total"] == 1200  # the random split is written before the snapshot
     assert report["sac_steps_at_snapshot"] == (None if split == "random" else 400)
-    assert n == {"random": 500, "medium": 500, "expert": 400}.get(split, n)
+    # the sizes asked for; medium-replay is the buffer up to the snapshot at SAC step 400, medium-expert the medium
+    # rollouts up to their last episode end (at most 500), then the 400 expert ones
+    medium_part = report.get("medium_transitions", 0)
+    sizes = {"random": 500, "medium": 500, "expert": 400, "medium-replay": 400, "medium-expert": medium_part + 400}
+    assert n == sizes[split] and (split != "medium-expert" or 0 < medium_part <= 500)
     assert not np.any(data["terminals"] & data["timeouts"])
 
     # re-simulate every transition from the simulator state stored with it (D4RL's infos/qpos, infos/qvel)

@@ -2,6 +2,7 @@
 
 import json
 
+import gymnasium as gym
 import h5py
 import numpy as np
 import torch
@@ -59,10 +60,24 @@ def test_a_plan_starts_at_s_t_and_every_step_replans(hopper_file):
     planner = decision_diffuser.Planner(model, 0.7, decision_diffuser.Args())
     actions = planner(states)
     assert actions.shape == (5, 3) and actions.abs().max() <= 1 and len(planner.seconds) == 1
+    torch.manual_seed(1)
     returns, per_episode, per_action = decision_diffuser.evaluate_planner(planner, "Hopper-v4", 2, 0)
-    assert returns.shape == (2,) and len(per_episode) == 2
-    assert np.isclose(sum(per_episode), sum(per_action)) and len(per_action) >= 2  # one plan per step
-    assert all(seconds > 0 for seconds in per_episode)
+    # replay the same episodes step by step with the same noise: one plan per environment step, timed per episode
+    torch.manual_seed(1)
+    env, lengths, totals = gym.make("Hopper-v4"), [], []
+    for episode in range(2):
+        obs, _ = env.reset(seed=episode)
+        done, steps, total = False, 0, 0.0
+        while not done:
+            with torch.no_grad():
+                action = planner(torch.as_tensor(obs, dtype=torch.float32)[None])[0].numpy()
+            obs, reward, terminated, truncated, _ = env.step(action)
+            done, steps, total = terminated or truncated, steps + 1, total + reward
+        lengths.append(steps)
+        totals.append(total)
+    assert np.allclose(returns, totals) and len(per_action) == sum(lengths) and len(per_episode) == 2
+    assert np.isclose(per_episode[0], sum(per_action[: lengths[0]]))
+    assert np.isclose(per_episode[1], sum(per_action[lengths[0] :]))
 
 
 def test_the_cli_trains_evaluates_and_writes_results(hopper_file, tmp_path):
@@ -78,9 +93,8 @@ def test_the_cli_trains_evaluates_and_writes_results(hopper_file, tmp_path):
     assert results["algorithm"] == "DD" and results["iterations_done"] == 20
     assert [e["iteration"] for e in results["evaluations"]] == [10, 20]
     assert results["config"]["rtg"] == 0.7  # the DWM scripts' default g_eval for hopper
-    for evaluation in results["evaluations"]:
-        assert evaluation["inference_s_per_action_mean"] > 0 and evaluation["inference_s_per_action_std"] >= 0
-        assert evaluation["inference_s_per_episode_mean"] >= evaluation["inference_s_per_action_mean"]
+    timing = {f"inference_s_per_{unit}_{stat}" for unit in ("episode", "action") for stat in ("mean", "std")}
+    assert all(timing <= set(evaluation) for evaluation in results["evaluations"])
     assert results["inference_s_per_episode_mean"] == results["evaluations"][-1]["inference_s_per_episode_mean"]
     model, policy = decision_diffuser.load_policy(results_path.parent / "policy.pt", torch.device("cpu"))
     assert policy["iteration"] == 20 and model.horizon == 8

@@ -62,8 +62,8 @@ def test_dwm_iql_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
         "dwm_iql.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "3",
         "--num-iterations", "200", "--eval-every", "200", "--batch-size", "64",
     )  # fmt: skip
-    assert results["algorithm"] == "DWM-IQL" and results["config"]["lam"] == 0.95
-    assert results["config"]["lam"] == 0.95
+    assert results["algorithm"] == "DWM-IQL" and results["dwm_checkpoint"] == str(dwm_checkpoint)
+    assert results["config"]["lam"] == 0.95  # the lambda-return is DWM-IQL's default (paper App. E)
 
 
 def test_model_free_iql_end_to_end(hopper_file, tmp_path):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import ROOT, run_rl_script, run_script
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import dwm_td3bc
 
@@ -142,26 +143,59 @@ def test_cache_holds_m_futures_of_every_pair_in_order():
 
 
 def test_dwm_td3bc_with_the_rollout_cache(dwm_checkpoint, hopper_file, tmp_path):
-    results = run_rl_script(
-        "dwm_td3bc.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--futures-per-pair", "2",
-        "--num-iterations", "200", "--eval-every", "200", "--cache-batch-size", "1024",
+    result = run_script(
+        "dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path, "--checkpoint", dwm_checkpoint,
+        "--futures-per-pair", "2", "--num-iterations", "200", "--eval-every", "200", "--eval-episodes", "1",
+        "--cache-batch-size", "1024",
     )  # fmt: skip
-    assert results["config"]["futures_per_pair"] == 2 and results["cache_build_s"] > 0
-    assert results["mean_target"] != 0
+    assert result.returncode == 0, result.stderr
+    (results_path,) = tmp_path.glob("*/results.json")
+    assert json.loads(results_path.read_text())["config"]["futures_per_pair"] == 2
+    assert "caching futures: 1500/1500 pairs" in result.stdout and "cached 2 futures per pair" in result.stdout
 
 
-def test_feasible_range_and_the_alarm_on_hand_made_targets():
-    watch = dwm_td3bc.TargetWatch(torch.tensor([0.5, 2.0, 1.0]), gamma=0.5, bound=False)
-    assert (watch.low, watch.high) == (0.0, 4.0)  # 0 is feasible: an episode may end at once
-    assert dwm_td3bc.TargetWatch(torch.tensor([-1.0, 2.0]), gamma=0.5, bound=False).low == -2.0
-    assert torch.equal(watch(torch.tensor([3.0, 10.0])), torch.tensor([3.0, 10.0]))  # without the bound: as it is
-    assert watch.check(100) == 6.5 and watch.diverged_at == 100 and "DIVERGED at 100" in watch.alarm()
-    bounded = dwm_td3bc.TargetWatch(torch.tensor([0.5, 2.0]), gamma=0.5, bound=True)
-    assert torch.equal(bounded(torch.tensor([3.0, 10.0, -1.0])), torch.tensor([3.0, 4.0, 0.0]))
-    assert bounded.check(100) == pytest.approx(7 / 3) and bounded.diverged_at is None and bounded.alarm() == ""
-    assert bounded.check(200) == pytest.approx(7 / 3)  # no new targets: the last mean stands
+def test_feasible_range_and_the_data_s_best_return_on_hand_made_rewards():
+    rewards, ends = torch.tensor([1.0, 4.0, 3.0, 1.0]), np.array([2, 4])  # two episodes of two steps
+    watch = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=False)
+    assert (watch.low, watch.high) == (0.0, 8.0)  # 0 is feasible: an episode may end at once
+    # returns-to-go: episode 1 (1 + 0.5 * 4, 4) = (3, 4), episode 2 (3 + 0.5 * 1, 1) = (3.5, 1); across the
+    # episode boundary step 1 would be 4 + 0.5 * 3.5 = 5.75
+    assert watch.data_return_max == 4.0
+    assert dwm_td3bc.TargetWatch(torch.tensor([-1.0, 2.0]), np.array([2]), gamma=0.5, bound=False).low == -2.0
+
+
+def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees():
+    rewards, ends = torch.tensor([0.5, 2.0]), np.array([2])  # range [0, 4], the data's best return 2
+    bounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=True)
+    target = torch.tensor([3.0, 12.0, -1.0])
+    assert torch.equal(bounded(target), torch.tensor([3.0, 4.0, 0.0]))  # the critic regresses to these: mean 7/3
+    mean, outside = bounded.check(100)
+    assert mean == pytest.approx(14 / 3) and outside == pytest.approx(2 / 3)  # raw: (3 + 12 - 1) / 3, 2 of 3
+    assert bounded.diverged_at == 100 and bounded.warned_at == 100 and bounded.level() == 2
+    assert "DIVERGED at 100" in bounded.alarm() and "WARNING at 100: 66.7% of raw targets outside" in bounded.alarm()
+    assert bounded.check(200) == (mean, outside)  # no new targets: the last window stands
     report = bounded.report()
-    assert report["target_outside_fraction"] == pytest.approx(2 / 3) and report["diverged"] is False
+    assert report["mean_raw_target"] == pytest.approx(14 / 3) and report["diverged"] and report["diverged_at"] == 100
+    assert report["target_outside_fraction"] == pytest.approx(2 / 3) and report["warned_at"] == 100
+    unbounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=False)
+    assert torch.equal(unbounded(target), target)
+
+
+@pytest.mark.parametrize(
+    ("targets", "warned"),
+    [
+        ([1.0] * 99 + [5.0], False),  # 1% outside the range [0, 4], mean 1.04 below the data's best return 2
+        ([1.0] * 98 + [5.0] * 2, True),  # 2% outside: the bound clips enough to change what is learned
+        ([2.5] * 100, True),  # all inside the range, but the mean is above the data's best return
+        ([1.9] * 100, False),
+    ],
+)
+def test_the_warning_comes_before_divergence(targets, warned):
+    watch = dwm_td3bc.TargetWatch(torch.tensor([0.5, 2.0]), np.array([2]), gamma=0.5, bound=True)
+    watch(torch.tensor(targets))
+    watch.check(10)
+    assert (watch.warned_at == 10) is warned and watch.diverged_at is None
+    assert watch.level() == int(warned) and ("WARNING at 10" in watch.alarm()) is warned
 
 
 def far_off_world_model(dwm_checkpoint, path):
@@ -174,7 +208,7 @@ def far_off_world_model(dwm_checkpoint, path):
 
 
 @pytest.mark.parametrize("bound", ["none", "data"])
-def test_alarm_on_a_diverging_run_and_the_bound_keeps_it_finite(dwm_checkpoint, hopper_file, tmp_path, bound):
+def test_alarm_on_a_diverging_run_with_the_bound_on_or_off(dwm_checkpoint, hopper_file, tmp_path, bound):
     checkpoint = far_off_world_model(dwm_checkpoint, tmp_path / "far.pt")
     result = run_script(
         "dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path, "--checkpoint", checkpoint,
@@ -185,13 +219,24 @@ def test_alarm_on_a_diverging_run_and_the_bound_keeps_it_finite(dwm_checkpoint, 
     (results_path,) = tmp_path.glob("*/results.json")
     results = json.loads(results_path.read_text())
     low, high = results["feasible_target_range"]
-    if bound == "none":
-        assert results["diverged"] and results["diverged_at"] == 25
-        assert "DIVERGED at 25" in result.stdout
-        assert not low <= results["evaluations"][-1]["mean_target"] <= high
+    # the bound clips the critic's targets, but the alarm sees the raw ones: the run diverged either way
+    assert results["diverged"] and results["diverged_at"] == 25 and results["warned_at"] == 25
+    assert "DIVERGED at 25" in result.stdout and "WARNING at 25" in result.stdout
+    width = high - low
+
+    def far_outside(mean_target):  # more than five times the range's width beyond one of its ends
+        return mean_target < low - 5 * width or mean_target > high + 5 * width
+
+    assert far_outside(results["mean_raw_target"]) and results["target_outside_fraction"] > 0.5
+    assert all(far_outside(e["mean_raw_target"]) for e in results["evaluations"])
+    events = EventAccumulator(str(results_path.parent)).Reload()
+    assert [event.value for event in events.Scalars("charts/alarm")] == [2, 2, 2, 2]
+    # with the bound both Q_i regress to targets inside the range, where Q starts: each MSE is below width^2
+    critic_loss = events.Scalars("losses/critic")[-1].value
+    if bound == "data":
+        assert critic_loss < 2 * width**2
     else:
-        assert not results["diverged"] and results["diverged_at"] is None and "DIVERGED" not in result.stdout
-        assert low <= results["mean_target"] <= high and results["target_outside_fraction"] > 0.5
+        assert critic_loss > 2 * width**2
 
 
 def test_a_cached_future_is_a_fresh_one_in_distribution(dwm_checkpoint, hopper_file):

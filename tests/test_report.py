@@ -5,11 +5,12 @@ import json
 from conftest import run_script
 
 
-def write_run(folder, algorithm, seed, scores, mean_target, horizon=5, rtg=0.7, done=True):
+def write_run(folder, algorithm, seed, scores, mean_target, horizon=5, rtg=0.7, done=True, clipped=0.0, warned=False):
     run = folder / f"{algorithm}-H{horizon}-seed{seed}" / "run"
     run.mkdir(parents=True)
     results = {
-        "algorithm": algorithm, "dataset": "hopper-medium-v2", "mean_target": mean_target,
+        "algorithm": algorithm, "dataset": "hopper-medium-v2", "mean_raw_target": mean_target,
+        "target_outside_fraction": clipped, "warned": warned, "diverged": False,
         "config": {"num_iterations": 100, "horizon": horizon, "rtg": rtg, "seed": seed},
         "iterations_done": 100 if done else 50, "evaluations": [{"normalized_mean": s} for s in scores],
     }  # fmt: skip
@@ -18,7 +19,7 @@ def write_run(folder, algorithm, seed, scores, mean_target, horizon=5, rtg=0.7, 
 
 def test_both_protocols_and_the_paper_column_on_hand_computed_numbers(tmp_path):
     write_run(tmp_path, "DWM-TD3BC", 1, [10, 20, 30, 40], 100.0)  # final 40, last three 30
-    write_run(tmp_path, "DWM-TD3BC", 2, [20, 20, 20, 60], 200.0)  # final 60, last three 33.33
+    write_run(tmp_path, "DWM-TD3BC", 2, [20, 20, 20, 60], 200.0, clipped=0.02, warned=True)  # 60, 33.33
     write_run(tmp_path, "DWM-TD3BC", 1, [70], 90.0, horizon=1)  # the paper's protocol picks H = 1: 70 > 50
     write_run(tmp_path, "DWM-TD3BC", 3, [0], 0.0, done=False)  # unfinished: left out
     write_run(tmp_path, "TD3+BC", 1, [30, 30], 50.0)
@@ -30,14 +31,15 @@ def test_both_protocols_and_the_paper_column_on_hand_computed_numbers(tmp_path):
     onestep_table, model_free_table = report.split("## DWM against its model-free counterparts")
     (row,) = [line for line in onestep_table.splitlines() if line.startswith("| hopper-medium-v2")]
     assert [cell.strip() for cell in row.strip("|").split("|")][1:] == [  # DWM-TD3BC alone: no one-step runs
-        "70.0 ± 0.0 (H 1)", "50.0 ± 10.0 / 31.7 ± 1.7", "150.0", "65.0",
+        "70.0 ± 0.0 (H 1)", "50.0 ± 10.0 / 31.7 ± 1.7", "150.0 (1.00%, 1/2, 0/2)", "65.0",
     ]  # fmt: skip
     (row,) = [line for line in model_free_table.splitlines() if line.startswith("| hopper-medium-v2")]
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     # TD3+BC: final 30, 50; last three 30, 50; mean target 60; the paper's 0.58
-    assert cells[1:5] == ["40.0 ± 10.0", "40.0 ± 10.0 / 40.0 ± 10.0", "60.0", "58.0"]
-    # DWM-TD3BC: the paper's protocol H = 1; the strict H = 5: final 50 +- 10, last three 31.7 +- 1.7, target 150
-    assert cells[5:9] == ["70.0 ± 0.0 (H 1)", "50.0 ± 10.0 / 31.7 ± 1.7", "150.0", "65.0"]
+    assert cells[1:5] == ["40.0 ± 10.0", "40.0 ± 10.0 / 40.0 ± 10.0", "60.0 (0.00%, 0/2, 0/2)", "58.0"]
+    # DWM-TD3BC: the paper's protocol H = 1; the strict H = 5: final 50 +- 10, last three 31.7 +- 1.7, target 150,
+    # 0% and 2% of the targets clipped (mean 1%), seed 2 warned
+    assert cells[5:9] == ["70.0 ± 0.0 (H 1)", "50.0 ± 10.0 / 31.7 ± 1.7", "150.0 (1.00%, 1/2, 0/2)", "65.0"]
     (average,) = [line for line in model_free_table.splitlines() if line.startswith("| average")]
     assert [cell.strip() for cell in average.strip("|").split("|")][5:9] == ["70.0", "50.0 / 31.7", "", "65.0"]
     assert (tmp_path / "return_vs_horizon.png").exists()  # DWM-TD3BC at two horizons
@@ -69,8 +71,8 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
     (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     # T-TD3BC at H = 5 and g_eval 9.0: final 30, 50; last three 20, 40; mean target 100; the paper's 0.58
-    assert cells[1:5] == ["40.0 ± 10.0 (H 5)", "40.0 ± 10.0 / 30.0 ± 10.0", "100.0", "58.0"]
-    assert cells[5:9] == ["60.0 ± 0.0 (H 5)", "60.0 ± 0.0 / 50.0 ± 0.0", "100.0", "65.0"]
+    assert cells[1:5] == ["40.0 ± 10.0 (H 5)", "40.0 ± 10.0 / 30.0 ± 10.0", "100.0 (0.00%, 0/2, 0/2)", "58.0"]
+    assert cells[5:9] == ["60.0 ± 0.0 (H 5)", "60.0 ± 0.0 / 50.0 ± 0.0", "100.0 (0.00%, 0/1, 0/1)", "65.0"]
     section = report.split("## DWM-TD3BC against Decision Diffuser")[1].split("##")[0]
     (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
     # DD at the default g_eval 0.7: final 25, last three 20, no mean target; the paper's 0.49

@@ -134,9 +134,13 @@ def test_the_targets_are_the_dwm_scripts_targets():
     )
     # DWM-PQL's penalty over a window of T = H + 1 steps is the one over H steps and their next states
     window_rewards, window_states = torch.randn(5, 3, 5, generator=generator), torch.randn(5, 3, 5, 2)
+    window_terminals = torch.cummax(torch.rand(5, 3, 5, generator=generator) > 0.8, dim=2).values
+    assert window_terminals[:, :, :3].any() and not window_terminals[:, :, :3].all()  # some futures end early
     assert torch.allclose(
-        transformer_mve.penalized_rewards(window_rewards[:, :, :4], window_states[:, :, 1:], 0.1),
-        dwm_pql.penalized_rewards(window_rewards, window_states, 0.1),
+        transformer_mve.penalized_rewards(
+            window_rewards[:, :, :4], window_states[:, :, 1:], window_terminals[:, :, :4], 0.1
+        ),
+        dwm_pql.penalized_rewards(window_rewards, window_states, window_terminals, 0.1),
     )
 
 
