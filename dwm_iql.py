@@ -744,8 +744,8 @@ class TargetWatch:
     between two checks, the alarm says
     - WARNING when more than 1% of the raw targets lie outside the range (the bound is changing what the critic
       learns) or the raw mean is above the largest discounted return-to-go of the data (no policy's value,
-      averaged over the data's states, should exceed the best return the data ever saw; on walker2d this is
-      where an unbounded run's score had fallen, long before the range's top);
+      averaged over the data's states, should exceed the best return the data ever saw; an unbounded walker2d
+      run crossed it with its score at a fifth of where it started, long before it reached the range's top);
     - DIVERGED when the raw mean leaves the range.
     """
 
@@ -777,6 +777,7 @@ class TargetWatch:
             if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
                 self.warned_at = iteration
                 self.warning = f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f}"
+                self.warning += f" (the data's best return {self.data_return_max:.1f})"
             if self.diverged_at is None and not self.low <= mean <= self.high:
                 self.diverged_at = iteration
         return self.last

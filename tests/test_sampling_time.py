@@ -66,6 +66,8 @@ def test_the_benchmark_runs_end_to_end(hopper_file, tmp_path):
     assert result.returncode == 0, result.stderr
     report = json.loads(output.read_text())
     sampling = report["sampling"]
-    assert sampling["5"]["ad_s"]["mean"] > 2 * sampling["1"]["ad_s"]["mean"]  # five sampler calls against one
-    assert report["acting"]["dd"]["action_s"]["mean"] > report["acting"]["td3bc"]["action_s"]["mean"]
+    # timings are measurements, not test outcomes (a loaded machine reorders them): the report's form only; the
+    # sampler calls per step are checked above on a scripted model
+    assert set(sampling) == {"1", "5"} and all(set(row) == {"dwm_s", "ad_s"} for row in sampling.values())
+    assert {"dd", "td3bc"} <= set(report["acting"]) and "action_s" in report["acting"]["dd"]
     assert "| AD / DWM, ours |" in result.stdout and "| inference ms per action, ours |" in result.stdout

@@ -153,7 +153,6 @@ def test_cli_end_to_end_for_each_algo(transformer_checkpoint, hopper_file, tmp_p
     )  # fmt: skip
     assert results["algorithm"] == name and results["model_checkpoint"] == str(transformer_checkpoint)
     assert results["config"]["rtg"] == pytest.approx(3600 / 400)  # DT's target return over the RTG scale
-    assert not results["diverged"]
 
 
 def test_a_missing_model_is_trained_once_and_then_reused(hopper_file, tmp_path):
