@@ -1,10 +1,10 @@
 """DWM-TD3BC and DWM-IQL against their model-free twins, over seeds, with the scripts' defaults: does it learn?
 
 Each run goes through the real CLI (`--world-model dwm` with the rollout cache, and `--world-model none`) and
-is read back from its results.json: the final score, the mean of the last three evaluations, the mean TD
-target before the bound against the range that the data's returns allow, the share the bound clipped, when
-the alarm warned and when it declared divergence, and from tensorboard the
-critic's last value at the imagined s_hat_{t+H} against its value on dataset states. A run whose results.json
+is read back from its results.json and tensorboard: the final score, the mean of the last three evaluations, the
+mean raw TD target (before the bound) against the range that the data's returns allow, the share the bound clipped,
+when the alarm warned and declared divergence, every logging period's raw mean and share outside, and the critic's
+last value at the imagined s_hat_{t+H} against its value on dataset states. A run whose results.json
 exists is not run again, so an interrupted benchmark continues where it stopped.
 
     python benchmarks/learning.py --dataset hopper-medium-local:data/hopper-medium-local.hdf5:Hopper-v4:DWM.pt
