@@ -384,7 +384,7 @@ class DiffusionWorldModel(nn.Module):
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
     episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
     In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
-    d is -1 or 1. The U-Net's output is read as the noise, as x0 or as v (config["prediction"]).
+    d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
@@ -426,10 +426,6 @@ class DiffusionWorldModel(nn.Module):
             states.shape
         )
 
-    def normalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
-        low, high = self.reward_range
-        return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
-
     def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
         low, high = self.reward_range
         return (rewards + 1) / 2 * (high - low) + low
@@ -445,23 +441,10 @@ class DiffusionWorldModel(nn.Module):
     def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
         return torch.where(self.known, known_values, x)
 
-    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
-        """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise (paper Eq. 1: noise)."""
-        if self.prediction == "epsilon":
-            return noise
-        if self.prediction == "x0":
-            return x0
-        return alpha_bar.sqrt() * noise - (1 - alpha_bar).sqrt() * x0  # v
-
     def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
         """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
-        clip_denoised). Each reading is affine in the output, so guidance mixes outputs of any kind alike."""
-        if self.prediction == "epsilon":
-            x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
-        elif self.prediction == "x0":
-            x0 = output
-        else:
-            x0 = alpha_bar.sqrt() * x_k - (1 - alpha_bar).sqrt() * output
+        clip_denoised). Both readings are affine in the output, so guidance mixes outputs of either kind alike."""
+        x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt() if self.prediction == "epsilon" else output
         return x0.clamp(self.x0_low, self.x0_high)
 
 
@@ -478,8 +461,6 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
         sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
     if "optimizer" in checkpoint:
         sys.exit(f"error: {path} is the training state of --resume, not the DWM; pass the .pt beside it")
-    if "prediction" not in config:
-        sys.exit(f"error: {path} was written before the future-action fix of train_dwm.py; retrain it")
     if config["dataset"] != dataset.name:
         sys.exit(
             f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"

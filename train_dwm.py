@@ -82,9 +82,9 @@ class Args:
     preset: Literal["paper", "small"] = "paper"
     """`paper`: the paper's DWM (U-Net dim 128, multipliers 1,4,8, as Decision Diffuser; noise prediction, CDF
     normalizer); `small`: a U-Net of dim 32, multipliers 1,2,4 for CPU, predicting x0 of standardized states"""
-    prediction: Literal["epsilon", "x0", "v"] | None = None
-    """what the U-Net predicts: the noise (paper Eq. 1), the clean window x0, or v (Salimans & Ho 2022);
-    None: from --preset (paper: epsilon, small: x0)"""
+    prediction: Literal["epsilon", "x0"] | None = None
+    """what the U-Net predicts: the noise (paper Eq. 1) or the clean window x0; None: from --preset (paper:
+    epsilon, small: x0)"""
     state_normalizer: Literal["cdf", "gaussian"] | None = None
     """states to the model's space by their marginal CDF (to [-1, 1]) or by mean and std; None: from --preset
     (paper: cdf, small: gaussian)"""
@@ -381,7 +381,7 @@ class DiffusionWorldModel(nn.Module):
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
     episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
     In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
-    d is -1 or 1. The U-Net's output is read as the noise, as x0 or as v (config["prediction"]).
+    d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
@@ -423,10 +423,6 @@ class DiffusionWorldModel(nn.Module):
             states.shape
         )
 
-    def normalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
-        low, high = self.reward_range
-        return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
-
     def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
         low, high = self.reward_range
         return (rewards + 1) / 2 * (high - low) + low
@@ -442,23 +438,10 @@ class DiffusionWorldModel(nn.Module):
     def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
         return torch.where(self.known, known_values, x)
 
-    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
-        """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise (paper Eq. 1: noise)."""
-        if self.prediction == "epsilon":
-            return noise
-        if self.prediction == "x0":
-            return x0
-        return alpha_bar.sqrt() * noise - (1 - alpha_bar).sqrt() * x0  # v
-
     def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
         """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
-        clip_denoised). Each reading is affine in the output, so guidance mixes outputs of any kind alike."""
-        if self.prediction == "epsilon":
-            x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
-        elif self.prediction == "x0":
-            x0 = output
-        else:
-            x0 = alpha_bar.sqrt() * x_k - (1 - alpha_bar).sqrt() * output
+        clip_denoised). Both readings are affine in the output, so guidance mixes outputs of either kind alike."""
+        x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt() if self.prediction == "epsilon" else output
         return x0.clamp(self.x0_low, self.x0_high)
 
 
@@ -475,8 +458,6 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
         sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
     if "optimizer" in checkpoint:
         sys.exit(f"error: {path} is the training state of --resume, not the DWM; pass the .pt beside it")
-    if "prediction" not in config:
-        sys.exit(f"error: {path} was written before the future-action fix of train_dwm.py; retrain it")
     if config["dataset"] != dataset.name:
         sys.exit(
             f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
@@ -699,6 +680,18 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
 
 
+def normalize_rewards(model: DiffusionWorldModel, rewards: torch.Tensor) -> torch.Tensor:
+    """Rewards min-max to [-1, 1] (the DWM's preprocessing; the sampler's `unnormalize_rewards` inverts it)."""
+    low, high = model.reward_range
+    return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
+
+
+def regression_target(model: DiffusionWorldModel, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise: the noise (paper Eq. 1)
+    or x0 (the small preset), as `estimate_x0` reads it."""
+    return noise if model.prediction == "epsilon" else x0
+
+
 def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
     """State quantiles (the CDF normalizer) or mean and std, and the reward range, from the data's real steps
     (not the absorbing padding); then the range of every entry of the training windows in the model's space."""
@@ -722,7 +715,7 @@ def window_tensors(
         [
             model.normalize_states(states),
             torch.as_tensor(windows.actions, device=device),
-            model.normalize_rewards(torch.as_tensor(windows.rewards, device=device))[:, None],
+            normalize_rewards(model, torch.as_tensor(windows.rewards, device=device))[:, None],
             torch.as_tensor(windows.terminated, device=device).float()[:, None] * 2 - 1,
         ],
         dim=1,
@@ -731,7 +724,7 @@ def window_tensors(
 
 
 def diffusion_loss(model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float) -> torch.Tensor:
-    """Denoising loss with classifier-free guidance (paper Eq. 1, Alg. 1; the noise, x0 or v as the target).
+    """Denoising loss with classifier-free guidance (paper Eq. 1, Alg. 1; the noise or x0 as the target).
 
     The network sees what sampling will show it: the known entries of x_k are the ones the sampler inpaints,
     built by the same `known_values` from s_t and a_t alone (so no future action of the data ever enters),
@@ -746,8 +739,7 @@ def diffusion_loss(model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tens
     x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, known_values)
     use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p_uncond)
     output = model.unet(x_k, k, rtg[:, None], action, use_rtg)
-    target = model.regression_target(x0, noise, alpha_bar)
-    return ((output - target) ** 2)[:, ~model.known].mean()
+    return ((output - regression_target(model, x0, noise)) ** 2)[:, ~model.known].mean()
 
 
 def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, device: torch.device) -> dict:

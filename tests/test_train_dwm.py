@@ -106,7 +106,7 @@ def test_normalizers_are_fit_on_real_steps_not_the_padding():
     dwm.fit_normalizers(model, windows)
     assert model.reward_range.tolist() == [1.0, 4.0]
     # the x0 clip is the training table's range in the model's space: the padding's zero reward lies below -1
-    assert math.isclose(model.x0_low[-2].item(), model.normalize_rewards(torch.tensor(0.0)).item(), rel_tol=1e-6)
+    assert math.isclose(model.x0_low[-2].item(), dwm.normalize_rewards(model, torch.tensor(0.0)).item(), rel_tol=1e-6)
     assert model.x0_high[-2] == 1 and model.x0_low[:3].tolist() == [-1, -1, -1]
 
 
@@ -134,7 +134,7 @@ def test_normalizers_round_trip():
     # a CDF normalizer spreads each dimension uniformly: the median maps to about 0
     assert torch.allclose(normalized.median(0).values, torch.zeros(3), atol=0.05)
     rewards = torch.as_tensor(data.rewards)
-    normalized_rewards = model.normalize_rewards(rewards)
+    normalized_rewards = dwm.normalize_rewards(model, rewards)
     assert math.isclose(normalized_rewards.min().item(), -1) and math.isclose(normalized_rewards.max().item(), 1)
     assert torch.allclose(model.unnormalize_rewards(normalized_rewards), rewards, atol=1e-5)
 
@@ -261,7 +261,7 @@ def real_training_batch(hopper_file, model, batch_size=32):
     return x0, rtg_rows[starts], torch.as_tensor(windows.states[starts]), torch.as_tensor(windows.actions[starts])
 
 
-@pytest.mark.parametrize("prediction", ["epsilon", "x0", "v"])
+@pytest.mark.parametrize("prediction", ["epsilon", "x0"])
 def test_training_shows_the_network_what_sampling_shows_it(hopper_file, prediction):
     """The known entries of the U-Net's input in a training step equal those of sampling for the same (s_t, a_t).
 
@@ -283,7 +283,7 @@ def test_training_shows_the_network_what_sampling_shows_it(hopper_file, predicti
 
 
 @pytest.mark.parametrize("state_normalizer", ["cdf", "gaussian"])
-@pytest.mark.parametrize("prediction", ["epsilon", "x0", "v"])
+@pytest.mark.parametrize("prediction", ["epsilon", "x0"])
 def test_x0_estimate_inverts_the_regression_target(prediction, state_normalizer):
     """A perfect network (its output the regression target) gives back x0 from x_k at every diffusion step."""
     model = dwm.DiffusionWorldModel(tiny_config(prediction=prediction, state_normalizer=state_normalizer))
@@ -293,11 +293,11 @@ def test_x0_estimate_inverts_the_regression_target(prediction, state_normalizer)
     for k in range(1, 6):
         alpha_bar = model.alpha_bar[k]
         x_k = alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise
-        estimate = model.estimate_x0(x_k, model.regression_target(x0, noise, alpha_bar), alpha_bar)
+        estimate = model.estimate_x0(x_k, dwm.regression_target(model, x0, noise), alpha_bar)
         assert torch.allclose(estimate, x0, atol=2e-3 if prediction == "epsilon" and k == 5 else 1e-5)
     model.x0_low.fill_(-1)
     model.x0_high.fill_(0.5)
-    clipped = model.estimate_x0(x_k, model.regression_target(x0, noise, alpha_bar), alpha_bar)
+    clipped = model.estimate_x0(x_k, dwm.regression_target(model, x0, noise), alpha_bar)
     assert clipped.min() >= -1 and clipped.max() <= 0.5
 
 
@@ -496,10 +496,6 @@ def test_checkpoint_for_another_dataset_or_dimensions(dwm_checkpoint, hopper_fil
         data,
         cpu,
     )
-    old = torch.load(dwm_checkpoint, weights_only=True)
-    del old["config"]["prediction"]
-    torch.save(old, tmp_path / "old.pt")
-    expect_error("written before the future-action fix", dwm.load_dwm_checkpoint, tmp_path / "old.pt", data, cpu)
 
 
 def test_cli_errors_are_one_line(hopper_file, tmp_path):
