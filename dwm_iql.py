@@ -12,6 +12,8 @@ identical in every script) can be skipped on a first read. DWM-IQL starts at `# 
 (`lambda_return`, `expectile_loss`, the networks), and the loop in `__main__` quotes each line of Alg. C.2.
 """
 
+from __future__ import annotations
+
 import copy
 import importlib.util
 import itertools
@@ -129,6 +131,107 @@ ARG_INTERVALS = {
     "tau": "(0, 1]", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
     "lam": "[0, 1]", "expectile": "(0, 1)", "beta": "[0, inf)", "max_weight": "(0, inf)",
 }  # fmt: skip
+
+
+# ALGO LOGIC: DWM-IQL (paper App. C.2) starts here; the copied blocks after it are infrastructure.
+
+# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
+
+
+class Transitions(NamedTuple):
+    """The dataset's transitions, on the device."""
+
+    observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
+    actions: torch.Tensor  # (N, act_dim)
+    rewards: torch.Tensor  # (N,)
+    next_observations: torch.Tensor  # (N, obs_dim)
+    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
+    """Three linear layers, 256 ReLU units (the original IQL networks, paper App. D)."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+    )
+
+
+class Actor(nn.Module):
+    """Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std as in IQL."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) of dataset actions, with the tanh change of variables.
+
+        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
+        """
+        action = action.clamp(-0.999, 0.999)
+        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
+        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action of evaluation: tanh of the mean."""
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Twin Q networks."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def lambda_return(
+    rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
+) -> torch.Tensor:
+    """lambda-return of Diff-MVE (paper App. E, Eq. E.1, read as the README's decisions do); lam = 1 is plain Diff-MVE.
+
+    rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true terminal;
+    values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
+    Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
+    Past a terminal nothing more is added, neither reward nor value (README, decisions).
+    """
+    target = values[:, -1]
+    for h in reversed(range(rewards.shape[1])):
+        target = rewards[:, h] + gamma * continues[:, h] * ((1 - lam) * values[:, h] + lam * target)
+    return target
+
+
+def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
+    """L(u) = |expectile - 1(u < 0)| u^2, the paper's L^tau (Eq. C.4)."""
+    return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
+
+
+def imagined_rollout(
+    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sample DWM futures from the dataset's (s_t, a_t); return r_t..r_{t+H-1}, continues, s_hat_{t+1..t+H}.
+
+    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
+    terminated, its continues are 0, so the target never bootstraps through a terminal.
+    """
+    futures = sample_futures(
+        model, batch.observations, batch.actions, torch.full((len(batch.actions),), rtg, device=batch.actions.device),
+        args.guidance, args.sampling_steps, args.temperature,
+    )  # fmt: skip
+    continues = 1.0 - futures.terminals[:, : args.horizon].float()
+    return futures.rewards[:, : args.horizon], continues, futures.states[:, 1 : args.horizon + 1]
+
+
+def iql_reward_scale(dataset: Dataset) -> float:
+    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
+    return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -611,107 +714,6 @@ def write_json_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
-# ALGO LOGIC: DWM-IQL (paper App. C.2) starts here; the copied blocks above are infrastructure.
-
-# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
-DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
-
-
-class Transitions(NamedTuple):
-    """The dataset's transitions, on the device."""
-
-    observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
-    actions: torch.Tensor  # (N, act_dim)
-    rewards: torch.Tensor  # (N,)
-    next_observations: torch.Tensor  # (N, obs_dim)
-    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
-
-
-def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers, 256 ReLU units (the original IQL networks, paper App. D)."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
-    )
-
-
-class Actor(nn.Module):
-    """Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std as in IQL."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.net = mlp(obs_dim, act_dim)
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
-
-    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log pi(a | s) of dataset actions, with the tanh change of variables.
-
-        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
-        """
-        action = action.clamp(-0.999, 0.999)
-        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action of evaluation: tanh of the mean."""
-        return torch.tanh(self.net(obs))
-
-
-class Critic(nn.Module):
-    """Twin Q networks."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
-
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([obs, action], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
-
-
-def lambda_return(
-    rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
-) -> torch.Tensor:
-    """lambda-return of Diff-MVE (paper App. E, Eq. E.1, read as the README's decisions do); lam = 1 is plain Diff-MVE.
-
-    rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true terminal;
-    values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
-    Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
-    Past a terminal nothing more is added, neither reward nor value (README, decisions).
-    """
-    target = values[:, -1]
-    for h in reversed(range(rewards.shape[1])):
-        target = rewards[:, h] + gamma * continues[:, h] * ((1 - lam) * values[:, h] + lam * target)
-    return target
-
-
-def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
-    """L(u) = |expectile - 1(u < 0)| u^2, the paper's L^tau (Eq. C.4)."""
-    return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
-
-
-def imagined_rollout(
-    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sample DWM futures from the dataset's (s_t, a_t); return r_t..r_{t+H-1}, continues, s_hat_{t+1..t+H}.
-
-    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated, its continues are 0, so the target never bootstraps through a terminal.
-    """
-    futures = sample_futures(
-        model, batch.observations, batch.actions, torch.full((len(batch.actions),), rtg, device=batch.actions.device),
-        args.guidance, args.sampling_steps, args.temperature,
-    )  # fmt: skip
-    continues = 1.0 - futures.terminals[:, : args.horizon].float()
-    return futures.rewards[:, : args.horizon], continues, futures.states[:, 1 : args.horizon + 1]
-
-
-def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
-    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
-    return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
 # --- copied block: target-watch (keep identical in every script) ---

@@ -13,6 +13,8 @@ identical in every script) can be skipped on a first read. DWM-PQL starts at `# 
 (`penalized_rewards`, the networks), and the loop in `__main__` quotes each line of the paper's Alg. C.3.
 """
 
+from __future__ import annotations
+
 import copy
 import importlib.util
 import itertools
@@ -129,6 +131,126 @@ ARG_INTERVALS = {
     "tau": "(0, 1]", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
     "num_samples": "[2, inf)", "kappa": "[0, inf)", "beta": "[0, inf)", "max_weight": "(0, inf)",
 }  # fmt: skip
+
+
+# ALGO LOGIC: DWM-PQL (paper App. C.3) starts here; the copied blocks after it are infrastructure.
+
+# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
+
+
+class Transitions(NamedTuple):
+    """The dataset's transitions, on the device."""
+
+    observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
+    actions: torch.Tensor  # (N, act_dim)
+    rewards: torch.Tensor  # (N,)
+    next_observations: torch.Tensor  # (N, obs_dim)
+    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
+    """Three linear layers, 256 ReLU units (the original IQL networks, paper App. D)."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+    )
+
+
+class Actor(nn.Module):
+    """Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std as in IQL."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) of dataset actions, with the tanh change of variables.
+
+        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
+        """
+        action = action.clamp(-0.999, 0.999)
+        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
+        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action of evaluation: tanh of the mean."""
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Twin Q networks."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def diffusion_mve_target(
+    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (paper Definition 4.1, Alg. C.3).
+
+    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
+    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
+    bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
+    """
+    target = bootstrap
+    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
+        target = rewards[:, h] + gamma * continues[:, h] * target
+    return target
+
+
+def penalized_rewards(rewards: torch.Tensor, states: torch.Tensor, terminals: torch.Tensor, kappa: float):
+    """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2) (paper Eq. C.7).
+
+    rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals (batch, m, T) of m samples; returns
+    (batch, T - 1): every step but the window's last, which has no next state. Decisions (README): distances in
+    the learner's normalized units; the mean and the max at step t' run over the samples still running there
+    (not terminated before t'), so that a sample which has ended adds no absorbing zeros to the mean and no
+    frozen state to the spread. Sample 1, whose terminals the target follows, runs at every step it reads.
+    """
+    running = torch.cat([torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-2]], 2).float()  # (batch, m, T-1)
+    mean = (rewards[:, :, :-1] * running).sum(1) / running.sum(1).clamp(min=1)
+    reward_gaps = (rewards[:, :, None, :-1] - rewards[:, None, :, :-1]).pow(2)  # (batch, m, m, T - 1)
+    state_gaps = (states[:, :, None, 1:] - states[:, None, :, 1:]).pow(2).sum(-1)  # (batch, m, m, T - 1)
+    both_running = running[:, :, None] * running[:, None]  # (batch, m, m, T - 1)
+    return mean - kappa * ((reward_gaps + state_gaps) * both_running).amax(dim=(1, 2))
+
+
+def imagined_rollout(
+    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args, normalize, reward_scale: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """m DWM futures per dataset (s_t, a_t); return penalized r~_t..r~_{t+H-1}, continues, s_hat^1_{t+H}.
+
+    Rewards come back scaled and states normalized as the learner sees them. The DWM flags true terminals
+    (train_dwm.py models a terminal flag d): once sample 1 has terminated, its continues are 0, so the
+    target never bootstraps through a terminal.
+    """
+    batch_size, m, horizon = len(batch.actions), args.num_samples, args.horizon
+    futures = sample_futures(
+        model, batch.observations.repeat_interleave(m, 0), batch.actions.repeat_interleave(m, 0),
+        torch.full((batch_size * m,), rtg, device=batch.actions.device), args.guidance, args.sampling_steps,
+        args.temperature,
+    )  # fmt: skip
+    states = normalize(futures.states).reshape(batch_size, m, *futures.states.shape[1:])  # (batch, m, T, obs_dim)
+    terminals = futures.terminals.reshape(batch_size, m, -1)  # (batch, m, T)
+    rewards = penalized_rewards(
+        futures.rewards.reshape(batch_size, m, -1) * reward_scale, states, terminals, args.kappa
+    )
+    continues = 1.0 - terminals[:, 0, :horizon].float()
+    return rewards[:, :horizon], continues, states[:, 0, horizon]
+
+
+def iql_reward_scale(dataset: Dataset) -> float:
+    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
+    return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -611,126 +733,6 @@ def write_json_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
-# ALGO LOGIC: DWM-PQL (paper App. C.3) starts here; the copied blocks above are infrastructure.
-
-# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
-DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
-
-
-class Transitions(NamedTuple):
-    """The dataset's transitions, on the device."""
-
-    observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
-    actions: torch.Tensor  # (N, act_dim)
-    rewards: torch.Tensor  # (N,)
-    next_observations: torch.Tensor  # (N, obs_dim)
-    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
-
-
-def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers, 256 ReLU units (the original IQL networks, paper App. D)."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
-    )
-
-
-class Actor(nn.Module):
-    """Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std as in IQL."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.net = mlp(obs_dim, act_dim)
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
-
-    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log pi(a | s) of dataset actions, with the tanh change of variables.
-
-        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
-        """
-        action = action.clamp(-0.999, 0.999)
-        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action of evaluation: tanh of the mean."""
-        return torch.tanh(self.net(obs))
-
-
-class Critic(nn.Module):
-    """Twin Q networks."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
-
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([obs, action], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
-
-
-def diffusion_mve_target(
-    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
-) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (paper Definition 4.1, Alg. C.3).
-
-    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
-    bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
-    """
-    target = bootstrap
-    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
-        target = rewards[:, h] + gamma * continues[:, h] * target
-    return target
-
-
-def penalized_rewards(rewards: torch.Tensor, states: torch.Tensor, terminals: torch.Tensor, kappa: float):
-    """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2) (paper Eq. C.7).
-
-    rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals (batch, m, T) of m samples; returns
-    (batch, T - 1): every step but the window's last, which has no next state. Decisions (README): distances in
-    the learner's normalized units; the mean and the max at step t' run over the samples still running there
-    (not terminated before t'), so that a sample which has ended adds no absorbing zeros to the mean and no
-    frozen state to the spread. Sample 1, whose terminals the target follows, runs at every step it reads.
-    """
-    running = torch.cat([torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-2]], 2).float()  # (batch, m, T-1)
-    mean = (rewards[:, :, :-1] * running).sum(1) / running.sum(1).clamp(min=1)
-    reward_gaps = (rewards[:, :, None, :-1] - rewards[:, None, :, :-1]).pow(2)  # (batch, m, m, T - 1)
-    state_gaps = (states[:, :, None, 1:] - states[:, None, :, 1:]).pow(2).sum(-1)  # (batch, m, m, T - 1)
-    both_running = running[:, :, None] * running[:, None]  # (batch, m, m, T - 1)
-    return mean - kappa * ((reward_gaps + state_gaps) * both_running).amax(dim=(1, 2))
-
-
-def imagined_rollout(
-    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args, normalize, reward_scale: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """m DWM futures per dataset (s_t, a_t); return penalized r~_t..r~_{t+H-1}, continues, s_hat^1_{t+H}.
-
-    Rewards come back scaled and states normalized as the learner sees them. The DWM flags true terminals
-    (train_dwm.py models a terminal flag d): once sample 1 has terminated, its continues are 0, so the
-    target never bootstraps through a terminal.
-    """
-    batch_size, m, horizon = len(batch.actions), args.num_samples, args.horizon
-    futures = sample_futures(
-        model, batch.observations.repeat_interleave(m, 0), batch.actions.repeat_interleave(m, 0),
-        torch.full((batch_size * m,), rtg, device=batch.actions.device), args.guidance, args.sampling_steps,
-        args.temperature,
-    )  # fmt: skip
-    states = normalize(futures.states).reshape(batch_size, m, *futures.states.shape[1:])  # (batch, m, T, obs_dim)
-    terminals = futures.terminals.reshape(batch_size, m, -1)  # (batch, m, T)
-    rewards = penalized_rewards(
-        futures.rewards.reshape(batch_size, m, -1) * reward_scale, states, terminals, args.kappa
-    )
-    continues = 1.0 - terminals[:, 0, :horizon].float()
-    return rewards[:, :horizon], continues, states[:, 0, horizon]
-
-
-def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
-    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
-    return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
 # --- copied block: target-watch (keep identical in every script) ---

@@ -12,6 +12,8 @@ identical in every script) can be skipped on a first read. DWM-TD3BC starts at `
 (`diffusion_mve_target`, the networks), and the loop in `__main__` quotes each line of the paper's Alg. C.1.
 """
 
+from __future__ import annotations
+
 import copy
 import importlib.util
 import itertools
@@ -127,6 +129,83 @@ ARG_INTERVALS = {
     "tau": "(0, 1]", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
     "policy_noise": "[0, inf)", "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)",
 }  # fmt: skip
+
+
+# ALGO LOGIC: DWM-TD3BC (paper App. C.1) starts here; the copied blocks after it are infrastructure.
+
+# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
+
+
+class Transitions(NamedTuple):
+    """The dataset's transitions, on the device."""
+
+    observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
+    actions: torch.Tensor  # (N, act_dim)
+    rewards: torch.Tensor  # (N,)
+    next_observations: torch.Tensor  # (N, obs_dim)
+    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
+    """Three linear layers, 256 ReLU units (the original TD3+BC networks, paper App. D)."""
+    return nn.Sequential(
+        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+    )
+
+
+class Actor(nn.Module):
+    """Deterministic tanh policy on normalized observations."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Twin Q networks (TD3's clipped double Q-learning)."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def diffusion_mve_target(
+    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Definition 4.1, Alg. 2).
+
+    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
+    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
+    bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
+    """
+    target = bootstrap
+    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
+        target = rewards[:, h] + gamma * continues[:, h] * target
+    return target
+
+
+def imagined_rollout(
+    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Sample DWM futures from the dataset's (s_t, a_t); return r_t..r_{t+H-1}, continues and s_hat_{t+H}.
+
+    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
+    terminated, its continues are 0, so the target never bootstraps through a terminal.
+    """
+    futures = sample_futures(
+        model, batch.observations, batch.actions, torch.full((len(batch.actions),), rtg, device=batch.actions.device),
+        args.guidance, args.sampling_steps, args.temperature,
+    )  # fmt: skip
+    continues = 1.0 - futures.terminals[:, : args.horizon].float()
+    return futures.rewards[:, : args.horizon], continues, futures.states[:, args.horizon]
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -609,83 +688,6 @@ def write_json_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
-# ALGO LOGIC: DWM-TD3BC (paper App. C.1) starts here; the copied blocks above are infrastructure.
-
-# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
-DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
-
-
-class Transitions(NamedTuple):
-    """The dataset's transitions, on the device."""
-
-    observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
-    actions: torch.Tensor  # (N, act_dim)
-    rewards: torch.Tensor  # (N,)
-    next_observations: torch.Tensor  # (N, obs_dim)
-    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
-
-
-def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers, 256 ReLU units (the original TD3+BC networks, paper App. D)."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
-    )
-
-
-class Actor(nn.Module):
-    """Deterministic tanh policy on normalized observations."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.net = mlp(obs_dim, act_dim)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs))
-
-
-class Critic(nn.Module):
-    """Twin Q networks (TD3's clipped double Q-learning)."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
-
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([obs, action], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
-
-
-def diffusion_mve_target(
-    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
-) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Definition 4.1, Alg. 2).
-
-    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
-    bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
-    """
-    target = bootstrap
-    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
-        target = rewards[:, h] + gamma * continues[:, h] * target
-    return target
-
-
-def imagined_rollout(
-    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sample DWM futures from the dataset's (s_t, a_t); return r_t..r_{t+H-1}, continues and s_hat_{t+H}.
-
-    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated, its continues are 0, so the target never bootstraps through a terminal.
-    """
-    futures = sample_futures(
-        model, batch.observations, batch.actions, torch.full((len(batch.actions),), rtg, device=batch.actions.device),
-        args.guidance, args.sampling_steps, args.temperature,
-    )  # fmt: skip
-    continues = 1.0 - futures.terminals[:, : args.horizon].float()
-    return futures.rewards[:, : args.horizon], continues, futures.states[:, args.horizon]
 
 
 # --- copied block: target-watch (keep identical in every script) ---
