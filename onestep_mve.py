@@ -1,16 +1,16 @@
-"""OneStep-TD3BC / -IQL / -PQL: the one-step Gaussian dynamics baseline with standard MVE, and the compounding-error study.
+"""OneStep-TD3BC / -IQL / -PQL: the one-step Gaussian dynamics baseline with standard MVE.
 
 The dynamics model of the paper's Appendix B is trained (or loaded from disk); the imagined trajectory then
 alternates it and the current policy from the dataset's (s_t, a_t) (App. C, end), and the critic regresses to
-the H-step MVE target (Feinberg et al. 2018). `--study` compares its per-step prediction error with a DWM's
-on the same held-out windows (paper App. E, prediction error analysis).
+the H-step MVE target (Feinberg et al. 2018). `benchmarks/prediction_error.py` compares the model's per-step
+prediction error with a DWM's on the same held-out windows (paper App. E, prediction error analysis).
 
     python onestep_mve.py --env hopper-medium-v2 --algo iql --horizon 3
-    python onestep_mve.py --env hopper-medium-v2 --study      # needs the DWM checkpoint of train_dwm.py
+    python onestep_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only   # the model alone
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the `# --- copied block` sections (data loading, the DWM's network and sampler for `--study`,
-run utilities, training windows) can be skipped on a first read. The baseline starts at `# ALGO LOGIC:
+Reading map: the `# --- copied block` sections (data loading, run utilities, the held-out split of the training
+windows, the target watch, evaluation) can be skipped on a first read. The baseline starts at `# ALGO LOGIC:
 OneStep-MVE` (`GaussianDynamics`, `imagined_rollout`, the three learners), and the loop is in `__main__`.
 """
 
@@ -126,20 +126,6 @@ class Args:
     log_every: int = 1_000
     """print progress and log scalars every this many iterations"""
 
-    # --- the compounding-error study (paper App. E) ---
-    study: bool = False
-    """instead of RL: per-step MSE of the one-step model and the DWM on the same held-out windows"""
-    dwm_checkpoint: str | None = None
-    """DWM checkpoint for --study (None: {output-dir}/dwm/{dataset}.pt)"""
-    prediction_windows: int = 100
-    """held-out windows for --study (paper: 100 sequences per model)"""
-    guidance: float = 1.2
-    """DWM guidance weight omega for --study"""
-    sampling_steps: int = 3
-    """DWM stride-sampling steps N for --study (the paper's value)"""
-    temperature: float = 0.5
-    """DWM sampling temperature for --study (the paper's value)"""
-
 
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
@@ -148,8 +134,7 @@ ARG_INTERVALS = {
     "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
     "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)", "expectile": "(0, 1)",
     "beta": "[0, inf)", "max_weight": "(0, inf)", "kappa": "[0, inf)", "eval_every": "[1, inf)",
-    "eval_episodes": "[1, inf)", "log_every": "[1, inf)", "prediction_windows": "[1, inf)", "guidance": "[0, inf)",
-    "sampling_steps": "[1, inf)", "temperature": "[0, inf)",
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
 }  # fmt: skip
 
 
@@ -281,315 +266,6 @@ def normalized_score(task: str, episode_return: float) -> float:
 
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
     return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
-# --- end copied block ---
-
-
-# --- copied block: dwm-network (keep identical in every script) ---
-def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
-    """alpha_bar_k for k = 0..K of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas clipped at 0.999."""
-    k = torch.arange(diffusion_steps + 1, dtype=torch.float64)
-    f = torch.cos((k / diffusion_steps + s) / (1 + s) * math.pi / 2) ** 2
-    betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
-    return torch.cat([torch.ones(1, dtype=torch.float64), torch.cumprod(1 - betas, 0)])
-
-
-def interpolate(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
-    """Piecewise-linear interpolation per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
-    xt = x.T.contiguous()  # (D, N)
-    i = torch.searchsorted(xp, xt).clamp(1, xp.shape[1] - 1)
-    x0, x1, f0, f1 = xp.gather(1, i - 1), xp.gather(1, i), fp.gather(1, i - 1), fp.gather(1, i)
-    step = torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))
-    weight = ((xt - x0) / step).clamp(0, 1)
-    return (f0 + weight * (f1 - f0)).T
-
-
-class SinusoidalEmbedding(nn.Module):
-    def __init__(self, dim: int):
-        super().__init__()
-        self.dim = dim
-
-    def forward(self, k: torch.Tensor) -> torch.Tensor:
-        frequencies = torch.exp(-math.log(10000) * torch.arange(self.dim // 2, device=k.device) / (self.dim // 2 - 1))
-        angles = k.float()[:, None] * frequencies[None]
-        return torch.cat([angles.sin(), angles.cos()], dim=-1)
-
-
-class ConvBlock(nn.Module):
-    """Temporal convolution, GroupNorm, Mish (Diffuser's Conv1dBlock)."""
-
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5):
-        super().__init__()
-        self.conv = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
-        self.norm = nn.GroupNorm(8, out_channels)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.mish(self.norm(self.conv(x)))
-
-
-class ResidualBlock(nn.Module):
-    """Two temporal convolutions with the condition embedding added between them (paper App. A)."""
-
-    def __init__(self, in_channels: int, out_channels: int, embed_dim: int):
-        super().__init__()
-        self.block1 = ConvBlock(in_channels, out_channels)
-        self.block2 = ConvBlock(out_channels, out_channels)
-        self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, out_channels))
-        self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
-
-    def forward(self, x: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
-        h = self.block1(x) + self.embed(embedding)[:, :, None]
-        return self.block2(h) + self.skip(x)
-
-
-class TemporalUnet(nn.Module):
-    """Noise predictor eps_theta(x_k, k, g, a_t): temporal U-Net of Diffuser / Decision Diffuser (paper App. A).
-
-    The diffusion step goes through a sinusoidal embedding and a 2-layer MLP, the RTG and the initial action
-    through 3-layer MLPs; the three embeddings are concatenated. The null condition of classifier-free
-    guidance zeroes the RTG embedding (as Decision Diffuser does); s_t and a_t are always given.
-    """
-
-    def __init__(self, transition_dim: int, act_dim: int, dim: int, dim_mults: tuple[int, ...]):
-        super().__init__()
-        self.step_mlp = nn.Sequential(
-            SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        self.rtg_mlp = nn.Sequential(
-            nn.Linear(1, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        self.action_mlp = nn.Sequential(
-            nn.Linear(act_dim, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        embed_dim = 3 * dim
-        channels = [transition_dim] + [dim * m for m in dim_mults]
-        levels = list(itertools.pairwise(channels))
-        self.downs = nn.ModuleList()
-        for i, (c_in, c_out) in enumerate(levels):
-            last = i == len(levels) - 1
-            resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
-            self.downs.append(
-                nn.ModuleList([ResidualBlock(c_in, c_out, embed_dim), ResidualBlock(c_out, c_out, embed_dim), resample])
-            )
-        self.mids = nn.ModuleList([ResidualBlock(channels[-1], channels[-1], embed_dim) for _ in range(2)])
-        self.ups = nn.ModuleList()
-        for c_in, c_out in reversed(levels[1:]):
-            upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
-            self.ups.append(
-                nn.ModuleList(
-                    [ResidualBlock(2 * c_out, c_in, embed_dim), ResidualBlock(c_in, c_in, embed_dim), upsample]
-                )
-            )
-        self.final = nn.Sequential(ConvBlock(dim, dim), nn.Conv1d(dim, transition_dim, 1))
-
-    def forward(self, x: torch.Tensor, k: torch.Tensor, rtg: torch.Tensor, action: torch.Tensor, use_rtg: torch.Tensor):
-        # x: (batch, T, transition_dim); k: (batch,); rtg: (batch, 1); action: (batch, act_dim); use_rtg: (batch, 1)
-        embedding = torch.cat([self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], dim=-1)
-        h, skips = x.transpose(1, 2), []  # (batch, channels, T)
-        for block1, block2, downsample in self.downs:
-            h = block2(block1(h, embedding), embedding)
-            skips.append(h)
-            h = downsample(h)
-        for block in self.mids:
-            h = block(h, embedding)
-        for block1, block2, upsample in self.ups:
-            h = torch.cat([h, skips.pop()], dim=1)
-            h = upsample(block2(block1(h, embedding), embedding))
-        return self.final(h).transpose(1, 2)
-
-
-class DiffusionWorldModel(nn.Module):
-    """U-Net, noise schedule and data normalizers in one module (so `.to(device)` moves all).
-
-    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
-    a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
-    In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
-    d is -1 or 1. The U-Net's output is read as the noise, as x0 or as v (config["prediction"]).
-    """
-
-    def __init__(self, config: dict):
-        super().__init__()
-        self.config = config
-        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
-        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
-        self.transition_dim = obs_dim + act_dim + 2
-        self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
-        self.unet = TemporalUnet(self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
-        self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
-        # Entries given at sampling (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
-        known = torch.zeros(horizon, self.transition_dim, dtype=torch.bool)
-        known[0, : obs_dim + act_dim] = True
-        known[1:, obs_dim : obs_dim + act_dim] = True
-        self.register_buffer("known", known)
-        num_quantiles = config["num_quantiles"]
-        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
-        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
-        self.register_buffer("state_mean", torch.zeros(obs_dim))
-        self.register_buffer("state_std", torch.ones(obs_dim))
-        self.register_buffer("reward_range", torch.zeros(2))
-        # The range of the training windows in the model's space, per entry: x0 estimates are clipped to it.
-        self.register_buffer("x0_low", -torch.ones(self.transition_dim))
-        self.register_buffer("x0_high", torch.ones(self.transition_dim))
-
-    # State CDF normalization (decision from SynthER) or standardization; reward min-max normalization.
-    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
-        if self.state_normalizer == "gaussian":
-            return (states - self.state_mean) / self.state_std
-        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
-            states.shape
-        )
-
-    def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
-        if self.state_normalizer == "gaussian":
-            return states * self.state_std + self.state_mean
-        return interpolate(states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles).reshape(
-            states.shape
-        )
-
-    def normalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
-        low, high = self.reward_range
-        return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
-
-    def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
-        low, high = self.reward_range
-        return (rewards + 1) / 2 * (high - low) + low
-
-    def known_values(self, normalized_states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0, zeros
-        elsewhere (future actions are never shown). Training and sampling both inpaint these (mask: `known`)."""
-        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.transition_dim)
-        values[:, 0, : self.obs_dim] = normalized_states
-        values[:, 0, self.obs_dim : self.obs_dim + self.act_dim] = actions
-        return values
-
-    def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
-        return torch.where(self.known, known_values, x)
-
-    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
-        """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise (paper Eq. 1: noise)."""
-        if self.prediction == "epsilon":
-            return noise
-        if self.prediction == "x0":
-            return x0
-        return alpha_bar.sqrt() * noise - (1 - alpha_bar).sqrt() * x0  # v
-
-    def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
-        """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
-        clip_denoised). Each reading is affine in the output, so guidance mixes outputs of any kind alike."""
-        if self.prediction == "epsilon":
-            x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
-        elif self.prediction == "x0":
-            x0 = output
-        else:
-            x0 = alpha_bar.sqrt() * x_k - (1 - alpha_bar).sqrt() * output
-        return x0.clamp(self.x0_low, self.x0_high)
-
-
-def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
-    """Load the EMA DWM that train_dwm.py wrote, refusing one made for another dataset or other dimensions."""
-    if not path.exists():
-        sys.exit(
-            f"error: no DWM checkpoint at {path}; make it with `python train_dwm.py --env {dataset.name}` (same --output-dir)"
-        )
-    try:
-        checkpoint = torch.load(path, map_location=device, weights_only=True)
-        config = checkpoint["config"]
-    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
-    if "optimizer" in checkpoint:
-        sys.exit(f"error: {path} is the training state of --resume, not the DWM; pass the .pt beside it")
-    if "prediction" not in config:
-        sys.exit(f"error: {path} was written before the future-action fix of train_dwm.py; retrain it")
-    if config["dataset"] != dataset.name:
-        sys.exit(
-            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
-        )
-    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
-    if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(
-            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}; retrain it"
-        )
-    model = DiffusionWorldModel(config).to(device)
-    model.load_state_dict(checkpoint["model"])
-    return model.eval().requires_grad_(False)
-
-
-# --- end copied block ---
-
-
-# --- copied block: dwm-sampler (keep identical in every script) ---
-class Futures(NamedTuple):
-    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}, dataset units
-    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}, dataset units
-    terminals: torch.Tensor  # (batch, T) bool: the episode has terminated at or before step t+h
-
-
-def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
-    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
-
-    Returns the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1).
-    """
-    steps = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
-    return list(zip(steps, steps[1:] + [0]))
-
-
-def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
-    """Mean and std of q(x_{k-1} | x_k, x0) over one (strided) step (paper App. A, Eq. A.1; Ho et al. eq. 7)."""
-    beta = 1 - alpha_bar / alpha_bar_prev
-    mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k) / (1 - alpha_bar)
-    return mean, (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
-
-
-@torch.no_grad()
-def denoise(
-    model: DiffusionWorldModel,
-    known_values: torch.Tensor,
-    actions: torch.Tensor,
-    rtg: torch.Tensor,
-    guidance: float,
-    sampling_steps: int,
-    temperature: float,
-) -> torch.Tensor:
-    """Guided reverse process with (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
-
-    One network call per step gives the conditional and the null-RTG predictions, batched together.
-    """
-    batch = len(known_values)
-    x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
-    actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
-    use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
-    for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
-        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]  # views: no copies
-        step = torch.full((2 * batch,), k, device=x.device)
-        conditional, null = model.unet(x.repeat(2, 1, 1), step, rtg2, actions2, use_rtg).chunk(2)
-        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, weight omega
-        x0 = model.estimate_x0(x, output, alpha_bar)
-        mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
-        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
-    return x
-
-
-def sample_futures(
-    model: DiffusionWorldModel,
-    states: torch.Tensor,
-    actions: torch.Tensor,
-    rtg: torch.Tensor,
-    guidance: float,
-    sampling_steps: int = 3,
-    temperature: float = 0.5,
-) -> Futures:
-    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
-
-    states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
-    the RTG scale. Returns dataset units.
-    """
-    known_values = model.known_values(model.normalize_states(states), actions)
-    x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
-    future_states = model.unnormalize_states(x[:, 1:, : model.obs_dim])
-    terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
-    return Futures(torch.cat([states[:, None], future_states], 1), model.unnormalize_rewards(x[..., -2]), terminated)
 
 
 # --- end copied block ---
@@ -947,71 +623,6 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
             target_param.lerp_(param, tau)
 
 
-def compounding_error_study(dynamics: GaussianDynamics, dwm: DiffusionWorldModel, windows: Windows, args: Args):
-    """Per-step MSE of both models on the same held-out windows, in dataset units (paper App. E, Table E.1).
-
-    The DWM predicts the window in one call from s_t, the true a_t and the window's RTG; the one-step model
-    predicts step by step from its own predictions with the dataset's true actions. Step 1 is s_t and r_t.
-    The windows are chosen as `train_dwm.py --prediction-error` chooses them (the same --seed, the same ones).
-    """
-    if dynamics.config["heldout_episodes"] != dwm.config["heldout_episodes"]:
-        sys.exit("error: the one-step model and the DWM hold out other episodes; use the same --holdout-fraction")
-    heldout = np.flatnonzero(np.isin(windows.episodes, dwm.config["heldout_episodes"]) & windows.inside)
-    if len(heldout) == 0:
-        sys.exit("error: no held-out windows in these checkpoints; train them with --holdout-fraction above 0")
-    chosen = np.random.default_rng(args.seed).choice(heldout, min(args.prediction_windows, len(heldout)), replace=False)
-    rows = windows.starts[chosen][:, None] + np.arange(dwm.horizon)  # (windows, T)
-    device = dwm.alpha_bar.device
-    true_states = torch.as_tensor(windows.states[rows], device=device)
-    true_rewards = torch.as_tensor(windows.rewards[rows], device=device)
-    true_actions = torch.as_tensor(windows.actions[rows], device=device)
-    futures = sample_futures(
-        dwm, true_states[:, 0], true_actions[:, 0], torch.as_tensor(windows.rtg[rows[:, 0]], device=device),
-        args.guidance, args.sampling_steps, args.temperature,
-    )  # fmt: skip
-    states, predicted_states, predicted_rewards = true_states[:, 0], [true_states[:, 0]], []
-    for h in range(dwm.horizon):
-        next_states, rewards, _ = dynamics.sample(states, true_actions[:, h])
-        predicted_rewards.append(rewards)
-        predicted_states.append(next_states)
-        states = next_states
-    one_step_states = torch.stack(predicted_states[:-1], 1)  # (windows, T, obs_dim): s_t, s_hat_{t+1}, ...
-    one_step_rewards = torch.stack(predicted_rewards, 1)  # (windows, T)
-    report = {"dataset": dwm.config["dataset"], "windows": len(chosen), "units": "dataset units"}
-    report["window_starts"] = windows.starts[chosen].tolist()
-    report["steps"] = list(range(1, dwm.horizon + 1))
-    for name, (states_hat, rewards_hat) in {"one_step": (one_step_states, one_step_rewards),
-                                            "dwm": (futures.states, futures.rewards)}.items():  # fmt: skip
-        observation_mse = ((states_hat - true_states) ** 2).mean(-1)  # (windows, T)
-        reward_mse = (rewards_hat - true_rewards) ** 2
-        report[name] = {
-            "observation_mse": observation_mse.mean(0).tolist(), "observation_mse_std": observation_mse.std(0).tolist(),
-            "reward_mse": reward_mse.mean(0).tolist(), "reward_mse_std": reward_mse.std(0).tolist(),
-        }  # fmt: skip
-    return report
-
-
-def plot_study(report: dict, path: Path) -> None:
-    """Both models' per-step MSE curves, observation and reward, as a PNG written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    figure, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for axis, key, title in zip(axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")):
-        for name, label in (("one_step", "one-step model"), ("dwm", "DWM")):
-            axis.plot(report["steps"], report[name][key], marker="o", label=label)
-        axis.set(xlabel="prediction step", ylabel=title, title=f"{title}, {report['dataset']}")
-        axis.legend()
-    figure.tight_layout()
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
-    os.close(handle)
-    figure.savefig(tmp)
-    plt.close(figure)
-    os.replace(tmp, path)
-
-
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
     """Clips the TD targets to the returns the data can produce (the bound) and watches the raw ones (the alarm).
@@ -1132,16 +743,6 @@ if __name__ == "__main__":
         1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
     )
 
-    if args.study:  # the DWM first, so that a missing one costs no training of the one-step model
-        dwm_path = (
-            Path(args.dwm_checkpoint) if args.dwm_checkpoint else default_checkpoint_path(args.output_dir, dataset.name)
-        )
-        dwm = load_dwm_checkpoint(dwm_path, dataset, device)
-        if not dwm.config["heldout_episodes"]:
-            sys.exit(f"error: {dwm_path} holds out no episode to study; train it with --holdout-fraction above 0")
-        if args.sampling_steps > len(dwm.alpha_bar) - 1:
-            sys.exit(f"error: --sampling-steps must be at most the DWM's K = {len(dwm.alpha_bar) - 1}")
-
     # the one-step dynamics model: loaded from disk when it exists, else trained and saved (paper App. B)
     model_path = Path(args.model_checkpoint or Path(args.output_dir) / "onestep" / f"{dataset.name}.pt")
     if model_path.is_dir():
@@ -1150,12 +751,7 @@ if __name__ == "__main__":
         dynamics = load_dynamics(model_path, dataset, device)
         print(f"loaded the one-step model {model_path}")
     else:
-        # the study compares both models on the same held-out episodes, so it takes the DWM's
-        heldout = (
-            np.array(dwm.config["heldout_episodes"])
-            if args.study
-            else heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
-        )
+        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
         episode_of_step = np.repeat(np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0))
         train = torch.as_tensor(np.flatnonzero(~np.isin(episode_of_step, heldout)), device=device)
         print(f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out episodes)")
@@ -1163,21 +759,6 @@ if __name__ == "__main__":
         save_atomically({"config": dynamics.config, "model": dynamics.state_dict()}, model_path)
         print(f"wrote {model_path}")
     if args.model_only:
-        sys.exit(0)
-
-    if args.study:
-        report = compounding_error_study(dynamics, dwm, build_windows(dataset, dwm.horizon, dwm.config["gamma"]), args)
-        report |= {"dwm_checkpoint": str(dwm_path), "model_checkpoint": str(model_path)}
-        study_path = model_path.with_suffix(".study.json")
-        write_json_atomically(report, study_path)
-        plot_study(report, study_path.with_suffix(".png"))
-        print(f"per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
-        print(f"{'step':>4} {'one-step obs':>13} {'DWM obs':>10} {'one-step reward':>16} {'DWM reward':>11}")
-        one_step, diffusion = report["one_step"], report["dwm"]
-        for i, step in enumerate(report["steps"]):
-            print(f"{step:>4} {one_step['observation_mse'][i]:>13.4f} {diffusion['observation_mse'][i]:>10.4f} "
-                  f"{one_step['reward_mse'][i]:>16.6f} {diffusion['reward_mse'][i]:>11.6f}")  # fmt: skip
-        print(f"wrote {study_path} and {study_path.with_suffix('.png')}")
         sys.exit(0)
 
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization

@@ -1,14 +1,14 @@
-"""T-TD3BC / T-IQL / T-PQL: Diffusion-MVE with a Transformer world model in place of the DWM, and its study.
+"""T-TD3BC / T-IQL / T-PQL: Diffusion-MVE with a Transformer world model in place of the DWM.
 
 The paper's ablation "Diffusion Model v.s. Transformer" (Sec. 5.3, App. "Algorithm with Transformer-based World
 Model"): a causal Transformer in the style of Online Decision Transformer predicts the same future state-reward
 sequence as the DWM from (s_t, a_t) and a target RTG, but autoregressively, one step at a time. The RL side is
 the DWM scripts' own (the Diff-MVE target of Definition 4.1, DWM-IQL's lambda-return, DWM-PQL's penalty), so
-that only the world model differs. `--study` gives the per-step prediction error on the held-out windows of
-`train_dwm.py --prediction-error` (paper App. E), for the compounding-error figure.
+that only the world model differs. `benchmarks/prediction_error.py` gives its per-step prediction error on the
+held-out windows of `train_dwm.py --prediction-error` (paper App. E), for the compounding-error figure.
 
     python transformer_mve.py --env hopper-medium-v2 --algo td3bc --horizon 5
-    python transformer_mve.py --env hopper-medium-v2 --study --holdout-fraction 0.1
+    python transformer_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only   # the model alone
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
 Reading map: the `# --- copied block` sections (data loading, run utilities, training windows, the target
@@ -153,12 +153,6 @@ class Args:
     log_every: int = 1_000
     """print progress and log scalars every this many iterations"""
 
-    # --- the compounding-error study (paper App. E) ---
-    study: bool = False
-    """instead of RL: per-step MSE of the Transformer on the held-out windows of train_dwm.py --prediction-error"""
-    prediction_windows: int = 100
-    """held-out windows for --study (paper: 100 sequences per model)"""
-
 
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
@@ -170,7 +164,7 @@ ARG_INTERVALS = {
     "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
     "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)", "expectile": "(0, 1)",
     "beta": "[0, inf)", "max_weight": "(0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
-    "log_every": "[1, inf)", "prediction_windows": "[1, inf)",
+    "log_every": "[1, inf)",
 }  # fmt: skip
 
 
@@ -650,34 +644,6 @@ def load_world_model(path: Path, dataset: Dataset, device: torch.device) -> Tran
     return model.eval().requires_grad_(False)
 
 
-def prediction_error(model: TransformerWorldModel, windows: Windows, args: Args) -> dict:
-    """Per-step MSE of Transformer rollouts against held-out windows, in dataset units (paper App. E, Table E.1).
-
-    The windows are those of `train_dwm.py --prediction-error` and `onestep_mve.py --study` (the same held-out
-    episodes, T and --seed choose the same ones): the model is given s_t, the true a_t and the window's RTG and
-    rolls out T steps; step 1 is s_t itself (error 0) and r_t.
-    """
-    heldout = np.flatnonzero(np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside)
-    if len(heldout) == 0:
-        sys.exit("error: no held-out windows in this checkpoint; train it with --holdout-fraction above 0")
-    chosen = np.random.default_rng(args.seed).choice(heldout, min(args.prediction_windows, len(heldout)), replace=False)
-    truth = window_batch(windows, windows.starts[chosen], model.horizon, model.state_mean.device)
-    futures = sample_futures(model, truth["states"][:, 0], truth["actions"][:, 0], truth["rtg"][:, 0], model.horizon)
-    observation_mse = ((futures.states[:, : model.horizon] - truth["states"]) ** 2).mean(-1)  # (windows, T)
-    reward_mse = (futures.rewards - truth["rewards"]) ** 2
-    return {
-        "dataset": model.config["dataset"],
-        "windows": len(chosen),
-        "window_starts": windows.starts[chosen].tolist(),
-        "units": "dataset units",
-        "steps": list(range(1, model.horizon + 1)),
-        "transformer": {
-            "observation_mse": observation_mse.mean(0).tolist(), "observation_mse_std": observation_mse.std(0).tolist(),
-            "reward_mse": reward_mse.mean(0).tolist(), "reward_mse_std": reward_mse.std(0).tolist(),
-        },
-    }  # fmt: skip
-
-
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
     """Three linear layers, 256 ReLU units (the original TD3+BC and IQL networks, paper App. D)."""
     return nn.Sequential(
@@ -976,9 +942,7 @@ if __name__ == "__main__":
         sys.exit(f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write")
     world_model = load_world_model(model_path, dataset, device) if model_path.exists() else None
     sequence_length = world_model.horizon if world_model else args.sequence_length
-    if args.study and not world_model and args.holdout_fraction == 0:
-        sys.exit("error: --study measures on held-out episodes; train the Transformer with --holdout-fraction above 0")
-    if not (args.study or args.model_only) and args.horizon >= sequence_length:  # before any training
+    if not args.model_only and args.horizon >= sequence_length:  # before any training
         sys.exit(f"error: --horizon {args.horizon} must be in [1, T) with the Transformer's T = {sequence_length}")
     # Decision Transformer's undiscounted return-to-go (gamma = 1): the paper conditions the Transformer on DT's
     # target returns, over the same RTG scale as the DWM's.
@@ -998,18 +962,6 @@ if __name__ == "__main__":
         save_atomically({"config": world_model.config, "model": world_model.state_dict()}, model_path)
         print(f"wrote {model_path}")
     if args.model_only:
-        sys.exit(0)
-
-    if args.study:
-        report = prediction_error(world_model, windows, args) | {"model_checkpoint": str(model_path)}
-        study_path = model_path.with_suffix(".study.json")
-        write_json_atomically(report, study_path)
-        print(f"Transformer per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
-        print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
-        curves = report["transformer"]
-        for step, obs_mse, reward_mse in zip(report["steps"], curves["observation_mse"], curves["reward_mse"]):
-            print(f"{step:>4} {obs_mse:>16.4f} {reward_mse:>12.6f}")
-        print(f"wrote {study_path}; benchmarks/report.py draws it beside the DWM's and the one-step model's")
         sys.exit(0)
 
     rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task] / TASKS[dataset.task]["rtg_scale"]

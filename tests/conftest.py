@@ -1,4 +1,4 @@
-"""Shared fixtures: tiny D4RL-format HDF5 files written from real gymnasium MuJoCo rollouts, a tiny DWM."""
+"""Shared fixtures: tiny D4RL-format HDF5 files written from real gymnasium MuJoCo rollouts, tiny world models."""
 
 import json
 import math
@@ -117,3 +117,15 @@ def transformer_checkpoint(hopper_file, tmp_path_factory) -> Path:
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     return output_dir / "transformer" / "hopper-tiny-v2.pt"
+
+
+@pytest.fixture(scope="session")
+def onestep_checkpoint(hopper_file, tmp_path_factory) -> Path:
+    """A tiny one-step model trained by the real CLI on the DWM's held-out split, with a short OneStep-TD3BC run."""
+    output_dir = tmp_path_factory.mktemp("onestep")
+    results = run_rl_script(
+        "onestep_mve.py", hopper_file, output_dir, "--algo", "td3bc", "--model-iterations", "200",
+        "--holdout-fraction", "0.2", "--num-iterations", "100", "--eval-every", "100", "--batch-size", "64",
+    )  # fmt: skip
+    assert results["algorithm"] == "OneStep-TD3BC"
+    return output_dir / "onestep" / "hopper-tiny-v2.pt"

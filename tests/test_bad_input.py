@@ -15,7 +15,6 @@ import sys
 import h5py
 import numpy as np
 import pytest
-import torch
 from conftest import ROOT, run_script
 
 SCRIPTS = ("train_dwm.py", "dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py", "onestep_mve.py", "transformer_mve.py",
@@ -38,7 +37,7 @@ COMMON = [
     (["--track", "--wandb-project-name", ""], "wandb"),
     (["--seed", "one"], TYRO),
 ]
-SAMPLER = [  # the DWM's sampling flags (train_dwm.py --prediction-error, the RL scripts, onestep_mve.py --study)
+SAMPLER = [  # the DWM's sampling flags (train_dwm.py --prediction-error, the RL scripts, benchmarks/prediction_error.py)
     (["--guidance=-1"], "--guidance must be in [0, inf)"),
     (["--guidance", "nan"], "--guidance must be in [0, inf), got nan"),
     (["--sampling-steps", "0"], "--sampling-steps must be in [1, inf)"),
@@ -115,8 +114,7 @@ OWN = {
     "dwm_td3bc.py": SAMPLER_RL + LEARNER + DWM_MVE + TD3BC,
     "dwm_iql.py": SAMPLER_RL + LEARNER + DWM_MVE + AWR + EXPECTILE + [(["--lam", "1.5"], "--lam must be in [0, 1]")],
     "dwm_pql.py": SAMPLER_RL + LEARNER + DWM_MVE + AWR + KAPPA + [(["--num-samples", "1"], "must be in [2, inf)")],
-    "onestep_mve.py": SAMPLER
-    + LEARNER
+    "onestep_mve.py": LEARNER
     + TD3BC
     + AWR
     + EXPECTILE
@@ -130,10 +128,6 @@ OWN = {
         (["--model-learning-rate", "0"], "--model-learning-rate must be in (0, inf)"),
         (["--algo", "sac"], TYRO),
         (["--model-only", "--model-iterations", "0"], "--model-iterations must be in [1, inf)"),
-        (["--study"], "no DWM checkpoint at"),
-        (["--study", "--dwm-checkpoint", "{folder}/none.pt"], "no DWM checkpoint at"),
-        (["--study", "--dwm-checkpoint", "{checkpoint_no_holdout}"], "holds out no episode to study"),
-        (["--study", "--dwm-checkpoint", "{checkpoint}", "--sampling-steps", "6"], "at most the DWM's K"),
     ],
     "transformer_mve.py": LEARNER
     + TD3BC
@@ -165,8 +159,6 @@ OWN = {
         (["--cache-batch-size", "0"], "--cache-batch-size must be in [1, inf)"),
         (["--lam", "1.5"], "--lam must be in [0, 1]"),
         (["--num-samples", "1"], "--num-samples must be in [2, inf)"),
-        (["--study"], "--study measures on held-out episodes"),
-        (["--study", "--prediction-windows", "0"], "--prediction-windows must be in [1, inf)"),
     ],
     "decision_diffuser.py": SAMPLER_RL
     + [
@@ -251,15 +243,11 @@ def bad_files(folder, good):
 
 @pytest.fixture(scope="module")
 def places(tmp_path_factory, hopper_file, dwm_checkpoint, transformer_checkpoint):
-    """The files the cases point at: a plain file, an empty folder, a DWM with and one without held-out episodes,
-    a Transformer world model."""
+    """The files the cases point at: a plain file, an empty folder, a DWM, a data file of timeouts alone, a
+    Transformer world model."""
     folder = tmp_path_factory.mktemp("bad_input")
     (folder / "file.txt").write_text("not a folder\n")
     (folder / "empty").mkdir()
-    no_holdout = folder / "no_holdout.pt"
-    checkpoint = torch.load(dwm_checkpoint, weights_only=False)
-    checkpoint["config"]["heldout_episodes"] = []
-    torch.save(checkpoint, no_holdout)
     timeouts_only = folder / "timeouts-only.hdf5"  # every episode cut by a timeout, none longer than 60 steps
     with h5py.File(hopper_file) as source, h5py.File(timeouts_only, "w") as file:
         for key in KEYS:
@@ -268,8 +256,7 @@ def places(tmp_path_factory, hopper_file, dwm_checkpoint, transformer_checkpoint
         file["terminals"][...] = False
     return {
         "file": folder / "file.txt", "folder": folder / "empty", "checkpoint": dwm_checkpoint,
-        "checkpoint_no_holdout": no_holdout, "timeouts_only": timeouts_only, "data": hopper_file,
-        "transformer": transformer_checkpoint,
+        "timeouts_only": timeouts_only, "data": hopper_file, "transformer": transformer_checkpoint,
     }  # fmt: skip
 
 

@@ -13,7 +13,7 @@ SCRIPTS = {
     "dwm_td3bc.py": RL,
     "dwm_iql.py": RL,
     "dwm_pql.py": RL,
-    "onestep_mve.py": DATA_MODEL_SAMPLER + ["dwm-windows", "target-watch", "evaluation"],
+    "onestep_mve.py": ["d4rl-data", "run-utilities", "dwm-windows", "target-watch", "evaluation"],
     "transformer_mve.py": ["d4rl-data", "run-utilities", "dwm-windows", "target-watch", "rollout-cache", "evaluation"],
     "decision_diffuser.py": DATA_MODEL_SAMPLER + ["dwm-windows", "evaluation"],
 }

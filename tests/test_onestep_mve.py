@@ -1,6 +1,4 @@
-"""onestep_mve.py: the Gaussian likelihood, the termination rule, MVE rollouts, the CLI and the study."""
-
-import json
+"""onestep_mve.py: the Gaussian likelihood, the termination rule, MVE rollouts and the CLI."""
 
 import gymnasium as gym
 import numpy as np
@@ -70,17 +68,6 @@ def test_rollout_has_the_right_length_and_stops_at_a_terminal():
     assert torch.allclose(target, torch.full((2,), 1.5), atol=1e-2)
 
 
-@pytest.fixture(scope="module")
-def onestep_checkpoint(hopper_file, tmp_path_factory):
-    output_dir = tmp_path_factory.mktemp("onestep")
-    results = run_rl_script(
-        "onestep_mve.py", hopper_file, output_dir, "--algo", "td3bc", "--model-iterations", "200",
-        "--holdout-fraction", "0.2", "--num-iterations", "100", "--eval-every", "100", "--batch-size", "64",
-    )  # fmt: skip
-    assert results["algorithm"] == "OneStep-TD3BC"
-    return output_dir / "onestep" / "hopper-tiny-v2.pt"
-
-
 @pytest.mark.parametrize(("algo", "name"), [("iql", "OneStep-IQL"), ("pql", "OneStep-PQL")])
 def test_cli_end_to_end_for_each_algo(onestep_checkpoint, hopper_file, tmp_path, algo, name):
     results = run_rl_script(
@@ -88,21 +75,6 @@ def test_cli_end_to_end_for_each_algo(onestep_checkpoint, hopper_file, tmp_path,
         "--horizon", "2", "--num-iterations", "100", "--eval-every", "100", "--batch-size", "64",
     )  # fmt: skip
     assert results["algorithm"] == name and results["model_checkpoint"] == str(onestep_checkpoint)
-
-
-def test_study_writes_both_curves_and_a_png(onestep_checkpoint, dwm_checkpoint, hopper_file):
-    result = run_script(
-        "onestep_mve.py", "--dataset-path", hopper_file, "--model-checkpoint", onestep_checkpoint,
-        "--dwm-checkpoint", dwm_checkpoint, "--study", "--prediction-windows", "20",
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    report = json.loads(onestep_checkpoint.with_suffix(".study.json").read_text())
-    assert report["steps"] == list(range(1, 9)) and report["windows"] == 20
-    for model in ("one_step", "dwm"):
-        assert len(report[model]["observation_mse"]) == 8 and len(report[model]["reward_mse"]) == 8
-        assert report[model]["observation_mse"][0] == 0.0  # both are given s_t
-    assert onestep_checkpoint.with_suffix(".study.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "one-step obs" in result.stdout
 
 
 def test_checkpoint_of_another_dataset_is_refused(onestep_checkpoint, hopper_file, tmp_path):

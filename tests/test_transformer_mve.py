@@ -1,6 +1,4 @@
-"""transformer_mve.py: causality, what the Transformer sees, its rollout, the targets it shares, the CLI, the study."""
-
-import json
+"""transformer_mve.py: causality, what the Transformer sees, its rollout, the targets it shares, the CLI."""
 
 import numpy as np
 import pytest
@@ -165,25 +163,6 @@ def test_a_missing_model_is_trained_once_and_then_reused(hopper_file, tmp_path):
         "transformer_mve.py", "--dataset-path", hopper_file, "--output-dir", tmp_path / "first", "--model-only"
     )
     assert result.returncode == 0 and "loaded the Transformer" in result.stdout and "training" not in result.stdout
-
-
-def test_study_uses_the_windows_of_the_dwm_prediction_error(transformer_checkpoint, dwm_checkpoint, hopper_file):
-    result = run_script(
-        "train_dwm.py", "--dataset-path", hopper_file, "--checkpoint", dwm_checkpoint, "--prediction-error",
-        "--prediction-windows", "20",
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    dwm_report = json.loads(dwm_checkpoint.with_suffix(".prediction_error.json").read_text())
-    result = run_script(
-        "transformer_mve.py", "--dataset-path", hopper_file, "--model-checkpoint", transformer_checkpoint, "--study",
-        "--prediction-windows", "20",
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    report = json.loads(transformer_checkpoint.with_suffix(".study.json").read_text())
-    assert report["window_starts"] == dwm_report["window_starts"] and report["windows"] == 20
-    curves = report["transformer"]
-    assert report["steps"] == list(range(1, 9)) and len(curves["observation_mse"]) == len(curves["reward_mse"]) == 8
-    assert curves["observation_mse"][0] == 0.0 and curves["observation_mse"][-1] > 0  # given s_t, then predicted
 
 
 def test_checkpoint_of_another_dataset_is_refused(transformer_checkpoint, hopper_file, tmp_path):
