@@ -373,7 +373,7 @@ class DiffusionWorldModel(nn.Module):
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; docs/decisions.md).
     In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
     d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
@@ -775,7 +775,7 @@ def inverse_dynamics_loss(model: DecisionDiffuser, states: torch.Tensor, actions
 
     states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at a real step,
     so its first pair is a transition of the data (after a terminal s_{t+1} is the terminal state itself).
-    Decision Diffuser fits every pair of the window; one pair costs about a tenth of the time on a CPU (README, decisions).
+    Decision Diffuser fits every pair of the window; one pair costs about a tenth of the time on a CPU (docs/decisions.md).
     """
     predicted = model.inverse_dynamics(torch.cat([states[:, 0], states[:, 1]], dim=-1))
     return F.mse_loss(predicted, actions[:, 0])

@@ -75,7 +75,7 @@ class Args:
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, README)"""
+    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, docs/usage.md)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -83,7 +83,7 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (docs/usage.md, the rollout cache);
     0 samples them in every iteration, as the paper does"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
@@ -112,7 +112,7 @@ class Args:
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
@@ -168,7 +168,7 @@ class Actor(nn.Module):
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
         Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
         """
         action = action.clamp(-0.999, 0.999)
         normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
@@ -194,12 +194,12 @@ class Critic(nn.Module):
 def lambda_return(
     rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
 ) -> torch.Tensor:
-    """lambda-return of Diff-MVE (paper App. E, Eq. E.1, read as the README's decisions do); lam = 1 is plain Diff-MVE.
+    """lambda-return of Diff-MVE (paper App. E, Eq. E.1, read as docs/decisions.md does); lam = 1 is plain Diff-MVE.
 
     rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true terminal;
     values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
     Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
-    Past a terminal nothing more is added, neither reward nor value (README, decisions).
+    Past a terminal nothing more is added, neither reward nor value (docs/decisions.md).
     """
     target = values[:, -1]
     for h in reversed(range(rewards.shape[1])):
@@ -485,7 +485,7 @@ class DiffusionWorldModel(nn.Module):
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; docs/decisions.md).
     In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
     d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
@@ -807,7 +807,7 @@ def free_memory(device: torch.device) -> int | None:
 
 
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md, the rollout cache).
 
     The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
     bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
@@ -954,7 +954,7 @@ if __name__ == "__main__":
                     batch.continues[:, None],
                     batch.next_observations[:, None],
                 )
-            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", here its lambda-return (App. E), bounded (README)
+            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", here its lambda-return (App. E), bounded (docs/decisions.md)
             future_values = value(normalize(future_obs)).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
             target = watch(lambda_return(rewards * reward_scale, continues, future_values, args.gamma, args.lam))
             target_q = torch.min(*critic_target(obs, batch.actions))

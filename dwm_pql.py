@@ -76,7 +76,7 @@ class Args:
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, README)"""
+    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, docs/usage.md)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -84,7 +84,7 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (docs/usage.md, the rollout cache);
     0 samples them in every iteration, as the paper does"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
@@ -112,7 +112,7 @@ class Args:
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
@@ -168,7 +168,7 @@ class Actor(nn.Module):
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
         Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
         """
         action = action.clamp(-0.999, 0.999)
         normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
@@ -197,7 +197,7 @@ def diffusion_mve_target(
     """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (paper Definition 4.1, Alg. C.3).
 
     rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
+    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (docs/decisions.md).
     bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
     """
     target = bootstrap
@@ -210,7 +210,7 @@ def penalized_rewards(rewards: torch.Tensor, states: torch.Tensor, terminals: to
     """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2) (paper Eq. C.7).
 
     rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals (batch, m, T) of m samples; returns
-    (batch, T - 1): every step but the window's last, which has no next state. Decisions (README): distances in
+    (batch, T - 1): every step but the window's last, which has no next state. Decisions (docs/decisions.md): distances in
     the learner's normalized units; the mean and the max at step t' run over the samples still running there
     (not terminated before t'), so that a sample which has ended adds no absorbing zeros to the mean and no
     frozen state to the spread. Sample 1, whose terminals the target follows, runs at every step it reads.
@@ -504,7 +504,7 @@ class DiffusionWorldModel(nn.Module):
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; docs/decisions.md).
     In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
     d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
@@ -826,7 +826,7 @@ def free_memory(device: torch.device) -> int | None:
 
 
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md, the rollout cache).
 
     The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
     bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
@@ -972,7 +972,7 @@ if __name__ == "__main__":
             else:  # no model: the dataset's own next state, unpenalized
                 rewards, continues = batch.rewards[:, None] * reward_scale, batch.continues[:, None]
                 last_obs = normalize(batch.next_observations)
-            # "y = sum_h gamma^h r~_{t+h} + gamma^H V(s_hat^1_{t+H})", bounded (README)
+            # "y = sum_h gamma^h r~_{t+h} + gamma^H V(s_hat^1_{t+H})", bounded (docs/decisions.md)
             target = watch(diffusion_mve_target(rewards, continues, value(last_obs).squeeze(-1), args.gamma))
             target_q = torch.min(*critic_target(obs, batch.actions))
 

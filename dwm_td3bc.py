@@ -74,7 +74,7 @@ class Args:
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, README)"""
+    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, docs/usage.md)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -82,7 +82,7 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (docs/usage.md, the rollout cache);
     0 samples them in every iteration, as the paper does"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
@@ -110,7 +110,7 @@ class Args:
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
@@ -183,7 +183,7 @@ def diffusion_mve_target(
     """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Definition 4.1, Alg. 2).
 
     rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
+    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (docs/decisions.md).
     bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
     """
     target = bootstrap
@@ -459,7 +459,7 @@ class DiffusionWorldModel(nn.Module):
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; docs/decisions.md).
     In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
     d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
@@ -781,7 +781,7 @@ def free_memory(device: torch.device) -> int | None:
 
 
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md, the rollout cache).
 
     The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
     bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
@@ -924,7 +924,7 @@ if __name__ == "__main__":
             # [-C, C] and the action to [-1, 1], as TD3 does)
             noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
             last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
-            # "y = sum_h gamma^h r_{t+h} + gamma^H min_i Q_bar_i(s_hat_{t+H}, a_hat_{t+H})", bounded (README)
+            # "y = sum_h gamma^h r_{t+h} + gamma^H min_i Q_bar_i(s_hat_{t+H}, a_hat_{t+H})", bounded (docs/decisions.md)
             bootstrap = torch.min(*critic_target(last_obs, last_action))
             target = watch(diffusion_mve_target(rewards, continues, bootstrap, args.gamma))
 

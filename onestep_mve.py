@@ -116,7 +116,7 @@ class Args:
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
@@ -581,7 +581,7 @@ class TanhNormalActor(nn.Module):
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
         Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
         """
         action = action.clamp(-0.999, 0.999)
         return self.distribution(obs).log_prob(action).sum(-1)

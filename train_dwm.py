@@ -379,7 +379,7 @@ class DiffusionWorldModel(nn.Module):
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
     a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; README).
+    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; docs/decisions.md).
     In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
     d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
@@ -676,7 +676,7 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 # U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the paper's DWM
 # (App. A); `small` reads the U-Net's output as x0 and standardizes states, which learns a useful DWM in far
-# fewer iterations (README, "How fast the DWM learns").
+# fewer iterations (BENCHMARKS.md, "How fast the DWM learns").
 PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
 
 

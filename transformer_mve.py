@@ -78,7 +78,7 @@ class Args:
     sequence_length: int = 8
     """T, steps of a training window: the DWM's, so that both models learn the same windows"""
     model_iterations: int = 100_000
-    """training iterations of the Transformer (Decision Transformer's 10 x 10,000 on locomotion; README)"""
+    """training iterations of the Transformer (Decision Transformer's 10 x 10,000 on locomotion; docs/decisions.md)"""
     model_batch_size: int = 256
     """windows per Transformer batch (ODT's value)"""
     model_learning_rate: float = 1e-4
@@ -103,7 +103,7 @@ class Args:
     """the RTG the Transformer is conditioned on, over the RTG scale (None: Decision Transformer's target return,
     3600/400, 5000/550, 6000/1200, as the paper takes it)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (README, rollout cache);
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (docs/usage.md, the rollout cache);
     0 samples them in every iteration"""
     cache_batch_size: int = 4096
     """futures per Transformer rollout while the cache is built (on a GPU, as many as its memory holds)"""
@@ -143,7 +143,7 @@ class Args:
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, README: Diff-MVE can diverge without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
@@ -457,7 +457,7 @@ class TransformerWorldModel(nn.Module):
     masked out as zeros"), and the reward with the terminal flag d of the DWM. Each has its own linear embedding
     plus a learned embedding of h, then a LayerNorm (DT and ODT). As ODT predicts the next state from the action's
     token, the output at a_{t+h} gives a Gaussian over (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and
-    the logit of d_{t+h} (decision, README: the paper's Transformer predicts states and rewards; PQL needs the
+    the logit of d_{t+h} (decision, docs/decisions.md: the paper's Transformer predicts states and rewards; PQL needs the
     spread of several samples, so it is a Gaussian, and Diff-MVE needs the terminal flag the DWM models).
     """
 
@@ -582,7 +582,7 @@ def window_batch(windows: Windows, starts: np.ndarray, length: int, device: torc
 
 
 def train_world_model(dataset: Dataset, windows: Windows, train: np.ndarray, heldout: np.ndarray, args: Args, device):
-    """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its LAMB; README)."""
+    """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its LAMB; docs/decisions.md)."""
     config = {
         "dataset": dataset.name, "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
         "sequence_length": args.sequence_length, "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4,
@@ -674,7 +674,7 @@ class TanhNormalActor(nn.Module):
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
         Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (README).
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
         """
         action = action.clamp(-0.999, 0.999)
         normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
@@ -703,7 +703,7 @@ def diffusion_mve_target(
     """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Definition 4.1, Alg. 2).
 
     rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (README, decisions).
+    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (docs/decisions.md).
     bootstrap (batch,) is the value at s_{t+H}.
     """
     target = bootstrap
@@ -715,7 +715,7 @@ def diffusion_mve_target(
 def lambda_return(
     rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
 ) -> torch.Tensor:
-    """lambda-return of Diff-MVE, T-IQL's target as DWM-IQL's (paper App. E, Eq. E.1, read as the README does).
+    """lambda-return of Diff-MVE, T-IQL's target as DWM-IQL's (paper App. E, Eq. E.1, read as docs/decisions.md does).
 
     rewards, continues: (batch, H); values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} =
     V(s_hat_{t+H}) back to h = 0: Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
@@ -870,7 +870,7 @@ def free_memory(device: torch.device) -> int | None:
 
 
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (README).
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md, the rollout cache).
 
     The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
     bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
@@ -1034,7 +1034,7 @@ if __name__ == "__main__":
                     world_model, batch, rtg, args, normalize, reward_scale
                 )
             last_obs = future_obs[:, -1]
-            # the DWM scripts' targets, bounded (README): TD3+BC's and PQL's H-step Diff-MVE, IQL's lambda-return
+            # the DWM scripts' targets, bounded (docs/decisions.md): TD3+BC's and PQL's H-step Diff-MVE, IQL's lambda-return
             if args.algo == "td3bc":  # target policy smoothing (TD3)
                 noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
                 bootstrap = torch.min(*critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1)))
