@@ -14,6 +14,8 @@ windows, the target watch, evaluation) can be skipped on a first read. The basel
 OneStep-MVE` (`GaussianDynamics`, `imagined_rollout`, the three learners), and the loop is in `__main__`.
 """
 
+from __future__ import annotations
+
 import copy
 import importlib.util
 import itertools
@@ -136,6 +138,235 @@ ARG_INTERVALS = {
     "beta": "[0, inf)", "max_weight": "(0, inf)", "kappa": "[0, inf)", "eval_every": "[1, inf)",
     "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
 }  # fmt: skip
+
+
+# ALGO LOGIC: OneStep-MVE (paper App. B and C) starts here; the copied blocks after it are infrastructure.
+
+
+class Transitions(NamedTuple):
+    """The dataset's transitions, on the device."""
+
+    observations: torch.Tensor  # (N, obs_dim), dataset units
+    actions: torch.Tensor  # (N, act_dim)
+    rewards: torch.Tensor  # (N,)
+    next_observations: torch.Tensor  # (N, obs_dim)
+    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
+
+
+def terminated(task: str, obs: torch.Tensor) -> torch.Tensor:
+    """The environment's own termination rule on observations [qpos[1:], qvel] (gymnasium's hopper_v4.py and
+    walker2d_v4.py `is_healthy`): True where the episode would end. HalfCheetah never terminates."""
+    z, angle = obs[..., 0], obs[..., 1]
+    if task == "hopper":
+        healthy = (obs[..., 1:].abs() < 100).all(-1) & (z > 0.7) & (angle.abs() < 0.2)
+    elif task == "walker2d":
+        healthy = (z > 0.8) & (z < 2.0) & (angle.abs() < 1.0)
+    else:
+        healthy = torch.ones_like(z, dtype=torch.bool)
+    return ~healthy
+
+
+def mlp(in_dim: int, out_dim: int, hidden: int = 256, layers: int = 3) -> nn.Sequential:
+    """`layers` linear layers of `hidden` ReLU units: 3 for actors and critics (the original TD3+BC and IQL
+    networks, paper App. D), 4 for the dynamics model (App. B)."""
+    sizes = [in_dim] + [hidden] * (layers - 1)
+    hidden_layers = [module for a, b in itertools.pairwise(sizes) for module in (nn.Linear(a, b), nn.ReLU())]
+    return nn.Sequential(*hidden_layers, nn.Linear(sizes[-1], out_dim))
+
+
+class GaussianDynamics(nn.Module):
+    """f(s_{t+1}, r_t | s_t, a_t) = N(mu, diag(sigma^2)) with mean and variance heads, each a 4-layer MLP of 256
+    ReLU units, SoftPlus on the variance (paper App. B, after MOReL).
+
+    Inputs and targets are standardized with the training data's statistics. Decision: the target is
+    (s_{t+1} - s_t, r_t), the state change, as MOPO and MBPO predict it; it is the same Gaussian over s_{t+1}.
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim = config["obs_dim"], config["act_dim"]
+        self.mean_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
+        self.variance_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
+        for name, size in (("input_mean", obs_dim + act_dim), ("input_std", obs_dim + act_dim)):
+            self.register_buffer(name, torch.zeros(size))
+        for name, size in (("target_mean", obs_dim + 1), ("target_std", obs_dim + 1)):
+            self.register_buffer(name, torch.zeros(size))
+
+    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and variance of the standardized target."""
+        x = (torch.cat([states, actions], dim=-1) - self.input_mean) / self.input_std
+        return self.mean_net(x), F.softplus(self.variance_net(x)) + 1e-6
+
+    def standardize_targets(self, states, actions, rewards, next_states) -> torch.Tensor:
+        return (torch.cat([next_states - states, rewards[:, None]], dim=-1) - self.target_mean) / self.target_std
+
+    def sample(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """s_hat_{t+1}, r_hat_t in dataset units, and sigma in standardized units (for the PQL penalty)."""
+        mean, variance = self(states, actions)
+        target = (mean + variance.sqrt() * torch.randn_like(mean)) * self.target_std + self.target_mean
+        return states + target[:, :-1], target[:, -1], variance.sqrt()
+
+
+def gaussian_nll(mean: torch.Tensor, variance: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """-log N(target; mean, diag(variance)), averaged over the batch: the maximum-likelihood loss (App. B)."""
+    return 0.5 * (math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance).sum(-1).mean()
+
+
+def train_dynamics(dataset: Dataset, data: Transitions, train: torch.Tensor, heldout: np.ndarray, args: Args):
+    """Maximum likelihood on the training transitions with Adam (paper App. B)."""
+    config = {"dataset": dataset.name, "obs_dim": data.observations.shape[1], "act_dim": data.actions.shape[1]}
+    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()}).to(data.actions.device)
+    inputs = torch.cat([data.observations, data.actions], dim=-1)[train]
+    model.input_mean.copy_(inputs.mean(0))
+    model.input_std.copy_(inputs.std(0) + 1e-3)
+    targets = torch.cat([data.next_observations - data.observations, data.rewards[:, None]], dim=-1)[train]
+    model.target_mean.copy_(targets.mean(0))
+    model.target_std.copy_(targets.std(0) + 1e-3)
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.model_learning_rate)
+    start, loss_sum, loss_count = time.time(), torch.zeros((), device=data.actions.device), 0
+    for iteration in range(1, args.model_iterations + 1):
+        index = train[torch.randint(len(train), (args.model_batch_size,), device=train.device)]
+        mean, variance = model(data.observations[index], data.actions[index])
+        target = model.standardize_targets(
+            data.observations[index], data.actions[index], data.rewards[index], data.next_observations[index]
+        )
+        loss = gaussian_nll(mean, variance, target)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        loss_sum += loss.detach()
+        loss_count += 1
+        if iteration % args.log_every == 0 or iteration == args.model_iterations:
+            mean_loss = loss_sum.item() / loss_count
+            if not math.isfinite(mean_loss):
+                sys.exit(f"error: dynamics loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate")
+            speed = iteration / (time.time() - start)
+            print(f"dynamics iteration {iteration}/{args.model_iterations} | {speed:.0f} it/s | NLL {mean_loss:.3f}")
+            loss_sum.zero_()
+            loss_count = 0
+    return model.eval().requires_grad_(False)
+
+
+def load_dynamics(path: Path, dataset: Dataset, device: torch.device) -> GaussianDynamics:
+    """Load a one-step model written by this script, refusing one of another dataset or other dimensions."""
+    try:
+        checkpoint = torch.load(path, map_location=device, weights_only=True)
+        config = checkpoint["config"]
+    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
+        sys.exit(f"error: {path} is not a one-step model checkpoint ({type(error).__name__}); delete it to retrain")
+    if config["dataset"] != dataset.name:
+        sys.exit(f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint")
+    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    if (config["obs_dim"], config["act_dim"]) != dims:
+        sys.exit(f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}")
+    model = GaussianDynamics(config).to(device)
+    model.load_state_dict(checkpoint["model"])
+    return model.eval().requires_grad_(False)
+
+
+def imagined_rollout(dynamics: GaussianDynamics, policy, states, actions, horizon: int, task: str):
+    """Standard MVE rollout: the dataset's (s_t, a_t), then a_{t+h} = pi(s_hat_{t+h}) (paper App. C, end).
+
+    Returns rewards r_hat_t..r_hat_{t+H-1} (batch, H), continues (batch, H), states s_hat_{t+1..t+H}
+    (batch, H, obs_dim) and sigma norms (batch, H). continues[:, h] = 0 where s_hat_{t+h+1} breaks the
+    environment's termination rule, so the target stops bootstrapping at predicted terminals.
+    """
+    rewards, continues, future_states, uncertainty = [], [], [], []
+    for h in range(horizon):
+        if h > 0:
+            actions = policy(states)
+        states, reward, sigma = dynamics.sample(states, actions)
+        rewards.append(reward)
+        continues.append(1.0 - terminated(task, states).float())
+        future_states.append(states)
+        uncertainty.append(sigma.norm(dim=-1))
+    return (
+        torch.stack(rewards, 1),
+        torch.stack(continues, 1),
+        torch.stack(future_states, 1),
+        torch.stack(uncertainty, 1),
+    )
+
+
+def mve_target(rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
+    """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (standard MVE, Feinberg et al. 2018; paper Sec. 4.2).
+
+    rewards, continues (batch, H); past a terminal nothing more is added, neither reward nor bootstrap.
+    """
+    target = bootstrap
+    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
+        target = rewards[:, h] + gamma * continues[:, h] * target
+    return target
+
+
+class DeterministicActor(nn.Module):
+    """TD3+BC's tanh policy on normalized observations."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class TanhNormalActor(nn.Module):
+    """IQL's Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.net = mlp(obs_dim, act_dim)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def distribution(self, obs: torch.Tensor) -> TransformedDistribution:
+        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
+        return TransformedDistribution(normal, TanhTransform(cache_size=1))
+
+    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) of dataset actions, with the tanh change of variables.
+
+        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
+        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
+        """
+        action = action.clamp(-0.999, 0.999)
+        return self.distribution(obs).log_prob(action).sum(-1)
+
+    def sample(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.distribution(obs).sample()
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The deterministic action of evaluation: tanh of the mean."""
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Twin Q networks."""
+
+    def __init__(self, obs_dim: int, act_dim: int):
+        super().__init__()
+        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([obs, action], dim=-1)
+        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
+
+
+def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
+    """L(u) = |expectile - 1(u < 0)| u^2, the paper's L^tau (Eq. C.4)."""
+    return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
+
+
+def iql_reward_scale(dataset: Dataset) -> float:
+    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
+    return 1000.0 / max(max(returns) - min(returns), 1e-6)
+
+
+def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
+    with torch.no_grad():
+        for param, target_param in zip(net.parameters(), target_net.parameters()):
+            target_param.lerp_(param, tau)
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -392,235 +623,6 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 # --- end copied block ---
-
-
-# ALGO LOGIC: OneStep-MVE (paper App. B and C) starts here; the copied blocks above are infrastructure.
-
-
-class Transitions(NamedTuple):
-    """The dataset's transitions, on the device."""
-
-    observations: torch.Tensor  # (N, obs_dim), dataset units
-    actions: torch.Tensor  # (N, act_dim)
-    rewards: torch.Tensor  # (N,)
-    next_observations: torch.Tensor  # (N, obs_dim)
-    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
-
-
-def terminated(task: str, obs: torch.Tensor) -> torch.Tensor:
-    """The environment's own termination rule on observations [qpos[1:], qvel] (gymnasium's hopper_v4.py and
-    walker2d_v4.py `is_healthy`): True where the episode would end. HalfCheetah never terminates."""
-    z, angle = obs[..., 0], obs[..., 1]
-    if task == "hopper":
-        healthy = (obs[..., 1:].abs() < 100).all(-1) & (z > 0.7) & (angle.abs() < 0.2)
-    elif task == "walker2d":
-        healthy = (z > 0.8) & (z < 2.0) & (angle.abs() < 1.0)
-    else:
-        healthy = torch.ones_like(z, dtype=torch.bool)
-    return ~healthy
-
-
-def mlp(in_dim: int, out_dim: int, hidden: int = 256, layers: int = 3) -> nn.Sequential:
-    """`layers` linear layers of `hidden` ReLU units: 3 for actors and critics (the original TD3+BC and IQL
-    networks, paper App. D), 4 for the dynamics model (App. B)."""
-    sizes = [in_dim] + [hidden] * (layers - 1)
-    hidden_layers = [module for a, b in itertools.pairwise(sizes) for module in (nn.Linear(a, b), nn.ReLU())]
-    return nn.Sequential(*hidden_layers, nn.Linear(sizes[-1], out_dim))
-
-
-class GaussianDynamics(nn.Module):
-    """f(s_{t+1}, r_t | s_t, a_t) = N(mu, diag(sigma^2)) with mean and variance heads, each a 4-layer MLP of 256
-    ReLU units, SoftPlus on the variance (paper App. B, after MOReL).
-
-    Inputs and targets are standardized with the training data's statistics. Decision: the target is
-    (s_{t+1} - s_t, r_t), the state change, as MOPO and MBPO predict it; it is the same Gaussian over s_{t+1}.
-    """
-
-    def __init__(self, config: dict):
-        super().__init__()
-        self.config = config
-        obs_dim, act_dim = config["obs_dim"], config["act_dim"]
-        self.mean_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
-        self.variance_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
-        for name, size in (("input_mean", obs_dim + act_dim), ("input_std", obs_dim + act_dim)):
-            self.register_buffer(name, torch.zeros(size))
-        for name, size in (("target_mean", obs_dim + 1), ("target_std", obs_dim + 1)):
-            self.register_buffer(name, torch.zeros(size))
-
-    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and variance of the standardized target."""
-        x = (torch.cat([states, actions], dim=-1) - self.input_mean) / self.input_std
-        return self.mean_net(x), F.softplus(self.variance_net(x)) + 1e-6
-
-    def standardize_targets(self, states, actions, rewards, next_states) -> torch.Tensor:
-        return (torch.cat([next_states - states, rewards[:, None]], dim=-1) - self.target_mean) / self.target_std
-
-    def sample(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """s_hat_{t+1}, r_hat_t in dataset units, and sigma in standardized units (for the PQL penalty)."""
-        mean, variance = self(states, actions)
-        target = (mean + variance.sqrt() * torch.randn_like(mean)) * self.target_std + self.target_mean
-        return states + target[:, :-1], target[:, -1], variance.sqrt()
-
-
-def gaussian_nll(mean: torch.Tensor, variance: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """-log N(target; mean, diag(variance)), averaged over the batch: the maximum-likelihood loss (App. B)."""
-    return 0.5 * (math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance).sum(-1).mean()
-
-
-def train_dynamics(dataset: Dataset, data: Transitions, train: torch.Tensor, heldout: np.ndarray, args: Args):
-    """Maximum likelihood on the training transitions with Adam (paper App. B)."""
-    config = {"dataset": dataset.name, "obs_dim": data.observations.shape[1], "act_dim": data.actions.shape[1]}
-    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()}).to(data.actions.device)
-    inputs = torch.cat([data.observations, data.actions], dim=-1)[train]
-    model.input_mean.copy_(inputs.mean(0))
-    model.input_std.copy_(inputs.std(0) + 1e-3)
-    targets = torch.cat([data.next_observations - data.observations, data.rewards[:, None]], dim=-1)[train]
-    model.target_mean.copy_(targets.mean(0))
-    model.target_std.copy_(targets.std(0) + 1e-3)
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.model_learning_rate)
-    start, loss_sum, loss_count = time.time(), torch.zeros((), device=data.actions.device), 0
-    for iteration in range(1, args.model_iterations + 1):
-        index = train[torch.randint(len(train), (args.model_batch_size,), device=train.device)]
-        mean, variance = model(data.observations[index], data.actions[index])
-        target = model.standardize_targets(
-            data.observations[index], data.actions[index], data.rewards[index], data.next_observations[index]
-        )
-        loss = gaussian_nll(mean, variance, target)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        loss_sum += loss.detach()
-        loss_count += 1
-        if iteration % args.log_every == 0 or iteration == args.model_iterations:
-            mean_loss = loss_sum.item() / loss_count
-            if not math.isfinite(mean_loss):
-                sys.exit(f"error: dynamics loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate")
-            speed = iteration / (time.time() - start)
-            print(f"dynamics iteration {iteration}/{args.model_iterations} | {speed:.0f} it/s | NLL {mean_loss:.3f}")
-            loss_sum.zero_()
-            loss_count = 0
-    return model.eval().requires_grad_(False)
-
-
-def load_dynamics(path: Path, dataset: Dataset, device: torch.device) -> GaussianDynamics:
-    """Load a one-step model written by this script, refusing one of another dataset or other dimensions."""
-    try:
-        checkpoint = torch.load(path, map_location=device, weights_only=True)
-        config = checkpoint["config"]
-    except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(f"error: {path} is not a one-step model checkpoint ({type(error).__name__}); delete it to retrain")
-    if config["dataset"] != dataset.name:
-        sys.exit(f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint")
-    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
-    if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}")
-    model = GaussianDynamics(config).to(device)
-    model.load_state_dict(checkpoint["model"])
-    return model.eval().requires_grad_(False)
-
-
-def imagined_rollout(dynamics: GaussianDynamics, policy, states, actions, horizon: int, task: str):
-    """Standard MVE rollout: the dataset's (s_t, a_t), then a_{t+h} = pi(s_hat_{t+h}) (paper App. C, end).
-
-    Returns rewards r_hat_t..r_hat_{t+H-1} (batch, H), continues (batch, H), states s_hat_{t+1..t+H}
-    (batch, H, obs_dim) and sigma norms (batch, H). continues[:, h] = 0 where s_hat_{t+h+1} breaks the
-    environment's termination rule, so the target stops bootstrapping at predicted terminals.
-    """
-    rewards, continues, future_states, uncertainty = [], [], [], []
-    for h in range(horizon):
-        if h > 0:
-            actions = policy(states)
-        states, reward, sigma = dynamics.sample(states, actions)
-        rewards.append(reward)
-        continues.append(1.0 - terminated(task, states).float())
-        future_states.append(states)
-        uncertainty.append(sigma.norm(dim=-1))
-    return (
-        torch.stack(rewards, 1),
-        torch.stack(continues, 1),
-        torch.stack(future_states, 1),
-        torch.stack(uncertainty, 1),
-    )
-
-
-def mve_target(rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
-    """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (standard MVE, Feinberg et al. 2018; paper Sec. 4.2).
-
-    rewards, continues (batch, H); past a terminal nothing more is added, neither reward nor bootstrap.
-    """
-    target = bootstrap
-    for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
-        target = rewards[:, h] + gamma * continues[:, h] * target
-    return target
-
-
-class DeterministicActor(nn.Module):
-    """TD3+BC's tanh policy on normalized observations."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.net = mlp(obs_dim, act_dim)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.net(obs))
-
-
-class TanhNormalActor(nn.Module):
-    """IQL's Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.net = mlp(obs_dim, act_dim)
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
-
-    def distribution(self, obs: torch.Tensor) -> TransformedDistribution:
-        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return TransformedDistribution(normal, TanhTransform(cache_size=1))
-
-    def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log pi(a | s) of dataset actions, with the tanh change of variables.
-
-        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
-        """
-        action = action.clamp(-0.999, 0.999)
-        return self.distribution(obs).log_prob(action).sum(-1)
-
-    def sample(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.distribution(obs).sample()
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action of evaluation: tanh of the mean."""
-        return torch.tanh(self.net(obs))
-
-
-class Critic(nn.Module):
-    """Twin Q networks."""
-
-    def __init__(self, obs_dim: int, act_dim: int):
-        super().__init__()
-        self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
-
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x = torch.cat([obs, action], dim=-1)
-        return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
-
-
-def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
-    """L(u) = |expectile - 1(u < 0)| u^2, the paper's L^tau (Eq. C.4)."""
-    return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
-
-
-def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
-    returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
-    return 1000.0 / max(max(returns) - min(returns), 1e-6)
-
-
-def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for param, target_param in zip(net.parameters(), target_net.parameters()):
-            target_param.lerp_(param, tau)
 
 
 # --- copied block: target-watch (keep identical in every script) ---

@@ -7,11 +7,14 @@ p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 
     python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE on held-out windows
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the DWM is the `dwm-network` block (`TemporalUnet`, and `DiffusionWorldModel` with its
-normalizers, inpainting and `diffusion_loss`, Alg. 1) and the `dwm-sampler` block (Alg. 2), which the RL
-scripts copy; `d4rl-data` and `run-utilities` can be skipped on a first read. Training windows and their
-RTG are in `dwm-windows` (`build_windows`), and the loop of Alg. 1 is in `__main__`.
+Reading map: training starts at `# ALGO LOGIC: training the DWM`, right after `Args` (the presets, the
+normalizers, `diffusion_loss` of Alg. 1, `prediction_error`); the DWM itself is the `dwm-network` block
+(`TemporalUnet`, and `DiffusionWorldModel` with its normalizers and inpainting) and the `dwm-sampler` block
+(Alg. 2), which the RL scripts copy; `d4rl-data` and `run-utilities` can be skipped on a first read. Training
+windows and their RTG are in `dwm-windows` (`build_windows`), and the loop of Alg. 1 is in `__main__`.
 """
+
+from __future__ import annotations
 
 import importlib.util
 import itertools
@@ -126,6 +129,117 @@ ARG_INTERVALS = {
     "ema_decay": "[0, 1]", "ema_start": "[0, inf)", "prediction_windows": "[1, inf)", "guidance": "[0, inf)",
     "sampling_steps": "[1, inf)", "temperature": "[0, inf)",
 }  # fmt: skip
+
+
+# ALGO LOGIC: training the DWM (paper Alg. 1, App. A) starts here; the copied blocks after it are the
+# network, the sampler and the data.
+
+# U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the paper's DWM
+# (App. A); `small` reads the U-Net's output as x0 and standardizes states, which learns a useful DWM in far
+# fewer iterations (BENCHMARKS.md, "How fast the DWM learns").
+PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
+
+
+def normalize_rewards(model: DiffusionWorldModel, rewards: torch.Tensor) -> torch.Tensor:
+    """Rewards min-max to [-1, 1] (the DWM's preprocessing; the sampler's `unnormalize_rewards` inverts it)."""
+    low, high = model.reward_range
+    return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
+
+
+def regression_target(model: DiffusionWorldModel, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise: the noise (paper Eq. 1)
+    or x0 (the small preset), as `estimate_x0` reads it."""
+    return noise if model.prediction == "epsilon" else x0
+
+
+def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
+    """State quantiles (the CDF normalizer) or mean and std, and the reward range, from the data's real steps
+    (not the absorbing padding); then the range of every entry of the training windows in the model's space."""
+    states, rewards = windows.states[windows.real], windows.rewards[windows.real]
+    levels = np.linspace(0, 1, model.state_quantiles.shape[1])
+    model.state_quantiles.copy_(torch.as_tensor(np.quantile(states, levels, axis=0).T))
+    model.state_mean.copy_(torch.as_tensor(states.mean(0)))
+    model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
+    model.reward_range.copy_(torch.tensor([rewards.min(), rewards.max()]))
+    rows = window_tensors(model, windows, model.state_mean.device)[0]
+    model.x0_low.copy_(rows.min(0).values)
+    model.x0_high.copy_(rows.max(0).values)
+
+
+def window_tensors(
+    model: DiffusionWorldModel, windows: Windows, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The whole step table in the model's space, (rows, transition_dim), and the RTG per row."""
+    states = torch.as_tensor(windows.states, device=device)
+    rows = torch.cat(
+        [
+            model.normalize_states(states),
+            torch.as_tensor(windows.actions, device=device),
+            normalize_rewards(model, torch.as_tensor(windows.rewards, device=device))[:, None],
+            torch.as_tensor(windows.terminated, device=device).float()[:, None] * 2 - 1,
+        ],
+        dim=1,
+    )
+    return rows, torch.as_tensor(windows.rtg, device=device)
+
+
+def diffusion_loss(model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float) -> torch.Tensor:
+    """Denoising loss with classifier-free guidance (paper Eq. 1, Alg. 1; the noise or x0 as the target).
+
+    The network sees what sampling will show it: the known entries of x_k are the ones the sampler inpaints,
+    built by the same `known_values` from s_t and a_t alone (so no future action of the data ever enters),
+    and they are left out of the loss (decision: they are given, not predicted).
+    """
+    batch = len(x0)
+    k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
+    alpha_bar = model.alpha_bar[k][:, None, None]
+    noise = torch.randn_like(x0)
+    action = x0[:, 0, model.obs_dim : model.obs_dim + model.act_dim]
+    known_values = model.known_values(x0[:, 0, : model.obs_dim], action)
+    x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, known_values)
+    use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p_uncond)
+    output = model.unet(x_k, k, rtg[:, None], action, use_rtg)
+    return ((output - regression_target(model, x0, noise)) ** 2)[:, ~model.known].mean()
+
+
+def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, device: torch.device) -> dict:
+    """Per-step MSE of DWM samples against held-out windows, in dataset units (paper App. E, Table E.1).
+
+    As in the paper: a window (s_t, ..., s_{t+T-1}) lying inside one held-out episode; the DWM is given s_t,
+    the true a_t and the window's true RTG; step 1 is s_t itself (error 0) and r_t.
+    """
+    heldout = np.flatnonzero(np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside)
+    if len(heldout) == 0:
+        sys.exit("error: no held-out windows in this checkpoint; train it with --holdout-fraction above 0")
+    chosen = np.random.default_rng(args.seed).choice(heldout, min(args.prediction_windows, len(heldout)), replace=False)
+    rows = windows.starts[chosen][:, None] + np.arange(model.horizon)  # (windows, T)
+    true_states = torch.as_tensor(windows.states[rows], device=device)
+    true_rewards = torch.as_tensor(windows.rewards[rows], device=device)
+    futures = sample_futures(
+        model,
+        true_states[:, 0],
+        torch.as_tensor(windows.actions[rows[:, 0]], device=device),
+        torch.as_tensor(windows.rtg[rows[:, 0]], device=device),
+        args.guidance,
+        args.sampling_steps,
+        args.temperature,
+    )
+    observation_mse = ((futures.states - true_states) ** 2).mean(dim=2)  # (windows, T)
+    reward_mse = (futures.rewards - true_rewards) ** 2
+    return {
+        "dataset": model.config["dataset"],
+        "windows": len(chosen),
+        "window_starts": windows.starts[chosen].tolist(),
+        "guidance": args.guidance,
+        "sampling_steps": args.sampling_steps,
+        "temperature": args.temperature,
+        "units": "dataset units (raw observations and rewards)",
+        "steps": list(range(1, model.horizon + 1)),
+        "observation_mse": observation_mse.mean(0).tolist(),
+        "observation_mse_std": observation_mse.std(0).tolist(),
+        "reward_mse": reward_mse.mean(0).tolist(),
+        "reward_mse_std": reward_mse.std(0).tolist(),
+    }
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -672,114 +786,6 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 # --- end copied block ---
-
-
-# U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the paper's DWM
-# (App. A); `small` reads the U-Net's output as x0 and standardizes states, which learns a useful DWM in far
-# fewer iterations (BENCHMARKS.md, "How fast the DWM learns").
-PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
-
-
-def normalize_rewards(model: DiffusionWorldModel, rewards: torch.Tensor) -> torch.Tensor:
-    """Rewards min-max to [-1, 1] (the DWM's preprocessing; the sampler's `unnormalize_rewards` inverts it)."""
-    low, high = model.reward_range
-    return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
-
-
-def regression_target(model: DiffusionWorldModel, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-    """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise: the noise (paper Eq. 1)
-    or x0 (the small preset), as `estimate_x0` reads it."""
-    return noise if model.prediction == "epsilon" else x0
-
-
-def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
-    """State quantiles (the CDF normalizer) or mean and std, and the reward range, from the data's real steps
-    (not the absorbing padding); then the range of every entry of the training windows in the model's space."""
-    states, rewards = windows.states[windows.real], windows.rewards[windows.real]
-    levels = np.linspace(0, 1, model.state_quantiles.shape[1])
-    model.state_quantiles.copy_(torch.as_tensor(np.quantile(states, levels, axis=0).T))
-    model.state_mean.copy_(torch.as_tensor(states.mean(0)))
-    model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
-    model.reward_range.copy_(torch.tensor([rewards.min(), rewards.max()]))
-    rows = window_tensors(model, windows, model.state_mean.device)[0]
-    model.x0_low.copy_(rows.min(0).values)
-    model.x0_high.copy_(rows.max(0).values)
-
-
-def window_tensors(
-    model: DiffusionWorldModel, windows: Windows, device: torch.device
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The whole step table in the model's space, (rows, transition_dim), and the RTG per row."""
-    states = torch.as_tensor(windows.states, device=device)
-    rows = torch.cat(
-        [
-            model.normalize_states(states),
-            torch.as_tensor(windows.actions, device=device),
-            normalize_rewards(model, torch.as_tensor(windows.rewards, device=device))[:, None],
-            torch.as_tensor(windows.terminated, device=device).float()[:, None] * 2 - 1,
-        ],
-        dim=1,
-    )
-    return rows, torch.as_tensor(windows.rtg, device=device)
-
-
-def diffusion_loss(model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float) -> torch.Tensor:
-    """Denoising loss with classifier-free guidance (paper Eq. 1, Alg. 1; the noise or x0 as the target).
-
-    The network sees what sampling will show it: the known entries of x_k are the ones the sampler inpaints,
-    built by the same `known_values` from s_t and a_t alone (so no future action of the data ever enters),
-    and they are left out of the loss (decision: they are given, not predicted).
-    """
-    batch = len(x0)
-    k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
-    alpha_bar = model.alpha_bar[k][:, None, None]
-    noise = torch.randn_like(x0)
-    action = x0[:, 0, model.obs_dim : model.obs_dim + model.act_dim]
-    known_values = model.known_values(x0[:, 0, : model.obs_dim], action)
-    x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, known_values)
-    use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p_uncond)
-    output = model.unet(x_k, k, rtg[:, None], action, use_rtg)
-    return ((output - regression_target(model, x0, noise)) ** 2)[:, ~model.known].mean()
-
-
-def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, device: torch.device) -> dict:
-    """Per-step MSE of DWM samples against held-out windows, in dataset units (paper App. E, Table E.1).
-
-    As in the paper: a window (s_t, ..., s_{t+T-1}) lying inside one held-out episode; the DWM is given s_t,
-    the true a_t and the window's true RTG; step 1 is s_t itself (error 0) and r_t.
-    """
-    heldout = np.flatnonzero(np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside)
-    if len(heldout) == 0:
-        sys.exit("error: no held-out windows in this checkpoint; train it with --holdout-fraction above 0")
-    chosen = np.random.default_rng(args.seed).choice(heldout, min(args.prediction_windows, len(heldout)), replace=False)
-    rows = windows.starts[chosen][:, None] + np.arange(model.horizon)  # (windows, T)
-    true_states = torch.as_tensor(windows.states[rows], device=device)
-    true_rewards = torch.as_tensor(windows.rewards[rows], device=device)
-    futures = sample_futures(
-        model,
-        true_states[:, 0],
-        torch.as_tensor(windows.actions[rows[:, 0]], device=device),
-        torch.as_tensor(windows.rtg[rows[:, 0]], device=device),
-        args.guidance,
-        args.sampling_steps,
-        args.temperature,
-    )
-    observation_mse = ((futures.states - true_states) ** 2).mean(dim=2)  # (windows, T)
-    reward_mse = (futures.rewards - true_rewards) ** 2
-    return {
-        "dataset": model.config["dataset"],
-        "windows": len(chosen),
-        "window_starts": windows.starts[chosen].tolist(),
-        "guidance": args.guidance,
-        "sampling_steps": args.sampling_steps,
-        "temperature": args.temperature,
-        "units": "dataset units (raw observations and rewards)",
-        "steps": list(range(1, model.horizon + 1)),
-        "observation_mse": observation_mse.mean(0).tolist(),
-        "observation_mse_std": observation_mse.std(0).tolist(),
-        "reward_mse": reward_mse.mean(0).tolist(),
-        "reward_mse_std": reward_mse.std(0).tolist(),
-    }
 
 
 if __name__ == "__main__":

@@ -16,6 +16,8 @@ watch, the rollout cache, evaluation) can be skipped on a first read. The method
 Transformer-MVE` (`TransformerWorldModel`, `sample_futures`, the targets), and the loop is in `__main__`.
 """
 
+from __future__ import annotations
+
 import copy
 import importlib.util
 import json
@@ -168,264 +170,8 @@ ARG_INTERVALS = {
 }  # fmt: skip
 
 
-# --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
-D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
-TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
-}
-D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
-D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
-
-
-class Dataset(NamedTuple):
-    name: str  # D4RL name, or the file's stem for --dataset-path
-    task: str  # hopper, walker2d or halfcheetah
-    eval_env: str
-    observations: np.ndarray  # (N, obs_dim) float32
-    actions: np.ndarray  # (N, act_dim) float32
-    rewards: np.ndarray  # (N,) float32
-    next_observations: np.ndarray  # (N, obs_dim) float32
-    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
-    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
-
-
-def download_d4rl(name: str, path: Path) -> None:
-    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
-    url = D4RL_URL.format(file=path.name)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    print(f"downloading {url} to {path}")
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
-    try:
-        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
-            total, done = int(response.headers.get("Content-Length", 0)), 0
-            while chunk := response.read(1 << 20):
-                out.write(chunk)
-                done += len(chunk)
-                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
-        print()
-        os.replace(tmp, path)
-    except (urllib.error.URLError, OSError) as error:
-        Path(tmp).unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
-
-
-def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
-    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
-    if dataset_path is None:
-        if env not in D4RL_NAMES:
-            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
-        name, task = env, env.split("-")[0]
-        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
-        if not path.exists():
-            download_d4rl(env, path)
-    else:
-        name, path = Path(dataset_path).stem, Path(dataset_path)
-        if not path.exists():
-            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
-        task = env.split("-")[0]
-    if eval_env is not None:
-        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
-        if not task:
-            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
-    if task not in TASKS:
-        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
-    eval_env = eval_env or TASKS[task]["eval_env"]
-    try:
-        with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
-            if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
-            arrays = {key: file[key][()] for key in D4RL_KEYS}
-    except OSError as error:
-        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
-    for key, array in arrays.items():
-        if array.dtype.kind not in "biuf":
-            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
-        rank = 2 if key in ("observations", "actions", "next_observations") else 1
-        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
-            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
-            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
-        arrays[key] = array if rank == 2 else array.reshape(-1)
-    n = len(arrays["observations"])
-    if n == 0:
-        sys.exit(f"error: {path} holds no transitions")
-    for key, array in arrays.items():
-        if len(array) != n:
-            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
-        if array.dtype.kind == "f" and not np.isfinite(array).all():
-            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
-    for key in ("terminals", "timeouts"):
-        if not np.isin(arrays[key], (0, 1)).all():
-            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
-    if arrays["observations"].shape != arrays["next_observations"].shape:
-        sys.exit(f"error: {path}: next_observations and observations have different shapes")
-    probe = gym.make(eval_env)
-    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
-    probe.close()
-    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
-    if env_dims != data_dims:
-        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
-    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
-    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
-    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
-    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
-    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
-    return Dataset(
-        name=name,
-        task=task,
-        eval_env=eval_env,
-        observations=arrays["observations"].astype(np.float32),
-        actions=arrays["actions"].astype(np.float32),
-        rewards=arrays["rewards"].astype(np.float32),
-        next_observations=arrays["next_observations"].astype(np.float32),
-        terminals=arrays["terminals"].astype(bool),
-        episode_ends=ends,
-    )
-
-
-def normalized_score(task: str, episode_return: float) -> float:
-    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
-    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
-
-
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
-# --- end copied block ---
-
-
-# --- copied block: run-utilities (keep identical in every script) ---
-def check_args(args, intervals: dict[str, str]) -> None:
-    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
-
-    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
-    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
-    experiment flags that every script has are checked here too.
-    """
-    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
-        value = getattr(args, name)
-        if value is None:
-            continue
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        above = value > low or (interval[0] == "[" and value == low)
-        below = value < high or (interval[-1] == "]" and value == high)
-        if not (above and below and math.isfinite(value)):
-            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
-    if not args.exp_name or os.sep in args.exp_name:
-        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
-    for flag in ("output_dir", "data_dir"):
-        folder = Path(getattr(args, flag)).expanduser().absolute()
-        existing = next(path for path in (folder, *folder.parents) if path.exists())
-        if not existing.is_dir() or not os.access(existing, os.W_OK):
-            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
-    if args.track and not args.wandb_project_name:
-        sys.exit("error: --wandb-project-name must not be empty with --track")
-
-
-def resolve_device(choice: str) -> torch.device:
-    if choice == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
-
-
-def save_atomically(payload: dict, path: Path) -> None:
-    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(handle)
-    try:
-        torch.save(payload, tmp)
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
-
-
-def write_json_atomically(payload: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(handle, "w") as out:
-        json.dump(payload, out, indent=2)
-    os.replace(tmp, path)
-
-
-# --- end copied block ---
-
-
-# --- copied block: dwm-windows (keep identical in every script) ---
-class Windows(NamedTuple):
-    """Length-T training windows of a dataset, as rows of a padded step table."""
-
-    starts: np.ndarray  # (num_windows,) first row of each window in the tables below
-    episodes: np.ndarray  # (num_windows,) episode index of each window
-    inside: np.ndarray  # (num_windows,) bool: all T steps are real (no padding after a terminal)
-    real: np.ndarray  # (rows,) bool: the row is a step of the data, not absorbing padding
-    states: np.ndarray  # (rows, obs_dim)
-    actions: np.ndarray  # (rows, act_dim)
-    rewards: np.ndarray  # (rows,)
-    terminated: np.ndarray  # (rows,) bool
-    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the RTG scale
-
-
-def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
-    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
-
-    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
-    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
-    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
-    windows that fit inside them are used.
-    """
-    rtg_scale = TASKS[dataset.task]["rtg_scale"]
-    starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
-    for episode, end in enumerate(dataset.episode_ends):
-        length = end - begin
-        terminal = bool(dataset.terminals[end - 1])
-        pad = horizon - 1 if terminal else 0
-        states = np.concatenate(
-            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
-        )
-        rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
-        terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
-        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
-        rtg = np.zeros(length + pad, np.float64)
-        running = 0.0
-        for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
-            running = dataset.rewards[begin + t] + gamma * running
-            rtg[t] = running
-        count = length if terminal else max(length - horizon + 1, 0)
-        starts.append(row + np.arange(count))
-        episodes.append(np.full(count, episode))
-        inside.append(np.arange(count) + horizon <= length)
-        real = np.arange(length + pad) < length
-        tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
-        row += length + pad
-        begin = end
-    columns = [np.concatenate(column) for column in zip(*tables)]
-    return Windows(
-        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), *columns[:5],
-        columns[5].astype(np.float32),
-    )  # fmt: skip
-
-
-def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
-    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
-    count = round(fraction * num_episodes) if num_episodes > 1 else 0
-    return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
-
-
-# --- end copied block ---
-
-
 # ALGO LOGIC: Transformer-MVE (paper App. "Algorithm with Transformer-based World Model") starts here; the copied
-# blocks above are infrastructure.
+# blocks after it are infrastructure.
 
 # The embedding size of each --preset; 4 layers and 4 heads in both (paper App., after ODT).
 PRESETS = {"paper": 512, "small": 128}
@@ -777,6 +523,262 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
     with torch.no_grad():
         for param, target_param in zip(net.parameters(), target_net.parameters()):
             target_param.lerp_(param, tau)
+
+
+# --- copied block: d4rl-data (keep identical in every script) ---
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
+# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
+}
+D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
+D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+
+
+class Dataset(NamedTuple):
+    name: str  # D4RL name, or the file's stem for --dataset-path
+    task: str  # hopper, walker2d or halfcheetah
+    eval_env: str
+    observations: np.ndarray  # (N, obs_dim) float32
+    actions: np.ndarray  # (N, act_dim) float32
+    rewards: np.ndarray  # (N,) float32
+    next_observations: np.ndarray  # (N, obs_dim) float32
+    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
+    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+
+
+def download_d4rl(name: str, path: Path) -> None:
+    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
+    url = D4RL_URL.format(file=path.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    print(f"downloading {url} to {path}")
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    try:
+        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
+            total, done = int(response.headers.get("Content-Length", 0)), 0
+            while chunk := response.read(1 << 20):
+                out.write(chunk)
+                done += len(chunk)
+                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
+        print()
+        os.replace(tmp, path)
+    except (urllib.error.URLError, OSError) as error:
+        Path(tmp).unlink(missing_ok=True)
+        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+
+
+def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
+    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+    if dataset_path is None:
+        if env not in D4RL_NAMES:
+            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
+        name, task = env, env.split("-")[0]
+        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        if not path.exists():
+            download_d4rl(env, path)
+    else:
+        name, path = Path(dataset_path).stem, Path(dataset_path)
+        if not path.exists():
+            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
+        task = env.split("-")[0]
+    if eval_env is not None:
+        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
+        if not task:
+            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
+    if task not in TASKS:
+        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
+    eval_env = eval_env or TASKS[task]["eval_env"]
+    try:
+        with h5py.File(path, "r") as file:
+            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
+            if missing:
+                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
+            arrays = {key: file[key][()] for key in D4RL_KEYS}
+    except OSError as error:
+        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
+    for key, array in arrays.items():
+        if array.dtype.kind not in "biuf":
+            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
+        rank = 2 if key in ("observations", "actions", "next_observations") else 1
+        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
+            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
+            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        arrays[key] = array if rank == 2 else array.reshape(-1)
+    n = len(arrays["observations"])
+    if n == 0:
+        sys.exit(f"error: {path} holds no transitions")
+    for key, array in arrays.items():
+        if len(array) != n:
+            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
+        if array.dtype.kind == "f" and not np.isfinite(array).all():
+            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+    for key in ("terminals", "timeouts"):
+        if not np.isin(arrays[key], (0, 1)).all():
+            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
+    if arrays["observations"].shape != arrays["next_observations"].shape:
+        sys.exit(f"error: {path}: next_observations and observations have different shapes")
+    probe = gym.make(eval_env)
+    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+    probe.close()
+    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
+    if env_dims != data_dims:
+        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
+    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
+    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
+    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
+    return Dataset(
+        name=name,
+        task=task,
+        eval_env=eval_env,
+        observations=arrays["observations"].astype(np.float32),
+        actions=arrays["actions"].astype(np.float32),
+        rewards=arrays["rewards"].astype(np.float32),
+        next_observations=arrays["next_observations"].astype(np.float32),
+        terminals=arrays["terminals"].astype(bool),
+        episode_ends=ends,
+    )
+
+
+def normalized_score(task: str, episode_return: float) -> float:
+    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
+    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+
+
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
+# --- end copied block ---
+
+
+# --- copied block: run-utilities (keep identical in every script) ---
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+
+    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
+    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
+    experiment flags that every script has are checked here too.
+    """
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+        value = getattr(args, name)
+        if value is None:
+            continue
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        above = value > low or (interval[0] == "[" and value == low)
+        below = value < high or (interval[-1] == "]" and value == high)
+        if not (above and below and math.isfinite(value)):
+            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output_dir", "data_dir"):
+        folder = Path(getattr(args, flag)).expanduser().absolute()
+        existing = next(path for path in (folder, *folder.parents) if path.exists())
+        if not existing.is_dir() or not os.access(existing, os.W_OK):
+            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
+    if args.track and not args.wandb_project_name:
+        sys.exit("error: --wandb-project-name must not be empty with --track")
+
+
+def resolve_device(choice: str) -> torch.device:
+    if choice == "cuda" and not torch.cuda.is_available():
+        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
+    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+
+
+def save_atomically(payload: dict, path: Path) -> None:
+    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    os.close(handle)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def write_json_atomically(payload: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(handle, "w") as out:
+        json.dump(payload, out, indent=2)
+    os.replace(tmp, path)
+
+
+# --- end copied block ---
+
+
+# --- copied block: dwm-windows (keep identical in every script) ---
+class Windows(NamedTuple):
+    """Length-T training windows of a dataset, as rows of a padded step table."""
+
+    starts: np.ndarray  # (num_windows,) first row of each window in the tables below
+    episodes: np.ndarray  # (num_windows,) episode index of each window
+    inside: np.ndarray  # (num_windows,) bool: all T steps are real (no padding after a terminal)
+    real: np.ndarray  # (rows,) bool: the row is a step of the data, not absorbing padding
+    states: np.ndarray  # (rows, obs_dim)
+    actions: np.ndarray  # (rows, act_dim)
+    rewards: np.ndarray  # (rows,)
+    terminated: np.ndarray  # (rows,) bool
+    rtg: np.ndarray  # (rows,) discounted return-to-go to the episode's end, over the RTG scale
+
+
+def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
+    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
+
+    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
+    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
+    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
+    windows that fit inside them are used.
+    """
+    rtg_scale = TASKS[dataset.task]["rtg_scale"]
+    starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
+    for episode, end in enumerate(dataset.episode_ends):
+        length = end - begin
+        terminal = bool(dataset.terminals[end - 1])
+        pad = horizon - 1 if terminal else 0
+        states = np.concatenate(
+            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+        )
+        rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
+        terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
+        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        rtg = np.zeros(length + pad, np.float64)
+        running = 0.0
+        for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
+            running = dataset.rewards[begin + t] + gamma * running
+            rtg[t] = running
+        count = length if terminal else max(length - horizon + 1, 0)
+        starts.append(row + np.arange(count))
+        episodes.append(np.full(count, episode))
+        inside.append(np.arange(count) + horizon <= length)
+        real = np.arange(length + pad) < length
+        tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
+        row += length + pad
+        begin = end
+    columns = [np.concatenate(column) for column in zip(*tables)]
+    return Windows(
+        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), *columns[:5],
+        columns[5].astype(np.float32),
+    )  # fmt: skip
+
+
+def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
+    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
+    count = round(fraction * num_episodes) if num_episodes > 1 else 0
+    return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
+
+
+# --- end copied block ---
 
 
 # --- copied block: target-watch (keep identical in every script) ---
