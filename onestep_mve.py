@@ -539,23 +539,20 @@ def resolve_device(choice: str) -> torch.device:
 
 
 def save_atomically(payload: dict, path: Path) -> None:
-    """torch.save to a temporary file beside `path`, then rename: an interrupted run never leaves half a file."""
+    """Write to a temporary file beside `path`, then rename it: an interrupted run never leaves half a file.
+
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(handle)
     try:
-        torch.save(payload, tmp)
+        with os.fdopen(handle, "wb") as out:
+            if path.suffix == ".json":
+                out.write(json.dumps(payload, indent=2).encode())
+            else:
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def write_json_atomically(payload: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(handle, "w") as out:
-        json.dump(payload, out, indent=2)
-    os.replace(tmp, path)
 
 
 # --- end copied block ---
@@ -917,7 +914,7 @@ if __name__ == "__main__":
                 "wall_time_s": time.time() - start_time,
                 **watch.report(),
             }
-            write_json_atomically(results, run_dir / "results.json")
+            save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()

@@ -201,7 +201,7 @@ if __name__ == "__main__":
         report = onestep_against_dwm(dynamics, dwm, windows, args)
         report |= {"dwm_checkpoint": str(dwm_path), "model_checkpoint": str(model_path)}
         study_path = model_path.with_suffix(".study.json")
-        train_dwm.write_json_atomically(report, study_path)
+        train_dwm.save_atomically(report, study_path)
         plot_onestep_against_dwm(report, study_path.with_suffix(".png"))
         print(f"per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
         print(f"{'step':>4} {'one-step obs':>13} {'DWM obs':>10} {'one-step reward':>16} {'DWM reward':>11}")
@@ -223,7 +223,7 @@ if __name__ == "__main__":
         windows = train_dwm.build_windows(dataset, world_model.horizon, gamma=1.0)
         report = transformer_rollouts(world_model, windows, args) | {"model_checkpoint": str(model_path)}
         study_path = model_path.with_suffix(".study.json")
-        train_dwm.write_json_atomically(report, study_path)
+        train_dwm.save_atomically(report, study_path)
         print(f"Transformer per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
         print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
         curves = report["transformer"]

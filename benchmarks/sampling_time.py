@@ -269,7 +269,7 @@ if __name__ == "__main__":
                   "td3bc_episode_s": PAPER_TD3BC_EPISODE_S, "machine": "NVIDIA A6000"},
     }  # fmt: skip
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-    train_dwm.write_json_atomically(report, Path(args.output))
+    train_dwm.save_atomically(report, Path(args.output))
 
     print(f"\nSampling {args.batch_size} futures of H steps, N = {args.sampling_steps}, {args.preset} network "
           f"({parameters / 1e6:.2f}M parameters), seconds; ours on {machine}, mean of {args.repeats}")  # fmt: skip
