@@ -83,8 +83,8 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (docs/usage.md, the rollout cache);
-    0 samples them in every iteration, as the paper does"""
+    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (the rollout
+    cache, docs/usage.md); 0 samples them in every iteration, as the paper does"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
     lam: float = 0.95
@@ -112,7 +112,8 @@ class Args:
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's
+    target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
@@ -804,7 +805,7 @@ def free_memory(device: torch.device) -> int | None:
 
 
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md, the rollout cache).
+    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md).
 
     The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
     bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of

@@ -118,7 +118,8 @@ class Args:
     # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
     """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's target"""
+    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's
+    target"""
 
     # --- evaluation and logging ---
     eval_every: int = 5_000
