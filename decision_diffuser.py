@@ -772,7 +772,8 @@ def inverse_dynamics_loss(model: DecisionDiffuser, states: torch.Tensor, actions
 
     states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at a real step,
     so its first pair is a transition of the data (after a terminal s_{t+1} is the terminal state itself).
-    Decision Diffuser fits every pair of the window; one pair costs about a tenth of the time on a CPU (docs/decisions.md).
+    Decision Diffuser fits every pair of the window; one pair costs about a tenth of the time on a CPU
+    (docs/decisions.md).
     """
     predicted = model.inverse_dynamics(torch.cat([states[:, 0], states[:, 1]], dim=-1))
     return F.mse_loss(predicted, actions[:, 0])

@@ -952,7 +952,8 @@ if __name__ == "__main__":
                     batch.continues[:, None],
                     batch.next_observations[:, None],
                 )
-            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", here its lambda-return (App. E), bounded (docs/decisions.md)
+            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", here its lambda-return (App. E), bounded
+            # (docs/decisions.md)
             future_values = value(normalize(future_obs)).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
             target = watch(lambda_return(rewards * reward_scale, continues, future_values, args.gamma, args.lam))
             target_q = torch.min(*critic_target(obs, batch.actions))

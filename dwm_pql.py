@@ -211,10 +211,10 @@ def penalized_rewards(rewards: torch.Tensor, states: torch.Tensor, terminals: to
     """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2) (paper Eq. C.7).
 
     rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals (batch, m, T) of m samples; returns
-    (batch, T - 1): every step but the window's last, which has no next state. Decisions (docs/decisions.md): distances in
-    the learner's normalized units; the mean and the max at step t' run over the samples still running there
-    (not terminated before t'), so that a sample which has ended adds no absorbing zeros to the mean and no
-    frozen state to the spread. Sample 1, whose terminals the target follows, runs at every step it reads.
+    (batch, T - 1): every step but the window's last, which has no next state. Decisions (docs/decisions.md):
+    distances in the learner's normalized units; the mean and the max at step t' run over the samples still
+    running there (not terminated before t'), so that a sample which has ended adds no absorbing zeros to the
+    mean and no frozen state to the spread. Sample 1, whose terminals the target follows, runs at every step it reads.
     """
     running = torch.cat([torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-2]], 2).float()  # (batch, m, T-1)
     mean = (rewards[:, :, :-1] * running).sum(1) / running.sum(1).clamp(min=1)

@@ -204,8 +204,9 @@ class TransformerWorldModel(nn.Module):
     masked out as zeros"), and the reward with the terminal flag d of the DWM. Each has its own linear embedding
     plus a learned embedding of h, then a LayerNorm (DT and ODT). As ODT predicts the next state from the action's
     token, the output at a_{t+h} gives a Gaussian over (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and
-    the logit of d_{t+h} (decision, docs/decisions.md: the paper's Transformer predicts states and rewards; PQL needs the
-    spread of several samples, so it is a Gaussian, and Diff-MVE needs the terminal flag the DWM models).
+    the logit of d_{t+h} (decision, docs/decisions.md: the paper's Transformer predicts states and rewards; PQL
+    needs the spread of several samples, so it is a Gaussian, and Diff-MVE needs the terminal flag the DWM
+    models).
     """
 
     def __init__(self, config: dict):
@@ -329,7 +330,8 @@ def window_batch(windows: Windows, starts: np.ndarray, length: int, device: torc
 
 
 def train_world_model(dataset: Dataset, windows: Windows, train: np.ndarray, heldout: np.ndarray, args: Args, device):
-    """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its LAMB; docs/decisions.md)."""
+    """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its LAMB;
+    docs/decisions.md)."""
     config = {
         "dataset": dataset.name, "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
         "sequence_length": args.sequence_length, "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4,
@@ -1034,7 +1036,8 @@ if __name__ == "__main__":
                     world_model, batch, rtg, args, normalize, reward_scale
                 )
             last_obs = future_obs[:, -1]
-            # the DWM scripts' targets, bounded (docs/decisions.md): TD3+BC's and PQL's H-step Diff-MVE, IQL's lambda-return
+            # the DWM scripts' targets, bounded (docs/decisions.md): TD3+BC's and PQL's H-step Diff-MVE, IQL's
+            # lambda-return
             if args.algo == "td3bc":  # target policy smoothing (TD3)
                 noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
                 bootstrap = torch.min(*critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1)))

@@ -6,8 +6,9 @@ runs of one dataset, algorithm, H and g_eval are the seeds of one setting. Two p
 - a stricter one: one fixed H for every dataset (`--dwm-horizon`, `--onestep-horizon`) and the scripts' default
   g_eval, with the mean of the last three evaluations beside the final one, because selecting over a grid, or
   one noisy evaluation, flatters every method.
-Each score is the mean +- std over seeds (D4RL normalized, 0-100), with the runs' mean raw TD target, the share the bound
-clipped and the alarm's counts beside it, so that a diverging critic shows in the table; for a D4RL dataset the paper's own number stands in a column beside.
+Each score is the mean +- std over seeds (D4RL normalized, 0-100), with the runs' mean raw TD target, the share
+the bound clipped and the alarm's counts beside it, so that a diverging critic shows in the table; for a D4RL
+dataset the paper's own number stands in a column beside.
 The per-step prediction-error studies under the folder (`train_dwm.py --prediction-error`,
 `benchmarks/prediction_error.py`) become one figure per dataset: the DWM, the one-step model and the
 Transformer on the same held-out windows, the paper's compounding-error comparison.

@@ -62,8 +62,8 @@ def rl_numbers(script: str, output_dir: Path, *flags: str) -> dict:
 
 def measure(args: Args, folder: Path) -> dict:
     dwm = folder / "dwm.pt"
-    run("train_dwm.py", *HOPPER, "--preset", "small", "--num-iterations", str(args.dwm_iterations),
-        "--log-every", "100", "--holdout-fraction", "0.05", "--output-dir", str(folder), "--checkpoint", str(dwm))  # fmt: skip
+    run("train_dwm.py", *HOPPER, "--preset", "small", "--num-iterations", str(args.dwm_iterations), "--log-every",
+        "100", "--holdout-fraction", "0.05", "--output-dir", str(folder), "--checkpoint", str(dwm))  # fmt: skip
     events = EventAccumulator(str(next(folder.glob("*__train_dwm__*")))).Reload()
     weights = torch.load(dwm, weights_only=True)["model"]
     numbers = {
