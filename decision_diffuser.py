@@ -27,6 +27,7 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -123,129 +124,131 @@ ARG_INTERVALS = {
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
-TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
-}
-D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+# Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
+# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG's scale (paper App. A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
+               "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "dims": (17, 6), "random": 1.629008, "expert": 4592.3,
+                 "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "dims": (17, 6), "random": -280.178953,
+                    "expert": 12135.0, "rtg_scale": 1200.0},
+}  # fmt: skip
 
 
 class Dataset(NamedTuple):
     name: str  # D4RL name, or the file's stem for --dataset-path
-    task: str  # hopper, walker2d or halfcheetah
+    task: str  # a key of TASKS
     eval_env: str
     observations: np.ndarray  # (N, obs_dim) float32
     actions: np.ndarray  # (N, act_dim) float32
     rewards: np.ndarray  # (N,) float32
     next_observations: np.ndarray  # (N, obs_dim) float32
-    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
-    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+    terminals: np.ndarray  # (N,) bool: the transition ends the episode in a true terminal state
+    episode_ends: np.ndarray  # (episodes,) one past each episode's last transition
 
 
-def download_d4rl(name: str, path: Path) -> None:
-    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
-    url = D4RL_URL.format(file=path.name)
+def download_d4rl(path: Path) -> None:
+    """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
+    url, part = D4RL_URL.format(path.name), path.with_suffix(".part")
     path.parent.mkdir(parents=True, exist_ok=True)
-    print(f"downloading {url} to {path}")
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
     try:
-        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
-            total, done = int(response.headers.get("Content-Length", 0)), 0
-            while chunk := response.read(1 << 20):
-                out.write(chunk)
-                done += len(chunk)
-                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
-        print()
-        os.replace(tmp, path)
-    except (urllib.error.URLError, OSError) as error:
-        Path(tmp).unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+        urllib.request.urlretrieve(
+            url,
+            part,
+            lambda blocks, size, total: print(
+                f"\rdownloading {url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB",
+                end="",
+            ),
+        )
+        os.replace(part, path)
+    except OSError as error:  # urllib's URLError is an OSError
+        part.unlink(missing_ok=True)
+        sys.exit(
+            f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path"
+        )
+    print()  # fmt: skip
 
 
-def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
-    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+def load_dataset(
+    env: str, dataset_path: str | None, data_dir: str, eval_env: str | None
+) -> Dataset:
+    """Read a D4RL-format HDF5 file (downloaded when missing); every problem is a one-line error."""
+    names = [f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS]
     if dataset_path is None:
-        if env not in D4RL_NAMES:
-            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
-        name, task = env, env.split("-")[0]
-        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        require(
+            env in names,
+            f"unknown dataset {env!r}; choose one of {', '.join(names)} or pass --dataset-path",
+        )
+        path = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
         if not path.exists():
-            download_d4rl(env, path)
-    else:
-        name, path = Path(dataset_path).stem, Path(dataset_path)
-        if not path.exists():
-            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
-        task = env.split("-")[0]
+            download_d4rl(path)
+    path = Path(dataset_path or path)
+    require(path.exists(), f"no dataset file at {path}; check --dataset-path")
+    name, task = (env if dataset_path is None else path.stem), env.split("-")[0]
     if eval_env is not None:
-        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
-        if not task:
-            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
-    if task not in TASKS:
-        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
-    eval_env = eval_env or TASKS[task]["eval_env"]
+        task = next((task for task in TASKS if eval_env.lower().startswith(task)), "")
+        known = ", ".join(spec["eval_env"] for spec in TASKS.values())
+        require(task in TASKS, f"--eval-env {eval_env} is not one of {known}")
+    require(
+        task in TASKS, f"cannot tell the task of {env!r}; name it with --eval-env, e.g. Hopper-v4"
+    )
     try:
         with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
-            if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
-            arrays = {key: file[key][()] for key in D4RL_KEYS}
+            arrays = {
+                key: file[key][()] for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)
+            }
     except OSError as error:
-        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
-    for key, array in arrays.items():
-        if array.dtype.kind not in "biuf":
-            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
-        rank = 2 if key in ("observations", "actions", "next_observations") else 1
-        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
-            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
-            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        sys.exit(
+            f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path"
+        )
+    for key in D4RL_KEYS:
+        require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
+        array, rank = (
+            arrays[key],
+            2 if key in ("observations", "actions", "next_observations") else 1,
+        )
+        require(
+            array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} values, not numbers"
+        )
+        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
+        shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
+        require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
         arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
-    if n == 0:
-        sys.exit(f"error: {path} holds no transitions")
+    require(n > 0, f"{path} holds no transitions")
     for key, array in arrays.items():
-        if len(array) != n:
-            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
-        if array.dtype.kind == "f" and not np.isfinite(array).all():
-            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+        require(len(array) == n, f"{path}: {key} has {len(array)} rows but observations has {n}")
+        finite = array.dtype.kind != "f" or np.isfinite(array).all()
+        require(finite, f"{path}: {key} holds NaN or inf values; the file is corrupt")
     for key in ("terminals", "timeouts"):
-        if not np.isin(arrays[key], (0, 1)).all():
-            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
-    if arrays["observations"].shape != arrays["next_observations"].shape:
-        sys.exit(f"error: {path}: next_observations and observations have different shapes")
-    probe = gym.make(eval_env)
-    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
-    probe.close()
-    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
-    if env_dims != data_dims:
-        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
-    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
-    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
-    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
-    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
-    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
-    return Dataset(
-        name=name,
-        task=task,
-        eval_env=eval_env,
-        observations=arrays["observations"].astype(np.float32),
-        actions=arrays["actions"].astype(np.float32),
-        rewards=arrays["rewards"].astype(np.float32),
-        next_observations=arrays["next_observations"].astype(np.float32),
-        terminals=arrays["terminals"].astype(bool),
-        episode_ends=ends,
+        flags = np.isin(arrays[key], (0, 1)).all()
+        require(flags, f"{path}: {key} holds values other than 0 and 1; it must flag episode ends")
+    obs, next_obs = arrays["observations"], arrays["next_observations"]
+    require(
+        obs.shape == next_obs.shape,
+        f"{path}: next_observations and observations have different shapes",
     )
+    eval_env, dims = eval_env or TASKS[task]["eval_env"], (obs.shape[1], arrays["actions"].shape[1])
+    env_dims = TASKS[task]["dims"]
+    require(dims == env_dims, f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
+    # them), and where a row does not continue the one before (a seam, such as the join of
+    # medium-expert's two parts; the original IQL code splits there too).
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6) + 1
+    ends = np.union1d(np.union1d(flagged, seams), [n])
+    columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
+    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends)
 
 
 def normalized_score(task: str, episode_return: float) -> float:
-    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
-    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+    """D4RL's normalized score, 0 random to 100 expert (the paper's tables divide it by 100)."""
+    spec = TASKS[task]
+    return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
@@ -257,7 +260,7 @@ def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
 
 # --- copied block: dwm-network (keep identical in every script) ---
 def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
-    """alpha_bar_k for k = 0..K of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas clipped at 0.999."""
+    """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas <= 0.999."""
     k = torch.arange(diffusion_steps + 1, dtype=torch.float64)
     f = torch.cos((k / diffusion_steps + s) / (1 + s) * math.pi / 2) ** 2
     betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
@@ -265,96 +268,88 @@ def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
 
 
 def interpolate(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
-    """Piecewise-linear interpolation per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
+    """Piecewise-linear map per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
     xt = x.T.contiguous()  # (D, N)
     i = torch.searchsorted(xp, xt).clamp(1, xp.shape[1] - 1)
     x0, x1, f0, f1 = xp.gather(1, i - 1), xp.gather(1, i), fp.gather(1, i - 1), fp.gather(1, i)
-    step = torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))
-    weight = ((xt - x0) / step).clamp(0, 1)
+    weight = ((xt - x0) / torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))).clamp(0, 1)
     return (f0 + weight * (f1 - f0)).T
 
 
 class SinusoidalEmbedding(nn.Module):
     def __init__(self, dim: int):
         super().__init__()
-        self.dim = dim
+        self.half = dim // 2
 
     def forward(self, k: torch.Tensor) -> torch.Tensor:
-        frequencies = torch.exp(-math.log(10000) * torch.arange(self.dim // 2, device=k.device) / (self.dim // 2 - 1))
-        angles = k.float()[:, None] * frequencies[None]
+        index = torch.arange(self.half, device=k.device)
+        angles = k.float()[:, None] * torch.exp(-math.log(10000) * index / (self.half - 1))[None]
         return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
-class ConvBlock(nn.Module):
+def conv_block(in_channels: int, out_channels: int) -> nn.Sequential:
     """Temporal convolution, GroupNorm, Mish (Diffuser's Conv1dBlock)."""
-
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5):
-        super().__init__()
-        self.conv = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
-        self.norm = nn.GroupNorm(8, out_channels)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.mish(self.norm(self.conv(x)))
+    conv = nn.Conv1d(in_channels, out_channels, 5, padding=2)
+    return nn.Sequential(OrderedDict(conv=conv, norm=nn.GroupNorm(8, out_channels), mish=nn.Mish()))
 
 
 class ResidualBlock(nn.Module):
-    """Two temporal convolutions with the condition embedding added between them (paper App. A)."""
+    """Two temporal convolutions, the condition's embedding added between them (paper App. A)."""
 
     def __init__(self, in_channels: int, out_channels: int, embed_dim: int):
         super().__init__()
-        self.block1 = ConvBlock(in_channels, out_channels)
-        self.block2 = ConvBlock(out_channels, out_channels)
+        self.block1, self.block2 = (
+            conv_block(in_channels, out_channels),
+            conv_block(out_channels, out_channels),
+        )
         self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, out_channels))
-        self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+        same = in_channels == out_channels
+        self.skip = nn.Identity() if same else nn.Conv1d(in_channels, out_channels, 1)
 
     def forward(self, x: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
-        h = self.block1(x) + self.embed(embedding)[:, :, None]
-        return self.block2(h) + self.skip(x)
+        return self.block2(self.block1(x) + self.embed(embedding)[:, :, None]) + self.skip(x)
 
 
 class TemporalUnet(nn.Module):
-    """Noise predictor eps_theta(x_k, k, g, a_t): temporal U-Net of Diffuser / Decision Diffuser (paper App. A).
+    """Noise predictor eps_theta(x_k, k, g, a_t): Decision Diffuser's temporal U-Net (paper App. A).
 
-    The diffusion step goes through a sinusoidal embedding and a 2-layer MLP, the RTG and the initial action
-    through 3-layer MLPs; the three embeddings are concatenated. The null condition of classifier-free
-    guidance zeroes the RTG embedding (as Decision Diffuser does); s_t and a_t are always given.
+    The step k goes through a sinusoidal embedding and a 2-layer MLP, the RTG g and the action a_t through
+    3-layer MLPs; the three embeddings are concatenated. Classifier-free guidance's null condition zeroes
+    the RTG's embedding (as Decision Diffuser does); s_t and a_t are always given.
     """
 
     def __init__(self, transition_dim: int, act_dim: int, dim: int, dim_mults: tuple[int, ...]):
         super().__init__()
-        self.step_mlp = nn.Sequential(
-            SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        self.rtg_mlp = nn.Sequential(
-            nn.Linear(1, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        self.action_mlp = nn.Sequential(
-            nn.Linear(act_dim, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        embed_dim = 3 * dim
-        channels = [transition_dim] + [dim * m for m in dim_mults]
-        levels = list(itertools.pairwise(channels))
+
+        def mlp(*first: nn.Module) -> nn.Sequential:  # then two more layers, to width dim
+            return nn.Sequential(
+                *first, nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+            )
+
+        self.step_mlp = mlp(SinusoidalEmbedding(dim))
+        self.rtg_mlp = mlp(nn.Linear(1, dim), nn.Mish())
+        self.action_mlp = mlp(nn.Linear(act_dim, dim), nn.Mish())
+        widths, e = [transition_dim] + [dim * m for m in dim_mults], 3 * dim  # e: embedding width
+        levels = list(itertools.pairwise(widths))
         self.downs = nn.ModuleList()
-        for i, (c_in, c_out) in enumerate(levels):
+        for i, (c_in, c_out) in enumerate(levels):  # the window halves at every level but the last
             last = i == len(levels) - 1
             resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
-            self.downs.append(
-                nn.ModuleList([ResidualBlock(c_in, c_out, embed_dim), ResidualBlock(c_out, c_out, embed_dim), resample])
-            )
-        self.mids = nn.ModuleList([ResidualBlock(channels[-1], channels[-1], embed_dim) for _ in range(2)])
+            blocks = [ResidualBlock(c_in, c_out, e), ResidualBlock(c_out, c_out, e), resample]
+            self.downs.append(nn.ModuleList(blocks))
+        self.mids = nn.ModuleList([ResidualBlock(widths[-1], widths[-1], e) for _ in range(2)])
         self.ups = nn.ModuleList()
-        for c_in, c_out in reversed(levels[1:]):
+        for c_in, c_out in reversed(levels[1:]):  # and doubles back, with the skip connections
             upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
-            self.ups.append(
-                nn.ModuleList(
-                    [ResidualBlock(2 * c_out, c_in, embed_dim), ResidualBlock(c_in, c_in, embed_dim), upsample]
-                )
-            )
-        self.final = nn.Sequential(ConvBlock(dim, dim), nn.Conv1d(dim, transition_dim, 1))
+            blocks = [ResidualBlock(2 * c_out, c_in, e), ResidualBlock(c_in, c_in, e), upsample]
+            self.ups.append(nn.ModuleList(blocks))
+        self.final = nn.Sequential(conv_block(dim, dim), nn.Conv1d(dim, transition_dim, 1))
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, rtg: torch.Tensor, action: torch.Tensor, use_rtg: torch.Tensor):
-        # x: (batch, T, transition_dim); k: (batch,); rtg: (batch, 1); action: (batch, act_dim); use_rtg: (batch, 1)
-        embedding = torch.cat([self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], dim=-1)
+    def forward(self, x, k, rtg, action, use_rtg):
+        # x (batch, T, transition_dim); k (batch,); rtg, use_rtg (batch, 1); action (batch, act_dim)
+        embedding = torch.cat(
+            [self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], -1
+        )
         h, skips = x.transpose(1, 2), []  # (batch, channels, T)
         for block1, block2, downsample in self.downs:
             h = block2(block1(h, embedding), embedding)
@@ -363,38 +358,37 @@ class TemporalUnet(nn.Module):
         for block in self.mids:
             h = block(h, embedding)
         for block1, block2, upsample in self.ups:
-            h = torch.cat([h, skips.pop()], dim=1)
-            h = upsample(block2(block1(h, embedding), embedding))
+            h = upsample(block2(block1(torch.cat([h, skips.pop()], 1), embedding), embedding))
         return self.final(h).transpose(1, 2)
 
 
 class DiffusionWorldModel(nn.Module):
-    """U-Net, noise schedule and data normalizers in one module (so `.to(device)` moves all).
+    """The U-Net, the noise schedule and the data's normalizers (so that `.to(device)` moves all).
 
-    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
-    a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; docs/decisions.md).
-    In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
-    d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
+    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}], a = a_t
+    at h = 0 and zero after (future actions are not modelled, paper App. A), d_{t+h} = 1 once the episode
+    has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping there). In the model's
+    space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1], d is -1 or 1.
+    The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
         super().__init__()
-        self.config = config
-        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
-        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.config, obs_dim, act_dim = config, config["obs_dim"], config["act_dim"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, config["sequence_length"]
         self.transition_dim = obs_dim + act_dim + 2
         self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
-        self.unet = TemporalUnet(self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
+        self.unet = TemporalUnet(
+            self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"])
+        )
         self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
-        # Entries given at sampling (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
-        known = torch.zeros(horizon, self.transition_dim, dtype=torch.bool)
-        known[0, : obs_dim + act_dim] = True
-        known[1:, obs_dim : obs_dim + act_dim] = True
+        # What sampling is given (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
+        known = torch.zeros(self.horizon, self.transition_dim, dtype=torch.bool)
+        known[0, : obs_dim + act_dim] = known[1:, obs_dim : obs_dim + act_dim] = True
         self.register_buffer("known", known)
-        num_quantiles = config["num_quantiles"]
-        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
-        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        levels = torch.linspace(-1, 1, config["num_quantiles"]).expand(obs_dim, -1).contiguous()
+        self.register_buffer("state_quantiles", torch.zeros_like(levels))
+        self.register_buffer("quantile_levels", levels)
         self.register_buffer("state_mean", torch.zeros(obs_dim))
         self.register_buffer("state_std", torch.ones(obs_dim))
         self.register_buffer("reward_range", torch.zeros(2))
@@ -402,65 +396,72 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_low", -torch.ones(self.transition_dim))
         self.register_buffer("x0_high", torch.ones(self.transition_dim))
 
-    # State CDF normalization (decision from SynthER) or standardization; reward min-max normalization.
     def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        """States to the model's space by their CDF (decision, from SynthER) or by mean and std."""
         if self.state_normalizer == "gaussian":
             return (states - self.state_mean) / self.state_std
-        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
-            states.shape
+        flat = interpolate(
+            states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels
         )
+        return flat.reshape(states.shape)
 
     def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
         if self.state_normalizer == "gaussian":
             return states * self.state_std + self.state_mean
-        return interpolate(states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles).reshape(
-            states.shape
+        flat = interpolate(
+            states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles
         )
+        return flat.reshape(states.shape)
 
     def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
         low, high = self.reward_range
         return (rewards + 1) / 2 * (high - low) + low
 
     def known_values(self, normalized_states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0, zeros
-        elsewhere (future actions are never shown). Training and sampling both inpaint these (mask: `known`)."""
-        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.transition_dim)
-        values[:, 0, : self.obs_dim] = normalized_states
-        values[:, 0, self.obs_dim : self.obs_dim + self.act_dim] = actions
+        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0,
+        zeros elsewhere (no future action is ever shown). Training and sampling both inpaint these."""
+        values = normalized_states.new_zeros(
+            len(normalized_states), self.horizon, self.transition_dim
+        )
+        values[:, 0, : self.obs_dim + self.act_dim] = torch.cat([normalized_states, actions], -1)
         return values
 
     def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
         return torch.where(self.known, known_values, x)
 
-    def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+    def estimate_x0(
+        self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor
+    ) -> torch.Tensor:
         """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
-        clip_denoised). Both readings are affine in the output, so guidance mixes outputs of either kind alike."""
-        x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt() if self.prediction == "epsilon" else output
-        return x0.clamp(self.x0_low, self.x0_high)
+        clip_denoised). Both readings are affine in the output: guidance mixes either kind alike."""
+        if self.prediction == "epsilon":
+            output = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
+        return output.clamp(self.x0_low, self.x0_high)
 
 
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
-    """Load the EMA DWM that train_dwm.py wrote, refusing one made for another dataset or other dimensions."""
-    if not path.exists():
-        sys.exit(
-            f"error: no DWM checkpoint at {path}; make it with `python train_dwm.py --env {dataset.name}` (same --output-dir)"
-        )
+    """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
+    hint = f"`python train_dwm.py --env {dataset.name}` (same --output-dir)"
+    require(path.exists(), f"no DWM checkpoint at {path}; make it with {hint}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
-    if "optimizer" in checkpoint:
-        sys.exit(f"error: {path} is the training state of --resume, not the DWM; pass the .pt beside it")
-    if config["dataset"] != dataset.name:
-        sys.exit(
-            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
-        )
-    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
-    if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(
-            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}; retrain it"
-        )
+        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it")
+    state = "optimizer" in checkpoint
+    require(
+        not state, f"{path} is the training state of --resume, not the DWM; pass the .pt beside it"
+    )
+    trained_on, name = config["dataset"], dataset.name
+    require(
+        trained_on == name,
+        f"{path} was trained on {trained_on!r}, not {name!r}; pass its --checkpoint",
+    )
+    dims = (config["obs_dim"], config["act_dim"])
+    data_dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    require(
+        dims == data_dims, f"{path} has (obs, act) sizes {dims}, the data {data_dims}; retrain it"
+    )
     model = DiffusionWorldModel(config).to(device)
     model.load_state_dict(checkpoint["model"])
     return model.eval().requires_grad_(False)
@@ -471,119 +472,119 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
 
 # --- copied block: dwm-sampler (keep identical in every script) ---
 class Futures(NamedTuple):
-    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}, dataset units
-    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}, dataset units
+    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}
+    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}
     terminals: torch.Tensor  # (batch, T) bool: the episode has terminated at or before step t+h
 
 
 def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
-    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
-
-    Returns the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1).
-    """
+    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol &
+    Dhariwal): the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1)."""
     steps = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
     return list(zip(steps, steps[1:] + [0]))
 
 
-def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
-    """Mean and std of q(x_{k-1} | x_k, x0) over one (strided) step (paper App. A, Eq. A.1; Ho et al. eq. 7)."""
+def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
+    """Mean and std of q(x_{k-1} | x_k, x0) over one strided step (paper Eq. A.1; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
-    mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k) / (1 - alpha_bar)
-    return mean, (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
+    mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
+    return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
 
 
 @torch.no_grad()
 def denoise(
-    model: DiffusionWorldModel,
-    known_values: torch.Tensor,
-    actions: torch.Tensor,
-    rtg: torch.Tensor,
-    guidance: float,
-    sampling_steps: int,
-    temperature: float,
+    model, known_values, actions, rtg, guidance, sampling_steps, temperature
 ) -> torch.Tensor:
-    """Guided reverse process with (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
+    """The guided reverse process, (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
 
     One network call per step gives the conditional and the null-RTG predictions, batched together.
     """
     batch = len(known_values)
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
-    use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
+    use_rtg = torch.cat([torch.ones(batch, 1), torch.zeros(batch, 1)]).to(x.device)
     for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
-        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]  # views: no copies
+        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]
         step = torch.full((2 * batch,), k, device=x.device)
         conditional, null = model.unet(x.repeat(2, 1, 1), step, rtg2, actions2, use_rtg).chunk(2)
-        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, weight omega
-        x0 = model.estimate_x0(x, output, alpha_bar)
-        mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
-        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
+        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, omega
+        mean, std = posterior(x, model.estimate_x0(x, output, alpha_bar), alpha_bar, alpha_bar_prev)
+        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # alpha < 1
     return x
 
 
 def sample_futures(
-    model: DiffusionWorldModel,
-    states: torch.Tensor,
-    actions: torch.Tensor,
-    rtg: torch.Tensor,
-    guidance: float,
-    sampling_steps: int = 3,
-    temperature: float = 0.5,
+    model, states, actions, rtg, guidance, sampling_steps=3, temperature=0.5
 ) -> Futures:
-    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
+    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and an RTG (paper Alg. 2).
 
-    states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
-    the RTG scale. Returns dataset units.
+    states (batch, obs_dim), actions (batch, act_dim) and the result in dataset units; rtg (batch,)
+    already divided by the RTG's scale.
     """
     known_values = model.known_values(model.normalize_states(states), actions)
     x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
     future_states = model.unnormalize_states(x[:, 1:, : model.obs_dim])
     terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
-    return Futures(torch.cat([states[:, None], future_states], 1), model.unnormalize_rewards(x[..., -2]), terminated)
+    rewards = model.unnormalize_rewards(x[..., -2])
+    return Futures(torch.cat([states[:, None], future_states], 1), rewards, terminated)
 
 
 # --- end copied block ---
 
 
 # --- copied block: run-utilities (keep identical in every script) ---
-def check_args(args, intervals: dict[str, str]) -> None:
-    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+def require(ok: bool, message: str) -> None:
+    """Stop with a one-line error: a bad input is never a traceback."""
+    if not ok:
+        sys.exit(f"error: {message}")
 
-    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
-    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
-    experiment flags that every script has are checked here too.
-    """
-    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives each
+    numeric flag's range ("[" includes the end, "(" excludes it); None takes its default later."""
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
-        if value is None:
-            continue
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        above = value > low or (interval[0] == "[" and value == low)
-        below = value < high or (interval[-1] == "]" and value == high)
-        if not (above and below and math.isfinite(value)):
-            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
-    if not args.exp_name or os.sep in args.exp_name:
-        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+        if value is not None:
+            low, high = (float(end) for end in interval[1:-1].split(","))
+            above = value > low or interval[0] == "[" and value == low
+            below = value < high or interval[-1] == "]" and value == high
+            flag = f"--{name.replace('_', '-')}"
+            require(
+                above and below and math.isfinite(value),
+                f"{flag} must be in {interval}, got {value}",
+            )
+    name = args.exp_name
+    require(
+        bool(name) and os.sep not in name,
+        f"--exp-name {name!r} must be a non-empty name without {os.sep!r}",
+    )
     for flag in ("output_dir", "data_dir"):
         folder = Path(getattr(args, flag)).expanduser().absolute()
         existing = next(path for path in (folder, *folder.parents) if path.exists())
-        if not existing.is_dir() or not os.access(existing, os.W_OK):
-            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
-    if args.track and not args.wandb_project_name:
-        sys.exit("error: --wandb-project-name must not be empty with --track")
+        writable = existing.is_dir() and os.access(existing, os.W_OK)
+        require(
+            writable, f"--{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}"
+        )
+    if args.track:
+        installed = importlib.util.find_spec("wandb") is not None
+        require(
+            installed, "--track logs to Weights & Biases, which is not installed: pip install wandb"
+        )
+        require(
+            bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
+        )
 
 
 def resolve_device(choice: str) -> torch.device:
-    if choice == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    cuda = torch.cuda.is_available()
+    require(
+        choice != "cuda" or cuda, "--device cuda but no CUDA device is available; use cpu or auto"
+    )
+    return torch.device("cuda" if choice == "cuda" or choice == "auto" and cuda else "cpu")
 
 
 def save_atomically(payload: dict, path: Path) -> None:
-    """Write to a temporary file beside `path`, then rename it: an interrupted run never leaves half a file.
-
+    """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
     A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -631,11 +632,16 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         terminal = bool(dataset.terminals[end - 1])
         pad = horizon - 1 if terminal else 0
         states = np.concatenate(
-            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+            [
+                dataset.observations[begin:end],
+                np.repeat(dataset.next_observations[end - 1 : end], pad, 0),
+            ]
         )
         rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
         terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
-        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        actions = np.concatenate(
+            [dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)]
+        )
         rtg = np.zeros(length + pad, np.float64)
         running = 0.0
         for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
@@ -671,8 +677,15 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 # DWM it is compared with have the same network (the paper gives DD no other).
 PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
 # The evaluation RTG by default, as the DWM scripts take it: the middle of the paper's searched range (App. D).
-DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
-INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT = 1024, 0.1  # paper App. D: 3-layer MLP, 1024 ReLU units, 0.1
+DEFAULT_RTG = {
+    "hopper": (0.7, 0.8),
+    "walker2d": (0.7, 0.9),
+    "halfcheetah": (0.5, 0.7),
+}  # (others, medium-expert)
+INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT = (
+    1024,
+    0.1,
+)  # paper App. D: 3-layer MLP, 1024 ReLU units, 0.1
 
 
 class DecisionDiffuser(nn.Module):
@@ -697,10 +710,14 @@ class DecisionDiffuser(nn.Module):
         self.register_buffer("known", known)
         num_quantiles = config["num_quantiles"]
         self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
-        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        self.register_buffer(
+            "quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous()
+        )
         self.register_buffer("state_mean", torch.zeros(obs_dim))
         self.register_buffer("state_std", torch.ones(obs_dim))
-        self.register_buffer("x0_low", -torch.ones(obs_dim))  # x0 estimates are clipped to the data's range
+        self.register_buffer(
+            "x0_low", -torch.ones(obs_dim)
+        )  # x0 estimates are clipped to the data's range
         self.register_buffer("x0_high", torch.ones(obs_dim))
         hidden = INVERSE_DYNAMICS_UNITS
         self.inverse_dynamics = nn.Sequential(  # a_t = f(s_t, s_{t+1}), both in the model's space
@@ -721,16 +738,29 @@ class DecisionDiffuser(nn.Module):
     def regression_target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         return noise if self.prediction == "epsilon" else x0
 
-    def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+    def estimate_x0(
+        self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor
+    ) -> torch.Tensor:
         """x0 from the U-Net's output, clipped to the training states' range (Decision Diffuser's clip_denoised)."""
-        x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt() if self.prediction == "epsilon" else output
+        x0 = (
+            (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
+            if self.prediction == "epsilon"
+            else output
+        )
         return x0.clamp(self.x0_low, self.x0_high)
 
     def null_action(self, batch: int) -> torch.Tensor:
         """The U-Net's action input: one constant zero per plan (DD is not conditioned on an action)."""
         return self.alpha_bar.new_zeros(batch, 1)
 
-    def act(self, states: torch.Tensor, rtg: float, guidance: float, sampling_steps: int, temperature: float):
+    def act(
+        self,
+        states: torch.Tensor,
+        rtg: float,
+        guidance: float,
+        sampling_steps: int,
+        temperature: float,
+    ):
         """Plan s_t..s_{t+T-1} from s_t (dataset units, (batch, obs_dim)) and return a_t = f(s_t, s_hat_{t+1})."""
         normalized = self.normalize_states(states)
         rtg_batch = torch.full((len(states),), rtg, device=states.device)
@@ -755,19 +785,27 @@ def fit_normalizers(model: DecisionDiffuser, windows: Windows) -> torch.Tensor:
     return rows
 
 
-def diffusion_loss(model: DecisionDiffuser, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float) -> torch.Tensor:
+def diffusion_loss(
+    model: DecisionDiffuser, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float
+) -> torch.Tensor:
     """Denoising loss on state sequences with classifier-free guidance, s_t inpainted as sampling does (App. A)."""
     batch = len(x0)
     k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
     alpha_bar = model.alpha_bar[k][:, None, None]
     noise = torch.randn_like(x0)
-    x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, model.known_values(x0[:, 0]))
-    use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p_uncond)
+    x_k = model.inpaint(
+        alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, model.known_values(x0[:, 0])
+    )
+    use_rtg = (
+        torch.rand(batch, 1, device=x0.device) >= p_uncond
+    ).float()  # b ~ Bernoulli(p_uncond)
     output = model.unet(x_k, k, rtg[:, None], model.null_action(batch), use_rtg)
     return ((output - model.regression_target(x0, noise)) ** 2)[:, ~model.known].mean()
 
 
-def inverse_dynamics_loss(model: DecisionDiffuser, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+def inverse_dynamics_loss(
+    model: DecisionDiffuser, states: torch.Tensor, actions: torch.Tensor
+) -> torch.Tensor:
     """MSE of a_t = f(s_t, s_{t+1}) on the first pair of each window, the pair DD asks it about when acting.
 
     states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at a real step,
@@ -788,11 +826,15 @@ class Planner(nn.Module):
     def __init__(self, model: DecisionDiffuser, rtg: float, args: Args):
         super().__init__()
         self.model, self.rtg, self.args = model, rtg, args
-        self.seconds: list[float] = []  # one entry per action (one plan for the whole batch of observations)
+        self.seconds: list[
+            float
+        ] = []  # one entry per action (one plan for the whole batch of observations)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         start = time.perf_counter()
-        actions = self.model.act(obs, self.rtg, self.args.guidance, self.args.sampling_steps, self.args.temperature)
+        actions = self.model.act(
+            obs, self.rtg, self.args.guidance, self.args.sampling_steps, self.args.temperature
+        )
         if actions.is_cuda:
             torch.cuda.synchronize()
         self.seconds.append(time.perf_counter() - start)
@@ -808,8 +850,8 @@ def load_policy(path: Path, device: torch.device) -> tuple[DecisionDiffuser, dic
 
 
 # --- copied block: evaluation (keep identical in every script) ---
-def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
-    """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
+def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
+    """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
 
     Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
     does after that no longer counts.
@@ -819,8 +861,8 @@ def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean
     returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
     while not done.all():
         with torch.no_grad():
-            obs_tensor = (torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device) - obs_mean) / obs_std
-            actions = actor(obs_tensor).cpu().numpy()
+            obs_tensor = torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device)
+            actions = actor((obs_tensor - obs_mean) / obs_std).cpu().numpy()
         obs, rewards, terminations, truncations, _ = envs.step(actions)
         returns += np.where(done, 0.0, rewards)
         done |= terminations | truncations
@@ -831,14 +873,19 @@ def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean
 # --- end copied block ---
 
 
-def evaluate_planner(planner: Planner, eval_env: str, episodes: int, seed: int) -> tuple[np.ndarray, list, list]:
+def evaluate_planner(
+    planner: Planner, eval_env: str, episodes: int, seed: int
+) -> tuple[np.ndarray, list, list]:
     """Returns, inference seconds per episode and per action, one episode at a time (as an agent acts).
 
     Episode i is `evaluate`'s episode i (reset with seed + i); alone, each plan is one sample, as in the paper's
     inference-time measurement, rather than one batched over the evaluation's episodes.
     """
     device = planner.model.alpha_bar.device
-    zero, one = torch.zeros(planner.model.obs_dim, device=device), torch.ones(planner.model.obs_dim, device=device)
+    zero, one = (
+        torch.zeros(planner.model.obs_dim, device=device),
+        torch.ones(planner.model.obs_dim, device=device),
+    )
     returns, per_episode, per_action = [], [], []
     for episode in range(episodes):
         planner.seconds = []
@@ -851,9 +898,13 @@ def evaluate_planner(planner: Planner, eval_env: str, episodes: int, seed: int) 
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args, ARG_INTERVALS)
-    resolutions = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often, then doubles it
+    resolutions = 2 ** (
+        len(PRESETS[args.preset][1]) - 1
+    )  # the U-Net halves the window this often, then doubles it
     if args.sequence_length % resolutions:
-        sys.exit(f"error: --sequence-length must be a multiple of {resolutions} for the {args.preset} U-Net")
+        sys.exit(
+            f"error: --sequence-length must be a multiple of {resolutions} for the {args.preset} U-Net"
+        )
     if args.sampling_steps > args.diffusion_steps:
         sys.exit(f"error: --sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
     device = resolve_device(args.device)
@@ -862,7 +913,11 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    rtg = (
+        args.rtg
+        if args.rtg is not None
+        else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    )
     windows = build_windows(dataset, args.sequence_length, args.gamma)
     if len(windows.starts) == 0:
         sys.exit(
@@ -879,7 +934,9 @@ if __name__ == "__main__":
     }  # fmt: skip
     model = DecisionDiffuser(config).to(device)
     state_rows = fit_normalizers(model, windows)
-    ema = copy.deepcopy(model).requires_grad_(False).eval()  # eval: no dropout in the plans of evaluations
+    ema = (
+        copy.deepcopy(model).requires_grad_(False).eval()
+    )  # eval: no dropout in the plans of evaluations
     optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
     action_rows = torch.as_tensor(windows.actions, device=device)
     rtg_rows = torch.as_tensor(windows.rtg, device=device)
@@ -892,10 +949,13 @@ if __name__ == "__main__":
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
+        wandb.init(
+            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
+        )
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
     num_parameters = sum(p.numel() for p in model.unet.parameters()) / 1e6
     print(f"DD on {dataset.name}: {len(starts)} windows of T = {args.sequence_length}, {num_parameters:.2f}M U-Net "
@@ -905,7 +965,9 @@ if __name__ == "__main__":
     loss_sums, loss_count = torch.zeros(2, device=device), 0
     for iteration in range(1, args.num_iterations + 1):
         # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
-        rows = starts[torch.randint(len(starts), (args.batch_size,), device=device)][:, None] + offsets
+        rows = (
+            starts[torch.randint(len(starts), (args.batch_size,), device=device)][:, None] + offsets
+        )
         states = state_rows[rows]  # (batch, T, obs_dim)
         # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (classifier-free guidance)
         state_loss = diffusion_loss(model, states, rtg_rows[rows[:, 0]], args.p_uncond)
@@ -927,12 +989,18 @@ if __name__ == "__main__":
             diffusion, inverse = (loss_sums / loss_count).tolist()
             for name, number in (("diffusion", diffusion), ("inverse dynamics", inverse)):
                 if not math.isfinite(number):
-                    sys.exit(f"error: the {name} loss is {number} at iteration {iteration}; lower --learning-rate")
+                    sys.exit(
+                        f"error: the {name} loss is {number} at iteration {iteration}; lower --learning-rate"
+                    )
             speed = iteration / (train_time + time.time() - tick)
             writer.add_scalar("losses/diffusion", diffusion, iteration)
             writer.add_scalar("losses/inverse_dynamics", inverse, iteration)
             writer.add_scalar("charts/iterations_per_second", speed, iteration)
-            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            score = (
+                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
+                if evaluations
+                else ""
+            )
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | diffusion {diffusion:.4f} "
                   f"| inverse dynamics {inverse:.4f}{score} | eta {(args.num_iterations - iteration) / speed / 60:.0f} min")  # fmt: skip
             loss_sums.zero_()
@@ -960,7 +1028,12 @@ if __name__ == "__main__":
                   f"{scores.mean():.1f} (D4RL 0-100); inference {np.mean(per_episode):.2f} s per episode, "
                   f"{1000 * np.mean(per_action):.1f} ms per action")  # fmt: skip
             # the model and results.json after every evaluation, so that an interrupted run keeps them
-            policy = {"config": config, "model": ema.state_dict(), "rtg": rtg, "iteration": iteration}
+            policy = {
+                "config": config,
+                "model": ema.state_dict(),
+                "rtg": rtg,
+                "iteration": iteration,
+            }
             save_atomically(policy, run_dir / "policy.pt")
             results = {
                 "algorithm": "DD",
@@ -973,10 +1046,16 @@ if __name__ == "__main__":
                 "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
                 "iterations_per_second": iteration / train_time,
                 "wall_time_s": time.time() - start_time,
-                **{key: value for key, value in evaluations[-1].items() if key.startswith("inference_")},
+                **{
+                    key: value
+                    for key, value in evaluations[-1].items()
+                    if key.startswith("inference_")
+                },
             }
             save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()
-    print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")
+    print(
+        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
+    )

@@ -26,6 +26,7 @@ import tempfile
 import time
 import urllib.error
 import urllib.request
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -135,7 +136,11 @@ ARG_INTERVALS = {
 # ALGO LOGIC: DWM-TD3BC (paper App. C.1) starts here; the copied blocks after it are infrastructure.
 
 # The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
-DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}  # (others, medium-expert)
+DEFAULT_RTG = {
+    "hopper": (0.7, 0.8),
+    "walker2d": (0.7, 0.9),
+    "halfcheetah": (0.5, 0.7),
+}  # (others, medium-expert)
 
 
 class Transitions(NamedTuple):
@@ -151,7 +156,11 @@ class Transitions(NamedTuple):
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
     """Three linear layers, 256 ReLU units (the original TD3+BC networks, paper App. D)."""
     return nn.Sequential(
-        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+        nn.Linear(in_dim, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, out_dim),
     )
 
 
@@ -210,129 +219,131 @@ def imagined_rollout(
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
-TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
-}
-D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+# Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
+# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG's scale (paper App. A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
+               "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "dims": (17, 6), "random": 1.629008, "expert": 4592.3,
+                 "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "dims": (17, 6), "random": -280.178953,
+                    "expert": 12135.0, "rtg_scale": 1200.0},
+}  # fmt: skip
 
 
 class Dataset(NamedTuple):
     name: str  # D4RL name, or the file's stem for --dataset-path
-    task: str  # hopper, walker2d or halfcheetah
+    task: str  # a key of TASKS
     eval_env: str
     observations: np.ndarray  # (N, obs_dim) float32
     actions: np.ndarray  # (N, act_dim) float32
     rewards: np.ndarray  # (N,) float32
     next_observations: np.ndarray  # (N, obs_dim) float32
-    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
-    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+    terminals: np.ndarray  # (N,) bool: the transition ends the episode in a true terminal state
+    episode_ends: np.ndarray  # (episodes,) one past each episode's last transition
 
 
-def download_d4rl(name: str, path: Path) -> None:
-    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
-    url = D4RL_URL.format(file=path.name)
+def download_d4rl(path: Path) -> None:
+    """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
+    url, part = D4RL_URL.format(path.name), path.with_suffix(".part")
     path.parent.mkdir(parents=True, exist_ok=True)
-    print(f"downloading {url} to {path}")
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
     try:
-        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
-            total, done = int(response.headers.get("Content-Length", 0)), 0
-            while chunk := response.read(1 << 20):
-                out.write(chunk)
-                done += len(chunk)
-                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
-        print()
-        os.replace(tmp, path)
-    except (urllib.error.URLError, OSError) as error:
-        Path(tmp).unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+        urllib.request.urlretrieve(
+            url,
+            part,
+            lambda blocks, size, total: print(
+                f"\rdownloading {url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB",
+                end="",
+            ),
+        )
+        os.replace(part, path)
+    except OSError as error:  # urllib's URLError is an OSError
+        part.unlink(missing_ok=True)
+        sys.exit(
+            f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path"
+        )
+    print()  # fmt: skip
 
 
-def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
-    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+def load_dataset(
+    env: str, dataset_path: str | None, data_dir: str, eval_env: str | None
+) -> Dataset:
+    """Read a D4RL-format HDF5 file (downloaded when missing); every problem is a one-line error."""
+    names = [f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS]
     if dataset_path is None:
-        if env not in D4RL_NAMES:
-            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
-        name, task = env, env.split("-")[0]
-        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        require(
+            env in names,
+            f"unknown dataset {env!r}; choose one of {', '.join(names)} or pass --dataset-path",
+        )
+        path = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
         if not path.exists():
-            download_d4rl(env, path)
-    else:
-        name, path = Path(dataset_path).stem, Path(dataset_path)
-        if not path.exists():
-            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
-        task = env.split("-")[0]
+            download_d4rl(path)
+    path = Path(dataset_path or path)
+    require(path.exists(), f"no dataset file at {path}; check --dataset-path")
+    name, task = (env if dataset_path is None else path.stem), env.split("-")[0]
     if eval_env is not None:
-        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
-        if not task:
-            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
-    if task not in TASKS:
-        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
-    eval_env = eval_env or TASKS[task]["eval_env"]
+        task = next((task for task in TASKS if eval_env.lower().startswith(task)), "")
+        known = ", ".join(spec["eval_env"] for spec in TASKS.values())
+        require(task in TASKS, f"--eval-env {eval_env} is not one of {known}")
+    require(
+        task in TASKS, f"cannot tell the task of {env!r}; name it with --eval-env, e.g. Hopper-v4"
+    )
     try:
         with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
-            if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
-            arrays = {key: file[key][()] for key in D4RL_KEYS}
+            arrays = {
+                key: file[key][()] for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)
+            }
     except OSError as error:
-        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
-    for key, array in arrays.items():
-        if array.dtype.kind not in "biuf":
-            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
-        rank = 2 if key in ("observations", "actions", "next_observations") else 1
-        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
-            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
-            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        sys.exit(
+            f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path"
+        )
+    for key in D4RL_KEYS:
+        require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
+        array, rank = (
+            arrays[key],
+            2 if key in ("observations", "actions", "next_observations") else 1,
+        )
+        require(
+            array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} values, not numbers"
+        )
+        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
+        shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
+        require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
         arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
-    if n == 0:
-        sys.exit(f"error: {path} holds no transitions")
+    require(n > 0, f"{path} holds no transitions")
     for key, array in arrays.items():
-        if len(array) != n:
-            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
-        if array.dtype.kind == "f" and not np.isfinite(array).all():
-            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+        require(len(array) == n, f"{path}: {key} has {len(array)} rows but observations has {n}")
+        finite = array.dtype.kind != "f" or np.isfinite(array).all()
+        require(finite, f"{path}: {key} holds NaN or inf values; the file is corrupt")
     for key in ("terminals", "timeouts"):
-        if not np.isin(arrays[key], (0, 1)).all():
-            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
-    if arrays["observations"].shape != arrays["next_observations"].shape:
-        sys.exit(f"error: {path}: next_observations and observations have different shapes")
-    probe = gym.make(eval_env)
-    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
-    probe.close()
-    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
-    if env_dims != data_dims:
-        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
-    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
-    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
-    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
-    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
-    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
-    return Dataset(
-        name=name,
-        task=task,
-        eval_env=eval_env,
-        observations=arrays["observations"].astype(np.float32),
-        actions=arrays["actions"].astype(np.float32),
-        rewards=arrays["rewards"].astype(np.float32),
-        next_observations=arrays["next_observations"].astype(np.float32),
-        terminals=arrays["terminals"].astype(bool),
-        episode_ends=ends,
+        flags = np.isin(arrays[key], (0, 1)).all()
+        require(flags, f"{path}: {key} holds values other than 0 and 1; it must flag episode ends")
+    obs, next_obs = arrays["observations"], arrays["next_observations"]
+    require(
+        obs.shape == next_obs.shape,
+        f"{path}: next_observations and observations have different shapes",
     )
+    eval_env, dims = eval_env or TASKS[task]["eval_env"], (obs.shape[1], arrays["actions"].shape[1])
+    env_dims = TASKS[task]["dims"]
+    require(dims == env_dims, f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
+    # them), and where a row does not continue the one before (a seam, such as the join of
+    # medium-expert's two parts; the original IQL code splits there too).
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6) + 1
+    ends = np.union1d(np.union1d(flagged, seams), [n])
+    columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
+    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends)
 
 
 def normalized_score(task: str, episode_return: float) -> float:
-    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
-    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+    """D4RL's normalized score, 0 random to 100 expert (the paper's tables divide it by 100)."""
+    spec = TASKS[task]
+    return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
@@ -344,7 +355,7 @@ def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
 
 # --- copied block: dwm-network (keep identical in every script) ---
 def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
-    """alpha_bar_k for k = 0..K of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas clipped at 0.999."""
+    """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas <= 0.999."""
     k = torch.arange(diffusion_steps + 1, dtype=torch.float64)
     f = torch.cos((k / diffusion_steps + s) / (1 + s) * math.pi / 2) ** 2
     betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
@@ -352,96 +363,88 @@ def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
 
 
 def interpolate(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
-    """Piecewise-linear interpolation per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
+    """Piecewise-linear map per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
     xt = x.T.contiguous()  # (D, N)
     i = torch.searchsorted(xp, xt).clamp(1, xp.shape[1] - 1)
     x0, x1, f0, f1 = xp.gather(1, i - 1), xp.gather(1, i), fp.gather(1, i - 1), fp.gather(1, i)
-    step = torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))
-    weight = ((xt - x0) / step).clamp(0, 1)
+    weight = ((xt - x0) / torch.where(x1 > x0, x1 - x0, torch.ones_like(x0))).clamp(0, 1)
     return (f0 + weight * (f1 - f0)).T
 
 
 class SinusoidalEmbedding(nn.Module):
     def __init__(self, dim: int):
         super().__init__()
-        self.dim = dim
+        self.half = dim // 2
 
     def forward(self, k: torch.Tensor) -> torch.Tensor:
-        frequencies = torch.exp(-math.log(10000) * torch.arange(self.dim // 2, device=k.device) / (self.dim // 2 - 1))
-        angles = k.float()[:, None] * frequencies[None]
+        index = torch.arange(self.half, device=k.device)
+        angles = k.float()[:, None] * torch.exp(-math.log(10000) * index / (self.half - 1))[None]
         return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
-class ConvBlock(nn.Module):
+def conv_block(in_channels: int, out_channels: int) -> nn.Sequential:
     """Temporal convolution, GroupNorm, Mish (Diffuser's Conv1dBlock)."""
-
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5):
-        super().__init__()
-        self.conv = nn.Conv1d(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
-        self.norm = nn.GroupNorm(8, out_channels)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.mish(self.norm(self.conv(x)))
+    conv = nn.Conv1d(in_channels, out_channels, 5, padding=2)
+    return nn.Sequential(OrderedDict(conv=conv, norm=nn.GroupNorm(8, out_channels), mish=nn.Mish()))
 
 
 class ResidualBlock(nn.Module):
-    """Two temporal convolutions with the condition embedding added between them (paper App. A)."""
+    """Two temporal convolutions, the condition's embedding added between them (paper App. A)."""
 
     def __init__(self, in_channels: int, out_channels: int, embed_dim: int):
         super().__init__()
-        self.block1 = ConvBlock(in_channels, out_channels)
-        self.block2 = ConvBlock(out_channels, out_channels)
+        self.block1, self.block2 = (
+            conv_block(in_channels, out_channels),
+            conv_block(out_channels, out_channels),
+        )
         self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, out_channels))
-        self.skip = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+        same = in_channels == out_channels
+        self.skip = nn.Identity() if same else nn.Conv1d(in_channels, out_channels, 1)
 
     def forward(self, x: torch.Tensor, embedding: torch.Tensor) -> torch.Tensor:
-        h = self.block1(x) + self.embed(embedding)[:, :, None]
-        return self.block2(h) + self.skip(x)
+        return self.block2(self.block1(x) + self.embed(embedding)[:, :, None]) + self.skip(x)
 
 
 class TemporalUnet(nn.Module):
-    """Noise predictor eps_theta(x_k, k, g, a_t): temporal U-Net of Diffuser / Decision Diffuser (paper App. A).
+    """Noise predictor eps_theta(x_k, k, g, a_t): Decision Diffuser's temporal U-Net (paper App. A).
 
-    The diffusion step goes through a sinusoidal embedding and a 2-layer MLP, the RTG and the initial action
-    through 3-layer MLPs; the three embeddings are concatenated. The null condition of classifier-free
-    guidance zeroes the RTG embedding (as Decision Diffuser does); s_t and a_t are always given.
+    The step k goes through a sinusoidal embedding and a 2-layer MLP, the RTG g and the action a_t through
+    3-layer MLPs; the three embeddings are concatenated. Classifier-free guidance's null condition zeroes
+    the RTG's embedding (as Decision Diffuser does); s_t and a_t are always given.
     """
 
     def __init__(self, transition_dim: int, act_dim: int, dim: int, dim_mults: tuple[int, ...]):
         super().__init__()
-        self.step_mlp = nn.Sequential(
-            SinusoidalEmbedding(dim), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        self.rtg_mlp = nn.Sequential(
-            nn.Linear(1, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        self.action_mlp = nn.Sequential(
-            nn.Linear(act_dim, dim), nn.Mish(), nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-        )
-        embed_dim = 3 * dim
-        channels = [transition_dim] + [dim * m for m in dim_mults]
-        levels = list(itertools.pairwise(channels))
+
+        def mlp(*first: nn.Module) -> nn.Sequential:  # then two more layers, to width dim
+            return nn.Sequential(
+                *first, nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
+            )
+
+        self.step_mlp = mlp(SinusoidalEmbedding(dim))
+        self.rtg_mlp = mlp(nn.Linear(1, dim), nn.Mish())
+        self.action_mlp = mlp(nn.Linear(act_dim, dim), nn.Mish())
+        widths, e = [transition_dim] + [dim * m for m in dim_mults], 3 * dim  # e: embedding width
+        levels = list(itertools.pairwise(widths))
         self.downs = nn.ModuleList()
-        for i, (c_in, c_out) in enumerate(levels):
+        for i, (c_in, c_out) in enumerate(levels):  # the window halves at every level but the last
             last = i == len(levels) - 1
             resample = nn.Identity() if last else nn.Conv1d(c_out, c_out, 3, stride=2, padding=1)
-            self.downs.append(
-                nn.ModuleList([ResidualBlock(c_in, c_out, embed_dim), ResidualBlock(c_out, c_out, embed_dim), resample])
-            )
-        self.mids = nn.ModuleList([ResidualBlock(channels[-1], channels[-1], embed_dim) for _ in range(2)])
+            blocks = [ResidualBlock(c_in, c_out, e), ResidualBlock(c_out, c_out, e), resample]
+            self.downs.append(nn.ModuleList(blocks))
+        self.mids = nn.ModuleList([ResidualBlock(widths[-1], widths[-1], e) for _ in range(2)])
         self.ups = nn.ModuleList()
-        for c_in, c_out in reversed(levels[1:]):
+        for c_in, c_out in reversed(levels[1:]):  # and doubles back, with the skip connections
             upsample = nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1)
-            self.ups.append(
-                nn.ModuleList(
-                    [ResidualBlock(2 * c_out, c_in, embed_dim), ResidualBlock(c_in, c_in, embed_dim), upsample]
-                )
-            )
-        self.final = nn.Sequential(ConvBlock(dim, dim), nn.Conv1d(dim, transition_dim, 1))
+            blocks = [ResidualBlock(2 * c_out, c_in, e), ResidualBlock(c_in, c_in, e), upsample]
+            self.ups.append(nn.ModuleList(blocks))
+        self.final = nn.Sequential(conv_block(dim, dim), nn.Conv1d(dim, transition_dim, 1))
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, rtg: torch.Tensor, action: torch.Tensor, use_rtg: torch.Tensor):
-        # x: (batch, T, transition_dim); k: (batch,); rtg: (batch, 1); action: (batch, act_dim); use_rtg: (batch, 1)
-        embedding = torch.cat([self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], dim=-1)
+    def forward(self, x, k, rtg, action, use_rtg):
+        # x (batch, T, transition_dim); k (batch,); rtg, use_rtg (batch, 1); action (batch, act_dim)
+        embedding = torch.cat(
+            [self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], -1
+        )
         h, skips = x.transpose(1, 2), []  # (batch, channels, T)
         for block1, block2, downsample in self.downs:
             h = block2(block1(h, embedding), embedding)
@@ -450,38 +453,37 @@ class TemporalUnet(nn.Module):
         for block in self.mids:
             h = block(h, embedding)
         for block1, block2, upsample in self.ups:
-            h = torch.cat([h, skips.pop()], dim=1)
-            h = upsample(block2(block1(h, embedding), embedding))
+            h = upsample(block2(block1(torch.cat([h, skips.pop()], 1), embedding), embedding))
         return self.final(h).transpose(1, 2)
 
 
 class DiffusionWorldModel(nn.Module):
-    """U-Net, noise schedule and data normalizers in one module (so `.to(device)` moves all).
+    """The U-Net, the noise schedule and the data's normalizers (so that `.to(device)` moves all).
 
-    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}] where a is
-    a_t at h = 0 and zero after (future actions are not modelled, paper App. A), and d_{t+h} = 1 once the
-    episode has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping; docs/decisions.md).
-    In the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1],
-    d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
+    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}], a = a_t
+    at h = 0 and zero after (future actions are not modelled, paper App. A), d_{t+h} = 1 once the episode
+    has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping there). In the model's
+    space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1], d is -1 or 1.
+    The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
         super().__init__()
-        self.config = config
-        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
-        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.config, obs_dim, act_dim = config, config["obs_dim"], config["act_dim"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, config["sequence_length"]
         self.transition_dim = obs_dim + act_dim + 2
         self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
-        self.unet = TemporalUnet(self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
+        self.unet = TemporalUnet(
+            self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"])
+        )
         self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
-        # Entries given at sampling (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
-        known = torch.zeros(horizon, self.transition_dim, dtype=torch.bool)
-        known[0, : obs_dim + act_dim] = True
-        known[1:, obs_dim : obs_dim + act_dim] = True
+        # What sampling is given (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
+        known = torch.zeros(self.horizon, self.transition_dim, dtype=torch.bool)
+        known[0, : obs_dim + act_dim] = known[1:, obs_dim : obs_dim + act_dim] = True
         self.register_buffer("known", known)
-        num_quantiles = config["num_quantiles"]
-        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
-        self.register_buffer("quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous())
+        levels = torch.linspace(-1, 1, config["num_quantiles"]).expand(obs_dim, -1).contiguous()
+        self.register_buffer("state_quantiles", torch.zeros_like(levels))
+        self.register_buffer("quantile_levels", levels)
         self.register_buffer("state_mean", torch.zeros(obs_dim))
         self.register_buffer("state_std", torch.ones(obs_dim))
         self.register_buffer("reward_range", torch.zeros(2))
@@ -489,65 +491,72 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_low", -torch.ones(self.transition_dim))
         self.register_buffer("x0_high", torch.ones(self.transition_dim))
 
-    # State CDF normalization (decision from SynthER) or standardization; reward min-max normalization.
     def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        """States to the model's space by their CDF (decision, from SynthER) or by mean and std."""
         if self.state_normalizer == "gaussian":
             return (states - self.state_mean) / self.state_std
-        return interpolate(states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels).reshape(
-            states.shape
+        flat = interpolate(
+            states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels
         )
+        return flat.reshape(states.shape)
 
     def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
         if self.state_normalizer == "gaussian":
             return states * self.state_std + self.state_mean
-        return interpolate(states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles).reshape(
-            states.shape
+        flat = interpolate(
+            states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles
         )
+        return flat.reshape(states.shape)
 
     def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
         low, high = self.reward_range
         return (rewards + 1) / 2 * (high - low) + low
 
     def known_values(self, normalized_states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0, zeros
-        elsewhere (future actions are never shown). Training and sampling both inpaint these (mask: `known`)."""
-        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.transition_dim)
-        values[:, 0, : self.obs_dim] = normalized_states
-        values[:, 0, self.obs_dim : self.obs_dim + self.act_dim] = actions
+        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0,
+        zeros elsewhere (no future action is ever shown). Training and sampling both inpaint these."""
+        values = normalized_states.new_zeros(
+            len(normalized_states), self.horizon, self.transition_dim
+        )
+        values[:, 0, : self.obs_dim + self.act_dim] = torch.cat([normalized_states, actions], -1)
         return values
 
     def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
         return torch.where(self.known, known_values, x)
 
-    def estimate_x0(self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+    def estimate_x0(
+        self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor
+    ) -> torch.Tensor:
         """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
-        clip_denoised). Both readings are affine in the output, so guidance mixes outputs of either kind alike."""
-        x0 = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt() if self.prediction == "epsilon" else output
-        return x0.clamp(self.x0_low, self.x0_high)
+        clip_denoised). Both readings are affine in the output: guidance mixes either kind alike."""
+        if self.prediction == "epsilon":
+            output = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
+        return output.clamp(self.x0_low, self.x0_high)
 
 
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
-    """Load the EMA DWM that train_dwm.py wrote, refusing one made for another dataset or other dimensions."""
-    if not path.exists():
-        sys.exit(
-            f"error: no DWM checkpoint at {path}; make it with `python train_dwm.py --env {dataset.name}` (same --output-dir)"
-        )
+    """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
+    hint = f"`python train_dwm.py --env {dataset.name}` (same --output-dir)"
+    require(path.exists(), f"no DWM checkpoint at {path}; make it with {hint}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it with train_dwm.py")
-    if "optimizer" in checkpoint:
-        sys.exit(f"error: {path} is the training state of --resume, not the DWM; pass the .pt beside it")
-    if config["dataset"] != dataset.name:
-        sys.exit(
-            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass the matching --checkpoint"
-        )
-    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
-    if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(
-            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}; retrain it"
-        )
+        sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it")
+    state = "optimizer" in checkpoint
+    require(
+        not state, f"{path} is the training state of --resume, not the DWM; pass the .pt beside it"
+    )
+    trained_on, name = config["dataset"], dataset.name
+    require(
+        trained_on == name,
+        f"{path} was trained on {trained_on!r}, not {name!r}; pass its --checkpoint",
+    )
+    dims = (config["obs_dim"], config["act_dim"])
+    data_dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    require(
+        dims == data_dims, f"{path} has (obs, act) sizes {dims}, the data {data_dims}; retrain it"
+    )
     model = DiffusionWorldModel(config).to(device)
     model.load_state_dict(checkpoint["model"])
     return model.eval().requires_grad_(False)
@@ -558,119 +567,119 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
 
 # --- copied block: dwm-sampler (keep identical in every script) ---
 class Futures(NamedTuple):
-    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}, dataset units
-    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}, dataset units
+    states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}
+    rewards: torch.Tensor  # (batch, T): r_hat_t, ..., r_hat_{t+T-1}
     terminals: torch.Tensor  # (batch, T) bool: the episode has terminated at or before step t+h
 
 
 def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int, int]]:
-    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol & Dhariwal).
-
-    Returns the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1).
-    """
+    """N of the K steps, equally spaced with k_N = K (paper App. A, stride sampling as Nichol &
+    Dhariwal): the pairs (k_i, k_{i-1}) from i = N down to 1, k_0 = 0 (where alpha_bar = 1)."""
     steps = torch.linspace(diffusion_steps, 1, sampling_steps).round().long().tolist()  # K, ..., 1
     return list(zip(steps, steps[1:] + [0]))
 
 
-def posterior(x_k: torch.Tensor, x0: torch.Tensor, alpha_bar: torch.Tensor, alpha_bar_prev: torch.Tensor):
-    """Mean and std of q(x_{k-1} | x_k, x0) over one (strided) step (paper App. A, Eq. A.1; Ho et al. eq. 7)."""
+def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
+    """Mean and std of q(x_{k-1} | x_k, x0) over one strided step (paper Eq. A.1; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
-    mean = (alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k) / (1 - alpha_bar)
-    return mean, (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
+    mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
+    return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
 
 
 @torch.no_grad()
 def denoise(
-    model: DiffusionWorldModel,
-    known_values: torch.Tensor,
-    actions: torch.Tensor,
-    rtg: torch.Tensor,
-    guidance: float,
-    sampling_steps: int,
-    temperature: float,
+    model, known_values, actions, rtg, guidance, sampling_steps, temperature
 ) -> torch.Tensor:
-    """Guided reverse process with (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
+    """The guided reverse process, (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
 
     One network call per step gives the conditional and the null-RTG predictions, batched together.
     """
     batch = len(known_values)
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
-    use_rtg = torch.cat([torch.ones(batch, 1, device=x.device), torch.zeros(batch, 1, device=x.device)])
+    use_rtg = torch.cat([torch.ones(batch, 1), torch.zeros(batch, 1)]).to(x.device)
     for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
-        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]  # views: no copies
+        alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]
         step = torch.full((2 * batch,), k, device=x.device)
         conditional, null = model.unet(x.repeat(2, 1, 1), step, rtg2, actions2, use_rtg).chunk(2)
-        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, weight omega
-        x0 = model.estimate_x0(x, output, alpha_bar)
-        mean, std = posterior(x, x0, alpha_bar, alpha_bar_prev)
-        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # low temperature
+        output = guidance * conditional + (1 - guidance) * null  # classifier-free guidance, omega
+        mean, std = posterior(x, model.estimate_x0(x, output, alpha_bar), alpha_bar, alpha_bar_prev)
+        x = model.inpaint(mean + temperature * std * torch.randn_like(x), known_values)  # alpha < 1
     return x
 
 
 def sample_futures(
-    model: DiffusionWorldModel,
-    states: torch.Tensor,
-    actions: torch.Tensor,
-    rtg: torch.Tensor,
-    guidance: float,
-    sampling_steps: int = 3,
-    temperature: float = 0.5,
+    model, states, actions, rtg, guidance, sampling_steps=3, temperature=0.5
 ) -> Futures:
-    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and a target RTG (paper Alg. 2).
+    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and an RTG (paper Alg. 2).
 
-    states (batch, obs_dim) and actions (batch, act_dim) in dataset units; rtg (batch,) already divided by
-    the RTG scale. Returns dataset units.
+    states (batch, obs_dim), actions (batch, act_dim) and the result in dataset units; rtg (batch,)
+    already divided by the RTG's scale.
     """
     known_values = model.known_values(model.normalize_states(states), actions)
     x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
     future_states = model.unnormalize_states(x[:, 1:, : model.obs_dim])
     terminated = torch.cummax(x[..., -1] > 0, dim=1).values  # once terminated, always terminated
-    return Futures(torch.cat([states[:, None], future_states], 1), model.unnormalize_rewards(x[..., -2]), terminated)
+    rewards = model.unnormalize_rewards(x[..., -2])
+    return Futures(torch.cat([states[:, None], future_states], 1), rewards, terminated)
 
 
 # --- end copied block ---
 
 
 # --- copied block: run-utilities (keep identical in every script) ---
-def check_args(args, intervals: dict[str, str]) -> None:
-    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+def require(ok: bool, message: str) -> None:
+    """Stop with a one-line error: a bad input is never a traceback."""
+    if not ok:
+        sys.exit(f"error: {message}")
 
-    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
-    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
-    experiment flags that every script has are checked here too.
-    """
-    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives each
+    numeric flag's range ("[" includes the end, "(" excludes it); None takes its default later."""
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
-        if value is None:
-            continue
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        above = value > low or (interval[0] == "[" and value == low)
-        below = value < high or (interval[-1] == "]" and value == high)
-        if not (above and below and math.isfinite(value)):
-            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
-    if not args.exp_name or os.sep in args.exp_name:
-        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+        if value is not None:
+            low, high = (float(end) for end in interval[1:-1].split(","))
+            above = value > low or interval[0] == "[" and value == low
+            below = value < high or interval[-1] == "]" and value == high
+            flag = f"--{name.replace('_', '-')}"
+            require(
+                above and below and math.isfinite(value),
+                f"{flag} must be in {interval}, got {value}",
+            )
+    name = args.exp_name
+    require(
+        bool(name) and os.sep not in name,
+        f"--exp-name {name!r} must be a non-empty name without {os.sep!r}",
+    )
     for flag in ("output_dir", "data_dir"):
         folder = Path(getattr(args, flag)).expanduser().absolute()
         existing = next(path for path in (folder, *folder.parents) if path.exists())
-        if not existing.is_dir() or not os.access(existing, os.W_OK):
-            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
-    if args.track and not args.wandb_project_name:
-        sys.exit("error: --wandb-project-name must not be empty with --track")
+        writable = existing.is_dir() and os.access(existing, os.W_OK)
+        require(
+            writable, f"--{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}"
+        )
+    if args.track:
+        installed = importlib.util.find_spec("wandb") is not None
+        require(
+            installed, "--track logs to Weights & Biases, which is not installed: pip install wandb"
+        )
+        require(
+            bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
+        )
 
 
 def resolve_device(choice: str) -> torch.device:
-    if choice == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    cuda = torch.cuda.is_available()
+    require(
+        choice != "cuda" or cuda, "--device cuda but no CUDA device is available; use cpu or auto"
+    )
+    return torch.device("cuda" if choice == "cuda" or choice == "auto" and cuda else "cpu")
 
 
 def save_atomically(payload: dict, path: Path) -> None:
-    """Write to a temporary file beside `path`, then rename it: an interrupted run never leaves half a file.
-
+    """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
     A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -690,17 +699,15 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
-    """Clips the TD targets to the returns the data can produce (the bound) and watches the raw ones (the alarm).
+    """Clips TD targets to the returns the data can produce (the bound); watches the raw ones (the alarm).
 
-    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
-    inside because an episode may end at any step. A target outside it is the critic extrapolating where the
-    data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The watch measures the targets before the
-    clip: a mean taken after it could never leave the range, so an alarm on it could never fire. Per window
-    between two checks, the alarm says
-    - WARNING when more than 1% of the raw targets lie outside the range (the bound is changing what the critic
-      learns) or the raw mean is above the largest discounted return-to-go of the data (no policy's value,
-      averaged over the data's states, should exceed the best return the data ever saw; an unbounded walker2d
-      run crossed it with its score at a fifth of where it started, long before it reached the range's top);
+    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma) (0
+    as an episode may end at any step). A target outside it is the critic extrapolating where the data has
+    no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets before the clip,
+    since after it their mean could never leave the range. Per window between two checks it says
+    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the critic
+      learns) or their mean is above the data's best discounted return-to-go (no policy's value, averaged
+      over the data's states, should be: an unbounded walker2d run crossed it long before the range's top);
     - DIVERGED when the raw mean leaves the range.
     """
 
@@ -713,26 +720,27 @@ class TargetWatch:
             running = values[t] + (0.0 if t in last_steps else gamma * running)
             self.data_return_max = max(self.data_return_max, running)
         self.bound, self.warned_at, self.diverged_at, self.warning = bound, None, None, ""
-        self.sums = torch.zeros(2, 2, device=rewards.device)  # rows: this window, the run; columns: mean, outside
-        self.batches = [0, 0]
-        self.last = (math.nan, math.nan)
+        self.sums = torch.zeros(
+            2, 2, device=rewards.device
+        )  # rows: window, run; columns: mean, outside
+        self.batches, self.last = [0, 0], (math.nan, math.nan)
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
-        """Record a batch of raw targets; return them clipped to the range with the bound on, else unchanged."""
+        """Record a batch of raw targets; return them clipped to the range with the bound on."""
         outside = ((target < self.low) | (target > self.high)).float().mean()
         self.sums += torch.stack([target.mean(), outside])
         self.batches = [self.batches[0] + 1, self.batches[1] + 1]
         return target.clamp(self.low, self.high) if self.bound else target
 
     def check(self, iteration: int) -> tuple[float, float]:
-        """The raw mean target and the share outside the range since the last check (or the last window's)."""
+        """The raw mean target and the share outside the range since the last check."""
         if self.batches[0]:
             self.last = mean, outside = tuple((self.sums[0] / self.batches[0]).tolist())
             self.sums[0], self.batches[0] = 0.0, 0
             if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
                 self.warned_at = iteration
-                self.warning = f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f}"
-                self.warning += f" (the data's best return {self.data_return_max:.1f})"
+                self.warning = (f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f} "
+                                f"(the data's best return {self.data_return_max:.1f})")  # fmt: skip
             if self.diverged_at is None and not self.low <= mean <= self.high:
                 self.diverged_at = iteration
         return self.last
@@ -743,76 +751,78 @@ class TargetWatch:
 
     def alarm(self) -> str:
         """What the progress line says once the alarm has gone off."""
-        text = f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        text = (
+            f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        )
         if self.diverged_at is not None:
             text += f" | DIVERGED at {self.diverged_at}: raw mean target left [{self.low:.1f}, {self.high:.1f}]"
         return text
 
     def report(self) -> dict:
-        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()
-        return {
-            "mean_raw_target": mean,  # over the run, before the bound
-            "target_outside_fraction": outside,  # the share the bound clipped (or would have, with it off)
-            "feasible_target_range": [self.low, self.high],
-            "data_return_max": self.data_return_max,
-            "target_bound": self.bound,
-            "warned": self.warned_at is not None,
-            "warned_at": self.warned_at,
-            "diverged": self.diverged_at is not None,
-            "diverged_at": self.diverged_at,
-        }
+        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
+        return {"mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
+                "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
+                "warned": self.warned_at is not None, "warned_at": self.warned_at,
+                "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at}  # fmt: skip
 
 
 # --- end copied block ---
 
 
 # --- copied block: rollout-cache (keep identical in every script) ---
-def free_memory(device: torch.device) -> int | None:
-    """Bytes free on the device: CUDA's own count, or Linux's MemAvailable; None where neither is known."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    try:
-        meminfo = Path("/proc/meminfo").read_text().split()
-    except OSError:
-        return None
-    return int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if "MemAvailable:" in meminfo else None
+def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple:
+    """Sample M futures for every dataset pair once, before RL, for Diff-MVE to reuse (the rollout cache).
 
-
-def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md).
-
-    The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
-    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
-    per-pair tensors; the cache holds each of them as (N, M, ...) on the device of `data`.
+    A DWM future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
+    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple
+    of per-pair tensors; the cache holds each as (N, M, ...) on the device of `data`.
     """
-    num_pairs, pairs_per_call = len(data.rewards), max(batch_size // futures_per_pair, 1)
+    device, num_pairs = data.rewards.device, len(data.rewards)
     one_future = rollout(Transitions(*(column[:1] for column in data)))
-    needed = 2 * num_pairs * futures_per_pair * sum(x.numel() * x.element_size() for x in one_future)  # chunks + cat
-    free = free_memory(data.rewards.device)
-    if free is not None and needed > free:
-        sys.exit(
-            f"error: the rollout cache of --futures-per-pair {futures_per_pair} needs {needed / 2**30:.1f} GiB and "
-            f"{data.rewards.device} has {free / 2**30:.1f} GiB free; lower it, or 0 samples on the fly"
+    needed = (
+        2 * num_pairs * futures_per_pair * sum(x.nbytes for x in one_future)
+    )  # the chunks and the cat
+    if device.type == "cuda":
+        free = torch.cuda.mem_get_info(device)[0]
+    else:  # Linux's MemAvailable (free memory and reclaimable cache); unchecked where there is none
+        meminfo = (
+            Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
         )
-    chunks, start = [], time.time()
+        free = (
+            int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024
+            if "MemAvailable:" in meminfo
+            else math.inf
+        )
+    size = f"needs {needed / 2**30:.1f} GiB and {device} has {free / 2**30:.1f} GiB free"
+    print(f"the rollout cache of {futures_per_pair} futures per pair {size}")
+    require(
+        needed <= free,
+        f"the rollout cache of --futures-per-pair {futures_per_pair} {size}; lower it, or 0 samples on the fly",
+    )
+    chunks, start, pairs_per_call = [], time.time(), max(batch_size // futures_per_pair, 1)
     for first in range(0, num_pairs, pairs_per_call):
-        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=data.rewards.device)
-        batch = Transitions(*(column[index].repeat_interleave(futures_per_pair, 0) for column in data))
-        chunks.append([x.reshape(len(index), futures_per_pair, *x.shape[1:]) for x in rollout(batch)])
+        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=device)
+        batch = Transitions(
+            *(column[index].repeat_interleave(futures_per_pair, 0) for column in data)
+        )
+        chunks.append(
+            [x.reshape(len(index), futures_per_pair, *x.shape[1:]) for x in rollout(batch)]
+        )
         done = first + len(index)
-        print(f"\rcaching futures: {done}/{num_pairs} pairs, {done / (time.time() - start):.0f} pairs/s", end="")
-    cache = tuple(torch.cat(parts) for parts in zip(*chunks))
-    memory = sum(x.numel() * x.element_size() for x in cache) / 2**20
-    print(f"\ncached {futures_per_pair} futures per pair in {time.time() - start:.1f} s ({memory:.1f} MiB)")
-    return cache
+        print(
+            f"\rcaching futures: {done}/{num_pairs} pairs, {done / (time.time() - start):.0f} pairs/s",
+            end="",
+        )
+    print(f"\ncached {futures_per_pair} futures per pair in {time.time() - start:.1f} s")
+    return tuple(torch.cat(parts) for parts in zip(*chunks))
 
 
 # --- end copied block ---
 
 
 # --- copied block: evaluation (keep identical in every script) ---
-def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
-    """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
+def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
+    """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
 
     Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
     does after that no longer counts.
@@ -822,8 +832,8 @@ def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean
     returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
     while not done.all():
         with torch.no_grad():
-            obs_tensor = (torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device) - obs_mean) / obs_std
-            actions = actor(obs_tensor).cpu().numpy()
+            obs_tensor = torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device)
+            actions = actor((obs_tensor - obs_mean) / obs_std).cpu().numpy()
         obs, rewards, terminations, truncations, _ = envs.step(actions)
         returns += np.where(done, 0.0, rewards)
         done |= terminations | truncations
@@ -847,7 +857,9 @@ if __name__ == "__main__":
     checkpoint_path, world_model = None, None
     if args.world_model == "dwm":
         checkpoint_path = (
-            Path(args.checkpoint) if args.checkpoint else default_checkpoint_path(args.output_dir, dataset.name)
+            Path(args.checkpoint)
+            if args.checkpoint
+            else default_checkpoint_path(args.output_dir, dataset.name)
         )
         world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
         if args.horizon >= world_model.horizon:
@@ -855,8 +867,14 @@ if __name__ == "__main__":
                 f"error: --horizon {args.horizon} must be in [1, T) with T = {world_model.horizon} of {checkpoint_path}"
             )
         if args.sampling_steps > len(world_model.alpha_bar) - 1:
-            sys.exit(f"error: --sampling-steps must be at most the checkpoint's K = {len(world_model.alpha_bar) - 1}")
-    rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+            sys.exit(
+                f"error: --sampling-steps must be at most the checkpoint's K = {len(world_model.alpha_bar) - 1}"
+            )
+    rtg = (
+        args.rtg
+        if args.rtg is not None
+        else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    )
 
     data = Transitions(
         torch.as_tensor(dataset.observations, device=device),
@@ -865,8 +883,13 @@ if __name__ == "__main__":
         torch.as_tensor(dataset.next_observations, device=device),
         1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
     )
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # TD3+BC's normalization
-    watch = TargetWatch(data.rewards, dataset.episode_ends, args.gamma, bound=args.target_bound == "data")
+    obs_mean, obs_std = (
+        data.observations.mean(0),
+        data.observations.std(0) + 1e-3,
+    )  # TD3+BC's normalization
+    watch = TargetWatch(
+        data.rewards, dataset.episode_ends, args.gamma, bound=args.target_bound == "data"
+    )
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -878,8 +901,14 @@ if __name__ == "__main__":
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
 
     algorithm = "DWM-TD3BC" if world_model else "TD3+BC"
-    setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}" if world_model else "dataset transitions"
-    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}")
+    setting = (
+        f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}"
+        if world_model
+        else "dataset transitions"
+    )
+    print(
+        f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}"
+    )
     start_time, cache = time.time(), None
     if world_model and args.futures_per_pair > 0:
         cache = cache_futures(
@@ -888,16 +917,21 @@ if __name__ == "__main__":
         )  # fmt: skip
     cache_build_s = time.time() - start_time
 
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # td3bc for the model-free twin
+    exp_name = (
+        args.exp_name if world_model else args.exp_name.removeprefix("dwm_")
+    )  # td3bc for the model-free twin
     run_name = f"{dataset.name}__{exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.output_dir) / run_name
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
+        wandb.init(
+            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
+        )
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
 
     evaluations, train_time, tick = [], 0.0, time.time()
@@ -916,11 +950,17 @@ if __name__ == "__main__":
             elif world_model:
                 rewards, continues, last_obs = imagined_rollout(world_model, batch, rtg, args)
             else:  # model-free TD3+BC: the dataset's own next state
-                rewards, continues, last_obs = batch.rewards[:, None], batch.continues[:, None], batch.next_observations
+                rewards, continues, last_obs = (
+                    batch.rewards[:, None],
+                    batch.continues[:, None],
+                    batch.next_observations,
+                )
             last_obs = normalize(last_obs)
             # "Sample eps ~ N(0, sigma^2 I)"; "a_hat_{t+H} = Clip(pi_bar(s_hat_{t+H}) + eps, -C, C)" (eps clipped to
             # [-C, C] and the action to [-1, 1], as TD3 does)
-            noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+            noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(
+                -args.noise_clip, args.noise_clip
+            )
             last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
             # "y = sum_h gamma^h r_{t+h} + gamma^H min_i Q_bar_i(s_hat_{t+H}, a_hat_{t+H})", bounded (docs/decisions.md)
             bootstrap = torch.min(*critic_target(last_obs, last_action))
@@ -961,18 +1001,30 @@ if __name__ == "__main__":
                     )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {"values/mean_raw_target": mean_target, "values/target_outside_fraction": outside}
-            scalars |= {"charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # alarm: 0, 1 warned, 2
+            scalars = losses | {
+                "values/mean_raw_target": mean_target,
+                "values/target_outside_fraction": outside,
+            }
+            scalars |= {
+                "charts/alarm": watch.level(),
+                "charts/iterations_per_second": speed,
+            }  # alarm: 0, 1 warned, 2
             for name, number in scalars.items():
                 writer.add_scalar(name, number, iteration)
-            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            score = (
+                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
+                if evaluations
+                else ""
+            )
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
                   f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
                   f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
+            returns = evaluate(
+                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
+            )
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
@@ -1012,4 +1064,6 @@ if __name__ == "__main__":
             tick = time.time()
 
     writer.close()
-    print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")
+    print(
+        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
+    )

@@ -171,7 +171,9 @@ def mlp(in_dim: int, out_dim: int, hidden: int = 256, layers: int = 3) -> nn.Seq
     """`layers` linear layers of `hidden` ReLU units: 3 for actors and critics (the original TD3+BC and IQL
     networks, paper App. D), 4 for the dynamics model (App. B)."""
     sizes = [in_dim] + [hidden] * (layers - 1)
-    hidden_layers = [module for a, b in itertools.pairwise(sizes) for module in (nn.Linear(a, b), nn.ReLU())]
+    hidden_layers = [
+        module for a, b in itertools.pairwise(sizes) for module in (nn.Linear(a, b), nn.ReLU())
+    ]
     return nn.Sequential(*hidden_layers, nn.Linear(sizes[-1], out_dim))
 
 
@@ -194,34 +196,57 @@ class GaussianDynamics(nn.Module):
         for name, size in (("target_mean", obs_dim + 1), ("target_std", obs_dim + 1)):
             self.register_buffer(name, torch.zeros(size))
 
-    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, states: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and variance of the standardized target."""
         x = (torch.cat([states, actions], dim=-1) - self.input_mean) / self.input_std
         return self.mean_net(x), F.softplus(self.variance_net(x)) + 1e-6
 
     def standardize_targets(self, states, actions, rewards, next_states) -> torch.Tensor:
-        return (torch.cat([next_states - states, rewards[:, None]], dim=-1) - self.target_mean) / self.target_std
+        return (
+            torch.cat([next_states - states, rewards[:, None]], dim=-1) - self.target_mean
+        ) / self.target_std
 
-    def sample(self, states: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def sample(
+        self, states: torch.Tensor, actions: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """s_hat_{t+1}, r_hat_t in dataset units, and sigma in standardized units (for the PQL penalty)."""
         mean, variance = self(states, actions)
-        target = (mean + variance.sqrt() * torch.randn_like(mean)) * self.target_std + self.target_mean
+        target = (
+            mean + variance.sqrt() * torch.randn_like(mean)
+        ) * self.target_std + self.target_mean
         return states + target[:, :-1], target[:, -1], variance.sqrt()
 
 
 def gaussian_nll(mean: torch.Tensor, variance: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """-log N(target; mean, diag(variance)), averaged over the batch: the maximum-likelihood loss (App. B)."""
-    return 0.5 * (math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance).sum(-1).mean()
+    return (
+        0.5
+        * (math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance)
+        .sum(-1)
+        .mean()
+    )
 
 
-def train_dynamics(dataset: Dataset, data: Transitions, train: torch.Tensor, heldout: np.ndarray, args: Args):
+def train_dynamics(
+    dataset: Dataset, data: Transitions, train: torch.Tensor, heldout: np.ndarray, args: Args
+):
     """Maximum likelihood on the training transitions with Adam (paper App. B)."""
-    config = {"dataset": dataset.name, "obs_dim": data.observations.shape[1], "act_dim": data.actions.shape[1]}
-    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()}).to(data.actions.device)
+    config = {
+        "dataset": dataset.name,
+        "obs_dim": data.observations.shape[1],
+        "act_dim": data.actions.shape[1],
+    }
+    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()}).to(
+        data.actions.device
+    )
     inputs = torch.cat([data.observations, data.actions], dim=-1)[train]
     model.input_mean.copy_(inputs.mean(0))
     model.input_std.copy_(inputs.std(0) + 1e-3)
-    targets = torch.cat([data.next_observations - data.observations, data.rewards[:, None]], dim=-1)[train]
+    targets = torch.cat(
+        [data.next_observations - data.observations, data.rewards[:, None]], dim=-1
+    )[train]
     model.target_mean.copy_(targets.mean(0))
     model.target_std.copy_(targets.std(0) + 1e-3)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.model_learning_rate)
@@ -230,7 +255,10 @@ def train_dynamics(dataset: Dataset, data: Transitions, train: torch.Tensor, hel
         index = train[torch.randint(len(train), (args.model_batch_size,), device=train.device)]
         mean, variance = model(data.observations[index], data.actions[index])
         target = model.standardize_targets(
-            data.observations[index], data.actions[index], data.rewards[index], data.next_observations[index]
+            data.observations[index],
+            data.actions[index],
+            data.rewards[index],
+            data.next_observations[index],
         )
         loss = gaussian_nll(mean, variance, target)
         optimizer.zero_grad(set_to_none=True)
@@ -241,9 +269,13 @@ def train_dynamics(dataset: Dataset, data: Transitions, train: torch.Tensor, hel
         if iteration % args.log_every == 0 or iteration == args.model_iterations:
             mean_loss = loss_sum.item() / loss_count
             if not math.isfinite(mean_loss):
-                sys.exit(f"error: dynamics loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate")
+                sys.exit(
+                    f"error: dynamics loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate"
+                )
             speed = iteration / (time.time() - start)
-            print(f"dynamics iteration {iteration}/{args.model_iterations} | {speed:.0f} it/s | NLL {mean_loss:.3f}")
+            print(
+                f"dynamics iteration {iteration}/{args.model_iterations} | {speed:.0f} it/s | NLL {mean_loss:.3f}"
+            )
             loss_sum.zero_()
             loss_count = 0
     return model.eval().requires_grad_(False)
@@ -255,12 +287,18 @@ def load_dynamics(path: Path, dataset: Dataset, device: torch.device) -> Gaussia
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(f"error: {path} is not a one-step model checkpoint ({type(error).__name__}); delete it to retrain")
+        sys.exit(
+            f"error: {path} is not a one-step model checkpoint ({type(error).__name__}); delete it to retrain"
+        )
     if config["dataset"] != dataset.name:
-        sys.exit(f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint")
+        sys.exit(
+            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint"
+        )
     dims = (dataset.observations.shape[1], dataset.actions.shape[1])
     if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}")
+        sys.exit(
+            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}"
+        )
     model = GaussianDynamics(config).to(device)
     model.load_state_dict(checkpoint["model"])
     return model.eval().requires_grad_(False)
@@ -290,7 +328,9 @@ def imagined_rollout(dynamics: GaussianDynamics, policy, states, actions, horizo
     )
 
 
-def mve_target(rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
+def mve_target(
+    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
+) -> torch.Tensor:
     """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (standard MVE, Feinberg et al. 2018; paper Sec. 4.2).
 
     rewards, continues (batch, H); past a terminal nothing more is added, neither reward nor bootstrap.
@@ -371,129 +411,131 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
-TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
-}
-D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+# Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
+# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG's scale (paper App. A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
+               "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "dims": (17, 6), "random": 1.629008, "expert": 4592.3,
+                 "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "dims": (17, 6), "random": -280.178953,
+                    "expert": 12135.0, "rtg_scale": 1200.0},
+}  # fmt: skip
 
 
 class Dataset(NamedTuple):
     name: str  # D4RL name, or the file's stem for --dataset-path
-    task: str  # hopper, walker2d or halfcheetah
+    task: str  # a key of TASKS
     eval_env: str
     observations: np.ndarray  # (N, obs_dim) float32
     actions: np.ndarray  # (N, act_dim) float32
     rewards: np.ndarray  # (N,) float32
     next_observations: np.ndarray  # (N, obs_dim) float32
-    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
-    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+    terminals: np.ndarray  # (N,) bool: the transition ends the episode in a true terminal state
+    episode_ends: np.ndarray  # (episodes,) one past each episode's last transition
 
 
-def download_d4rl(name: str, path: Path) -> None:
-    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
-    url = D4RL_URL.format(file=path.name)
+def download_d4rl(path: Path) -> None:
+    """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
+    url, part = D4RL_URL.format(path.name), path.with_suffix(".part")
     path.parent.mkdir(parents=True, exist_ok=True)
-    print(f"downloading {url} to {path}")
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
     try:
-        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
-            total, done = int(response.headers.get("Content-Length", 0)), 0
-            while chunk := response.read(1 << 20):
-                out.write(chunk)
-                done += len(chunk)
-                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
-        print()
-        os.replace(tmp, path)
-    except (urllib.error.URLError, OSError) as error:
-        Path(tmp).unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+        urllib.request.urlretrieve(
+            url,
+            part,
+            lambda blocks, size, total: print(
+                f"\rdownloading {url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB",
+                end="",
+            ),
+        )
+        os.replace(part, path)
+    except OSError as error:  # urllib's URLError is an OSError
+        part.unlink(missing_ok=True)
+        sys.exit(
+            f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path"
+        )
+    print()  # fmt: skip
 
 
-def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
-    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+def load_dataset(
+    env: str, dataset_path: str | None, data_dir: str, eval_env: str | None
+) -> Dataset:
+    """Read a D4RL-format HDF5 file (downloaded when missing); every problem is a one-line error."""
+    names = [f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS]
     if dataset_path is None:
-        if env not in D4RL_NAMES:
-            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
-        name, task = env, env.split("-")[0]
-        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        require(
+            env in names,
+            f"unknown dataset {env!r}; choose one of {', '.join(names)} or pass --dataset-path",
+        )
+        path = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
         if not path.exists():
-            download_d4rl(env, path)
-    else:
-        name, path = Path(dataset_path).stem, Path(dataset_path)
-        if not path.exists():
-            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
-        task = env.split("-")[0]
+            download_d4rl(path)
+    path = Path(dataset_path or path)
+    require(path.exists(), f"no dataset file at {path}; check --dataset-path")
+    name, task = (env if dataset_path is None else path.stem), env.split("-")[0]
     if eval_env is not None:
-        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
-        if not task:
-            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
-    if task not in TASKS:
-        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
-    eval_env = eval_env or TASKS[task]["eval_env"]
+        task = next((task for task in TASKS if eval_env.lower().startswith(task)), "")
+        known = ", ".join(spec["eval_env"] for spec in TASKS.values())
+        require(task in TASKS, f"--eval-env {eval_env} is not one of {known}")
+    require(
+        task in TASKS, f"cannot tell the task of {env!r}; name it with --eval-env, e.g. Hopper-v4"
+    )
     try:
         with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
-            if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
-            arrays = {key: file[key][()] for key in D4RL_KEYS}
+            arrays = {
+                key: file[key][()] for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)
+            }
     except OSError as error:
-        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
-    for key, array in arrays.items():
-        if array.dtype.kind not in "biuf":
-            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
-        rank = 2 if key in ("observations", "actions", "next_observations") else 1
-        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
-            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
-            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        sys.exit(
+            f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path"
+        )
+    for key in D4RL_KEYS:
+        require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
+        array, rank = (
+            arrays[key],
+            2 if key in ("observations", "actions", "next_observations") else 1,
+        )
+        require(
+            array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} values, not numbers"
+        )
+        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
+        shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
+        require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
         arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
-    if n == 0:
-        sys.exit(f"error: {path} holds no transitions")
+    require(n > 0, f"{path} holds no transitions")
     for key, array in arrays.items():
-        if len(array) != n:
-            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
-        if array.dtype.kind == "f" and not np.isfinite(array).all():
-            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+        require(len(array) == n, f"{path}: {key} has {len(array)} rows but observations has {n}")
+        finite = array.dtype.kind != "f" or np.isfinite(array).all()
+        require(finite, f"{path}: {key} holds NaN or inf values; the file is corrupt")
     for key in ("terminals", "timeouts"):
-        if not np.isin(arrays[key], (0, 1)).all():
-            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
-    if arrays["observations"].shape != arrays["next_observations"].shape:
-        sys.exit(f"error: {path}: next_observations and observations have different shapes")
-    probe = gym.make(eval_env)
-    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
-    probe.close()
-    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
-    if env_dims != data_dims:
-        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
-    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
-    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
-    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
-    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
-    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
-    return Dataset(
-        name=name,
-        task=task,
-        eval_env=eval_env,
-        observations=arrays["observations"].astype(np.float32),
-        actions=arrays["actions"].astype(np.float32),
-        rewards=arrays["rewards"].astype(np.float32),
-        next_observations=arrays["next_observations"].astype(np.float32),
-        terminals=arrays["terminals"].astype(bool),
-        episode_ends=ends,
+        flags = np.isin(arrays[key], (0, 1)).all()
+        require(flags, f"{path}: {key} holds values other than 0 and 1; it must flag episode ends")
+    obs, next_obs = arrays["observations"], arrays["next_observations"]
+    require(
+        obs.shape == next_obs.shape,
+        f"{path}: next_observations and observations have different shapes",
     )
+    eval_env, dims = eval_env or TASKS[task]["eval_env"], (obs.shape[1], arrays["actions"].shape[1])
+    env_dims = TASKS[task]["dims"]
+    require(dims == env_dims, f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
+    # them), and where a row does not continue the one before (a seam, such as the join of
+    # medium-expert's two parts; the original IQL code splits there too).
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6) + 1
+    ends = np.union1d(np.union1d(flagged, seams), [n])
+    columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
+    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends)
 
 
 def normalized_score(task: str, episode_return: float) -> float:
-    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
-    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+    """D4RL's normalized score, 0 random to 100 expert (the paper's tables divide it by 100)."""
+    spec = TASKS[task]
+    return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
@@ -504,44 +546,58 @@ def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
 
 
 # --- copied block: run-utilities (keep identical in every script) ---
-def check_args(args, intervals: dict[str, str]) -> None:
-    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+def require(ok: bool, message: str) -> None:
+    """Stop with a one-line error: a bad input is never a traceback."""
+    if not ok:
+        sys.exit(f"error: {message}")
 
-    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
-    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
-    experiment flags that every script has are checked here too.
-    """
-    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives each
+    numeric flag's range ("[" includes the end, "(" excludes it); None takes its default later."""
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
-        if value is None:
-            continue
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        above = value > low or (interval[0] == "[" and value == low)
-        below = value < high or (interval[-1] == "]" and value == high)
-        if not (above and below and math.isfinite(value)):
-            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
-    if not args.exp_name or os.sep in args.exp_name:
-        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+        if value is not None:
+            low, high = (float(end) for end in interval[1:-1].split(","))
+            above = value > low or interval[0] == "[" and value == low
+            below = value < high or interval[-1] == "]" and value == high
+            flag = f"--{name.replace('_', '-')}"
+            require(
+                above and below and math.isfinite(value),
+                f"{flag} must be in {interval}, got {value}",
+            )
+    name = args.exp_name
+    require(
+        bool(name) and os.sep not in name,
+        f"--exp-name {name!r} must be a non-empty name without {os.sep!r}",
+    )
     for flag in ("output_dir", "data_dir"):
         folder = Path(getattr(args, flag)).expanduser().absolute()
         existing = next(path for path in (folder, *folder.parents) if path.exists())
-        if not existing.is_dir() or not os.access(existing, os.W_OK):
-            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
-    if args.track and not args.wandb_project_name:
-        sys.exit("error: --wandb-project-name must not be empty with --track")
+        writable = existing.is_dir() and os.access(existing, os.W_OK)
+        require(
+            writable, f"--{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}"
+        )
+    if args.track:
+        installed = importlib.util.find_spec("wandb") is not None
+        require(
+            installed, "--track logs to Weights & Biases, which is not installed: pip install wandb"
+        )
+        require(
+            bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
+        )
 
 
 def resolve_device(choice: str) -> torch.device:
-    if choice == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    cuda = torch.cuda.is_available()
+    require(
+        choice != "cuda" or cuda, "--device cuda but no CUDA device is available; use cpu or auto"
+    )
+    return torch.device("cuda" if choice == "cuda" or choice == "auto" and cuda else "cpu")
 
 
 def save_atomically(payload: dict, path: Path) -> None:
-    """Write to a temporary file beside `path`, then rename it: an interrupted run never leaves half a file.
-
+    """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
     A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -589,11 +645,16 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         terminal = bool(dataset.terminals[end - 1])
         pad = horizon - 1 if terminal else 0
         states = np.concatenate(
-            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+            [
+                dataset.observations[begin:end],
+                np.repeat(dataset.next_observations[end - 1 : end], pad, 0),
+            ]
         )
         rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
         terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
-        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        actions = np.concatenate(
+            [dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)]
+        )
         rtg = np.zeros(length + pad, np.float64)
         running = 0.0
         for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
@@ -625,17 +686,15 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
-    """Clips the TD targets to the returns the data can produce (the bound) and watches the raw ones (the alarm).
+    """Clips TD targets to the returns the data can produce (the bound); watches the raw ones (the alarm).
 
-    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
-    inside because an episode may end at any step. A target outside it is the critic extrapolating where the
-    data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The watch measures the targets before the
-    clip: a mean taken after it could never leave the range, so an alarm on it could never fire. Per window
-    between two checks, the alarm says
-    - WARNING when more than 1% of the raw targets lie outside the range (the bound is changing what the critic
-      learns) or the raw mean is above the largest discounted return-to-go of the data (no policy's value,
-      averaged over the data's states, should exceed the best return the data ever saw; an unbounded walker2d
-      run crossed it with its score at a fifth of where it started, long before it reached the range's top);
+    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma) (0
+    as an episode may end at any step). A target outside it is the critic extrapolating where the data has
+    no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets before the clip,
+    since after it their mean could never leave the range. Per window between two checks it says
+    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the critic
+      learns) or their mean is above the data's best discounted return-to-go (no policy's value, averaged
+      over the data's states, should be: an unbounded walker2d run crossed it long before the range's top);
     - DIVERGED when the raw mean leaves the range.
     """
 
@@ -648,26 +707,27 @@ class TargetWatch:
             running = values[t] + (0.0 if t in last_steps else gamma * running)
             self.data_return_max = max(self.data_return_max, running)
         self.bound, self.warned_at, self.diverged_at, self.warning = bound, None, None, ""
-        self.sums = torch.zeros(2, 2, device=rewards.device)  # rows: this window, the run; columns: mean, outside
-        self.batches = [0, 0]
-        self.last = (math.nan, math.nan)
+        self.sums = torch.zeros(
+            2, 2, device=rewards.device
+        )  # rows: window, run; columns: mean, outside
+        self.batches, self.last = [0, 0], (math.nan, math.nan)
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
-        """Record a batch of raw targets; return them clipped to the range with the bound on, else unchanged."""
+        """Record a batch of raw targets; return them clipped to the range with the bound on."""
         outside = ((target < self.low) | (target > self.high)).float().mean()
         self.sums += torch.stack([target.mean(), outside])
         self.batches = [self.batches[0] + 1, self.batches[1] + 1]
         return target.clamp(self.low, self.high) if self.bound else target
 
     def check(self, iteration: int) -> tuple[float, float]:
-        """The raw mean target and the share outside the range since the last check (or the last window's)."""
+        """The raw mean target and the share outside the range since the last check."""
         if self.batches[0]:
             self.last = mean, outside = tuple((self.sums[0] / self.batches[0]).tolist())
             self.sums[0], self.batches[0] = 0.0, 0
             if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
                 self.warned_at = iteration
-                self.warning = f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f}"
-                self.warning += f" (the data's best return {self.data_return_max:.1f})"
+                self.warning = (f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f} "
+                                f"(the data's best return {self.data_return_max:.1f})")  # fmt: skip
             if self.diverged_at is None and not self.low <= mean <= self.high:
                 self.diverged_at = iteration
         return self.last
@@ -678,32 +738,27 @@ class TargetWatch:
 
     def alarm(self) -> str:
         """What the progress line says once the alarm has gone off."""
-        text = f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        text = (
+            f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        )
         if self.diverged_at is not None:
             text += f" | DIVERGED at {self.diverged_at}: raw mean target left [{self.low:.1f}, {self.high:.1f}]"
         return text
 
     def report(self) -> dict:
-        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()
-        return {
-            "mean_raw_target": mean,  # over the run, before the bound
-            "target_outside_fraction": outside,  # the share the bound clipped (or would have, with it off)
-            "feasible_target_range": [self.low, self.high],
-            "data_return_max": self.data_return_max,
-            "target_bound": self.bound,
-            "warned": self.warned_at is not None,
-            "warned_at": self.warned_at,
-            "diverged": self.diverged_at is not None,
-            "diverged_at": self.diverged_at,
-        }
+        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
+        return {"mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
+                "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
+                "warned": self.warned_at is not None, "warned_at": self.warned_at,
+                "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at}  # fmt: skip
 
 
 # --- end copied block ---
 
 
 # --- copied block: evaluation (keep identical in every script) ---
-def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
-    """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
+def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
+    """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
 
     Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
     does after that no longer counts.
@@ -713,8 +768,8 @@ def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean
     returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
     while not done.all():
         with torch.no_grad():
-            obs_tensor = (torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device) - obs_mean) / obs_std
-            actions = actor(obs_tensor).cpu().numpy()
+            obs_tensor = torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device)
+            actions = actor((obs_tensor - obs_mean) / obs_std).cpu().numpy()
         obs, rewards, terminations, truncations, _ = envs.step(actions)
         returns += np.where(done, 0.0, rewards)
         done |= terminations | truncations
@@ -744,28 +799,42 @@ if __name__ == "__main__":
     )
 
     # the one-step dynamics model: loaded from disk when it exists, else trained and saved (paper App. B)
-    model_path = Path(args.model_checkpoint or Path(args.output_dir) / "onestep" / f"{dataset.name}.pt")
+    model_path = Path(
+        args.model_checkpoint or Path(args.output_dir) / "onestep" / f"{dataset.name}.pt"
+    )
     if model_path.is_dir():
-        sys.exit(f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write")
+        sys.exit(
+            f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write"
+        )
     if model_path.exists():
         dynamics = load_dynamics(model_path, dataset, device)
         print(f"loaded the one-step model {model_path}")
     else:
         heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
-        episode_of_step = np.repeat(np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0))
+        episode_of_step = np.repeat(
+            np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0)
+        )
         train = torch.as_tensor(np.flatnonzero(~np.isin(episode_of_step, heldout)), device=device)
-        print(f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out episodes)")
+        print(
+            f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out episodes)"
+        )
         dynamics = train_dynamics(dataset, data, train, heldout, args)
         save_atomically({"config": dynamics.config, "model": dynamics.state_dict()}, model_path)
         print(f"wrote {model_path}")
     if args.model_only:
         sys.exit(0)
 
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
+    obs_mean, obs_std = (
+        data.observations.mean(0),
+        data.observations.std(0) + 1e-3,
+    )  # observation normalization
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
     reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
     watch = TargetWatch(
-        data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound=args.target_bound == "data"
+        data.rewards * reward_scale,
+        dataset.episode_ends,
+        args.gamma,
+        bound=args.target_bound == "data",
     )
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
@@ -795,13 +864,18 @@ if __name__ == "__main__":
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
+        wandb.init(
+            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
+        )
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
     algorithm = {"td3bc": "OneStep-TD3BC", "iql": "OneStep-IQL", "pql": "OneStep-PQL"}[args.algo]
-    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), H = {args.horizon}, device {device}")
+    print(
+        f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), H = {args.horizon}, device {device}"
+    )
 
     evaluations, train_time = [], 0.0
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
@@ -813,23 +887,40 @@ if __name__ == "__main__":
 
         with torch.no_grad():  # MVE: H steps of the model and the current policy from (s_t, a_t)
             rewards, continues, future_states, uncertainty = imagined_rollout(
-                dynamics, rollout_policy, batch.observations, batch.actions, args.horizon, dataset.task
+                dynamics,
+                rollout_policy,
+                batch.observations,
+                batch.actions,
+                args.horizon,
+                dataset.task,
             )
             rewards = rewards * reward_scale
-            if args.algo == "pql":  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma|| of the one model
+            if (
+                args.algo == "pql"
+            ):  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma|| of the one model
                 rewards = rewards - args.kappa * uncertainty
             last_obs = normalize(future_states[:, -1])
             if args.algo == "td3bc":  # target policy smoothing (TD3)
-                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
-                bootstrap = torch.min(*critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1)))
+                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(
+                    -args.noise_clip, args.noise_clip
+                )
+                bootstrap = torch.min(
+                    *critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1))
+                )
             else:
                 bootstrap = value(last_obs).squeeze(-1)
                 target_q = torch.min(*critic_target(obs, batch.actions))
             target = watch(mve_target(rewards, continues, bootstrap, args.gamma))
 
-        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min of the target Qs
+        if (
+            args.algo != "td3bc"
+        ):  # V: expectile regression (IQL) or MSE (PQL) on min of the target Qs
             v = value(obs).squeeze(-1)
-            value_loss = expectile_loss(target_q - v, args.expectile) if args.algo == "iql" else F.mse_loss(v, target_q)
+            value_loss = (
+                expectile_loss(target_q - v, args.expectile)
+                if args.algo == "iql"
+                else F.mse_loss(v, target_q)
+            )
             value_optimizer.zero_grad(set_to_none=True)
             value_loss.backward()
             value_optimizer.step()
@@ -840,10 +931,14 @@ if __name__ == "__main__":
         critic_loss.backward()
         critic_optimizer.step()
 
-        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # TD3+BC's delayed actor and targets
+        if (
+            args.algo == "td3bc" and iteration % args.policy_frequency == 0
+        ):  # TD3+BC's delayed actor and targets
             policy_action = actor(obs)
             q = critic(obs, policy_action)[0]
-            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(policy_action, batch.actions)
+            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(
+                policy_action, batch.actions
+            )
             actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_optimizer.step()
@@ -868,18 +963,30 @@ if __name__ == "__main__":
                     )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {"values/mean_raw_target": mean_target, "values/target_outside_fraction": outside}
-            scalars |= {"charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # alarm: 0, 1 warned, 2
+            scalars = losses | {
+                "values/mean_raw_target": mean_target,
+                "values/target_outside_fraction": outside,
+            }
+            scalars |= {
+                "charts/alarm": watch.level(),
+                "charts/iterations_per_second": speed,
+            }  # alarm: 0, 1 warned, 2
             for name, number in scalars.items():
                 writer.add_scalar(name, number, iteration)
-            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            score = (
+                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
+                if evaluations
+                else ""
+            )
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
                   f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
                   f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
+            returns = evaluate(
+                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
+            )
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
@@ -919,4 +1026,6 @@ if __name__ == "__main__":
             tick = time.time()
 
     writer.close()
-    print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")
+    print(
+        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
+    )

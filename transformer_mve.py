@@ -191,7 +191,9 @@ class Transitions(NamedTuple):
 
 
 class Futures(NamedTuple):
-    states: torch.Tensor  # (batch, H + 1, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+H}, dataset units
+    states: (
+        torch.Tensor
+    )  # (batch, H + 1, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+H}, dataset units
     rewards: torch.Tensor  # (batch, H): r_hat_t, ..., r_hat_{t+H-1}, dataset units
     terminals: torch.Tensor  # (batch, H) bool: the episode has terminated at or before step t+h
 
@@ -219,9 +221,17 @@ class TransformerWorldModel(nn.Module):
         self.embed_step = nn.Embedding(self.horizon, dim)
         self.embed_norm = nn.LayerNorm(dim)
         layer = nn.TransformerEncoderLayer(
-            dim, config["heads"], 4 * dim, config["dropout"], activation="relu", batch_first=True, norm_first=True
+            dim,
+            config["heads"],
+            4 * dim,
+            config["dropout"],
+            activation="relu",
+            batch_first=True,
+            norm_first=True,
         )  # GPT-2's pre-LayerNorm block, ReLU as in ODT
-        self.transformer = nn.TransformerEncoder(layer, config["layers"], nn.LayerNorm(dim), enable_nested_tensor=False)
+        self.transformer = nn.TransformerEncoder(
+            layer, config["layers"], nn.LayerNorm(dim), enable_nested_tensor=False
+        )
         self.head = nn.Linear(dim, 2 * (obs_dim + 1) + 1)
         self.register_buffer("state_mean", torch.zeros(obs_dim))
         self.register_buffer("state_std", torch.ones(obs_dim))
@@ -259,10 +269,14 @@ class TransformerWorldModel(nn.Module):
         ]
         step = self.embed_step(torch.arange(length, device=rtg.device))[None, :, None]
         tokens = torch.stack(embedded, dim=2) + step  # (batch, L, 4, dim)
-        tokens = self.embed_norm(tokens.reshape(batch, 4 * length, -1))  # R, s, a, r of step 0, then of step 1, ...
+        tokens = self.embed_norm(
+            tokens.reshape(batch, 4 * length, -1)
+        )  # R, s, a, r of step 0, then of step 1, ...
         mask = nn.Transformer.generate_square_subsequent_mask(4 * length, device=rtg.device)
         hidden = self.transformer(tokens, mask=mask, is_causal=True).reshape(batch, length, 4, -1)
-        mean, log_std, logit = self.head(hidden[:, :, 2]).split([self.obs_dim + 1, self.obs_dim + 1, 1], dim=-1)
+        mean, log_std, logit = self.head(hidden[:, :, 2]).split(
+            [self.obs_dim + 1, self.obs_dim + 1, 1], dim=-1
+        )
         return mean, log_std.clamp(-10, 2), logit.squeeze(-1)
 
 
@@ -274,14 +288,25 @@ def world_model_loss(model: TransformerWorldModel, window: dict[str, torch.Tenso
     "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the window's last step has
     no next state, so it trains the reward and the flag alone.
     """
-    states, rewards = model.normalize_states(window["states"]), model.normalize_rewards(window["rewards"])
+    states, rewards = (
+        model.normalize_states(window["states"]),
+        model.normalize_rewards(window["rewards"]),
+    )
     terminated = window["terminated"].float()
-    mean, log_std, logit = model(window["rtg"], states, window["actions"][:, 0], rewards, terminated)
-    next_states = torch.cat([states[:, 1:], states[:, -1:]], dim=1)  # the last step's is unknown, masked below
-    target = torch.cat([next_states - states, rewards[..., None]], dim=-1)  # (batch, T, obs_dim + 1)
+    mean, log_std, logit = model(
+        window["rtg"], states, window["actions"][:, 0], rewards, terminated
+    )
+    next_states = torch.cat(
+        [states[:, 1:], states[:, -1:]], dim=1
+    )  # the last step's is unknown, masked below
+    target = torch.cat(
+        [next_states - states, rewards[..., None]], dim=-1
+    )  # (batch, T, obs_dim + 1)
     known = torch.ones_like(target)
     known[:, -1, :-1] = 0
-    nll = (0.5 * ((target - mean) / log_std.exp()).pow(2) + log_std) * known  # -log N, up to a constant
+    nll = (
+        0.5 * ((target - mean) / log_std.exp()).pow(2) + log_std
+    ) * known  # -log N, up to a constant
     return nll.sum() / known.sum() + F.binary_cross_entropy_with_logits(logit, terminated)
 
 
@@ -292,7 +317,11 @@ def next_rtg(rtg: torch.Tensor, reward: torch.Tensor, rtg_scale: float) -> torch
 
 @torch.no_grad()
 def sample_futures(
-    model: TransformerWorldModel, states: torch.Tensor, actions: torch.Tensor, rtg: torch.Tensor, horizon: int
+    model: TransformerWorldModel,
+    states: torch.Tensor,
+    actions: torch.Tensor,
+    rtg: torch.Tensor,
+    horizon: int,
 ) -> Futures:
     """Roll the Transformer out H steps from (s_t, a_t) and a target RTG, one step per call (paper App.).
 
@@ -301,7 +330,9 @@ def sample_futures(
     predictions feed the next ones, which is where an autoregressive model compounds its errors. states
     (batch, obs_dim) and actions (batch, act_dim) in dataset units, rtg (batch,) over the RTG scale.
     """
-    placeholder = states.new_zeros(len(states))  # the reward token of the step being predicted, not read
+    placeholder = states.new_zeros(
+        len(states)
+    )  # the reward token of the step being predicted, not read
     rtgs, future, rewards, terminated = [rtg], [model.normalize_states(states)], [], []
     for h in range(horizon):
         mean, log_std, logit = model(
@@ -312,8 +343,12 @@ def sample_futures(
         future.append(future[-1] + sample[:, :-1])
         rewards.append(sample[:, -1])
         ended = (logit[:, h] > 0).float()
-        terminated.append(torch.maximum(terminated[-1], ended) if terminated else ended)  # terminal stays terminal
-        rtgs.append(next_rtg(rtgs[-1], model.unnormalize_rewards(sample[:, -1]), model.config["rtg_scale"]))
+        terminated.append(
+            torch.maximum(terminated[-1], ended) if terminated else ended
+        )  # terminal stays terminal
+        rtgs.append(
+            next_rtg(rtgs[-1], model.unnormalize_rewards(sample[:, -1]), model.config["rtg_scale"])
+        )
     return Futures(
         torch.cat([states[:, None], model.unnormalize_states(torch.stack(future[1:], 1))], 1),
         model.unnormalize_rewards(torch.stack(rewards, 1)),
@@ -321,7 +356,9 @@ def sample_futures(
     )
 
 
-def window_batch(windows: Windows, starts: np.ndarray, length: int, device: torch.device) -> dict[str, torch.Tensor]:
+def window_batch(
+    windows: Windows, starts: np.ndarray, length: int, device: torch.device
+) -> dict[str, torch.Tensor]:
     """The windows that begin at rows `starts` of the step table, as tensors (the input of `world_model_loss`)."""
     rows = starts[:, None] + np.arange(length)  # (batch, T)
     columns = {"rtg": windows.rtg, "states": windows.states, "actions": windows.actions}
@@ -329,7 +366,9 @@ def window_batch(windows: Windows, starts: np.ndarray, length: int, device: torc
     return {name: torch.as_tensor(column[rows], device=device) for name, column in columns.items()}
 
 
-def train_world_model(dataset: Dataset, windows: Windows, train: np.ndarray, heldout: np.ndarray, args: Args, device):
+def train_world_model(
+    dataset: Dataset, windows: Windows, train: np.ndarray, heldout: np.ndarray, args: Args, device
+):
     """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its LAMB;
     docs/decisions.md)."""
     config = {
@@ -343,14 +382,20 @@ def train_world_model(dataset: Dataset, windows: Windows, train: np.ndarray, hel
     model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
     model.reward_mean.fill_(float(rewards.mean()))
     model.reward_std.fill_(float(rewards.std()) + 1e-3)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=args.model_learning_rate, weight_decay=args.weight_decay)
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=args.model_learning_rate, weight_decay=args.weight_decay
+    )
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0)
+    )
     rng = np.random.default_rng(args.seed)
     print(f"training the Transformer ({sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters) on "
           f"{len(train)} windows of T = {args.sequence_length} ({len(heldout)} held-out episodes)")  # fmt: skip
     start, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
     for iteration in range(1, args.model_iterations + 1):
-        batch = window_batch(windows, rng.choice(train, args.model_batch_size), args.sequence_length, device)
+        batch = window_batch(
+            windows, rng.choice(train, args.model_batch_size), args.sequence_length, device
+        )
         loss = world_model_loss(model, batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -380,14 +425,22 @@ def load_world_model(path: Path, dataset: Dataset, device: torch.device) -> Tran
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(f"error: {path} is not a Transformer checkpoint ({type(error).__name__}); delete it to retrain")
+        sys.exit(
+            f"error: {path} is not a Transformer checkpoint ({type(error).__name__}); delete it to retrain"
+        )
     if "embed_dim" not in config:
-        sys.exit(f"error: {path} is another model's checkpoint, not a Transformer of this script; delete it to retrain")
+        sys.exit(
+            f"error: {path} is another model's checkpoint, not a Transformer of this script; delete it to retrain"
+        )
     if config["dataset"] != dataset.name:
-        sys.exit(f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint")
+        sys.exit(
+            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint"
+        )
     dims = (dataset.observations.shape[1], dataset.actions.shape[1])
     if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}")
+        sys.exit(
+            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}"
+        )
     model = TransformerWorldModel(config).to(device)
     model.load_state_dict(checkpoint["model"])
     return model.eval().requires_grad_(False)
@@ -396,7 +449,11 @@ def load_world_model(path: Path, dataset: Dataset, device: torch.device) -> Tran
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
     """Three linear layers, 256 ReLU units (the original TD3+BC and IQL networks, paper App. D)."""
     return nn.Sequential(
-        nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out_dim)
+        nn.Linear(in_dim, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, hidden),
+        nn.ReLU(),
+        nn.Linear(hidden, out_dim),
     )
 
 
@@ -475,14 +532,18 @@ def lambda_return(
     return target
 
 
-def penalized_rewards(rewards: torch.Tensor, next_states: torch.Tensor, terminals: torch.Tensor, kappa: float):
+def penalized_rewards(
+    rewards: torch.Tensor, next_states: torch.Tensor, terminals: torch.Tensor, kappa: float
+):
     """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2) (paper Eq. C.7).
 
     rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals (batch, m, H) of m futures, the
     states in the learner's normalized units; returns (batch, H). As in DWM-PQL, the mean and the max at step h
     run over the futures still running there (not terminated before h).
     """
-    running = torch.cat([torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-1]], 2).float()  # (batch, m, H)
+    running = torch.cat(
+        [torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-1]], 2
+    ).float()  # (batch, m, H)
     mean = (rewards * running).sum(1) / running.sum(1).clamp(min=1)
     reward_gaps = (rewards[:, :, None] - rewards[:, None]).pow(2)  # (batch, m, m, H)
     state_gaps = (next_states[:, :, None] - next_states[:, None]).pow(2).sum(-1)  # (batch, m, m, H)
@@ -491,7 +552,12 @@ def penalized_rewards(rewards: torch.Tensor, next_states: torch.Tensor, terminal
 
 
 def imagined_rollout(
-    model: TransformerWorldModel, batch: Transitions, rtg: float, args: Args, normalize, reward_scale: float
+    model: TransformerWorldModel,
+    batch: Transitions,
+    rtg: float,
+    args: Args,
+    normalize,
+    reward_scale: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Transformer futures from the dataset's (s_t, a_t): rewards r_t..r_{t+H-1} (scaled as the learner sees them,
     penalized for T-PQL), continues and s_hat_{t+1..t+H} (normalized), (batch, H), (batch, H), (batch, H, obs_dim).
@@ -504,9 +570,18 @@ def imagined_rollout(
         model, batch.observations.repeat_interleave(m, 0), batch.actions.repeat_interleave(m, 0),
         torch.full((size * m,), rtg, device=batch.actions.device), args.horizon,
     )  # fmt: skip
-    states = normalize(futures.states[:, 1:]).reshape(size, m, args.horizon, -1)  # (batch, m, H, obs_dim)
-    rewards, terminals = (futures.rewards * reward_scale).reshape(size, m, -1), futures.terminals.reshape(size, m, -1)
-    rewards = penalized_rewards(rewards, states, terminals, args.kappa) if args.algo == "pql" else rewards[:, 0]
+    states = normalize(futures.states[:, 1:]).reshape(
+        size, m, args.horizon, -1
+    )  # (batch, m, H, obs_dim)
+    rewards, terminals = (
+        (futures.rewards * reward_scale).reshape(size, m, -1),
+        futures.terminals.reshape(size, m, -1),
+    )
+    rewards = (
+        penalized_rewards(rewards, states, terminals, args.kappa)
+        if args.algo == "pql"
+        else rewards[:, 0]
+    )
     continues = 1.0 - terminals[:, 0].float()
     return rewards, continues, states[:, 0]
 
@@ -529,129 +604,131 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-# Per task: gymnasium env for v2 data (v4 = same MuJoCo model as D4RL's gym v3), D4RL's reference
-# returns for the normalized score, and the divisor of the RTG, its scale (paper App. A).
-TASKS = {
-    "hopper": {"eval_env": "Hopper-v4", "random": -20.272305, "expert": 3234.3, "rtg_scale": 400.0},
-    "walker2d": {"eval_env": "Walker2d-v4", "random": 1.629008, "expert": 4592.3, "rtg_scale": 550.0},
-    "halfcheetah": {"eval_env": "HalfCheetah-v4", "random": -280.178953, "expert": 12135.0, "rtg_scale": 1200.0},
-}
-D4RL_NAMES = tuple(f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS)
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
+# Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
+# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG's scale (paper App. A).
+TASKS = {
+    "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
+               "rtg_scale": 400.0},
+    "walker2d": {"eval_env": "Walker2d-v4", "dims": (17, 6), "random": 1.629008, "expert": 4592.3,
+                 "rtg_scale": 550.0},
+    "halfcheetah": {"eval_env": "HalfCheetah-v4", "dims": (17, 6), "random": -280.178953,
+                    "expert": 12135.0, "rtg_scale": 1200.0},
+}  # fmt: skip
 
 
 class Dataset(NamedTuple):
     name: str  # D4RL name, or the file's stem for --dataset-path
-    task: str  # hopper, walker2d or halfcheetah
+    task: str  # a key of TASKS
     eval_env: str
     observations: np.ndarray  # (N, obs_dim) float32
     actions: np.ndarray  # (N, act_dim) float32
     rewards: np.ndarray  # (N,) float32
     next_observations: np.ndarray  # (N, obs_dim) float32
-    terminals: np.ndarray  # (N,) bool: the transition ended the episode in a true terminal state
-    episode_ends: np.ndarray  # (num_episodes,) index one past each episode's last transition
+    terminals: np.ndarray  # (N,) bool: the transition ends the episode in a true terminal state
+    episode_ends: np.ndarray  # (episodes,) one past each episode's last transition
 
 
-def download_d4rl(name: str, path: Path) -> None:
-    """Download a D4RL file with a progress bar into a temporary file, renamed into place when complete."""
-    url = D4RL_URL.format(file=path.name)
+def download_d4rl(path: Path) -> None:
+    """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
+    url, part = D4RL_URL.format(path.name), path.with_suffix(".part")
     path.parent.mkdir(parents=True, exist_ok=True)
-    print(f"downloading {url} to {path}")
-    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
     try:
-        with urllib.request.urlopen(url, timeout=30) as response, os.fdopen(handle, "wb") as out:
-            total, done = int(response.headers.get("Content-Length", 0)), 0
-            while chunk := response.read(1 << 20):
-                out.write(chunk)
-                done += len(chunk)
-                print(f"\r  {done / 2**20:.0f} / {total / 2**20:.0f} MiB", end="", flush=True)
-        print()
-        os.replace(tmp, path)
-    except (urllib.error.URLError, OSError) as error:
-        Path(tmp).unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path")
+        urllib.request.urlretrieve(
+            url,
+            part,
+            lambda blocks, size, total: print(
+                f"\rdownloading {url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB",
+                end="",
+            ),
+        )
+        os.replace(part, path)
+    except OSError as error:  # urllib's URLError is an OSError
+        part.unlink(missing_ok=True)
+        sys.exit(
+            f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path"
+        )
+    print()  # fmt: skip
 
 
-def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None) -> Dataset:
-    """Read a D4RL-format HDF5 file; every problem with it is a one-line error."""
+def load_dataset(
+    env: str, dataset_path: str | None, data_dir: str, eval_env: str | None
+) -> Dataset:
+    """Read a D4RL-format HDF5 file (downloaded when missing); every problem is a one-line error."""
+    names = [f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS]
     if dataset_path is None:
-        if env not in D4RL_NAMES:
-            sys.exit(f"error: unknown dataset {env!r}; choose one of {', '.join(D4RL_NAMES)} or pass --dataset-path")
-        name, task = env, env.split("-")[0]
-        path = Path(data_dir).expanduser() / (env[: -len("-v2")].replace("-", "_") + "-v2.hdf5")
+        require(
+            env in names,
+            f"unknown dataset {env!r}; choose one of {', '.join(names)} or pass --dataset-path",
+        )
+        path = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
         if not path.exists():
-            download_d4rl(env, path)
-    else:
-        name, path = Path(dataset_path).stem, Path(dataset_path)
-        if not path.exists():
-            sys.exit(f"error: no dataset file at {path}; check --dataset-path")
-        task = env.split("-")[0]
+            download_d4rl(path)
+    path = Path(dataset_path or path)
+    require(path.exists(), f"no dataset file at {path}; check --dataset-path")
+    name, task = (env if dataset_path is None else path.stem), env.split("-")[0]
     if eval_env is not None:
-        task = next((t for t, spec in TASKS.items() if eval_env.lower().startswith(spec["eval_env"][:-3].lower())), "")
-        if not task:
-            sys.exit(f"error: --eval-env {eval_env} is not one of {', '.join(s['eval_env'] for s in TASKS.values())}")
-    if task not in TASKS:
-        sys.exit(f"error: cannot tell the task of {env!r}; name it with --eval-env, e.g. --eval-env Hopper-v4")
-    eval_env = eval_env or TASKS[task]["eval_env"]
+        task = next((task for task in TASKS if eval_env.lower().startswith(task)), "")
+        known = ", ".join(spec["eval_env"] for spec in TASKS.values())
+        require(task in TASKS, f"--eval-env {eval_env} is not one of {known}")
+    require(
+        task in TASKS, f"cannot tell the task of {env!r}; name it with --eval-env, e.g. Hopper-v4"
+    )
     try:
         with h5py.File(path, "r") as file:
-            missing = [key for key in D4RL_KEYS if not isinstance(file.get(key), h5py.Dataset)]
-            if missing:
-                sys.exit(f"error: {path} is not a D4RL dataset: it has no array {missing[0]!r}")
-            arrays = {key: file[key][()] for key in D4RL_KEYS}
+            arrays = {
+                key: file[key][()] for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)
+            }
     except OSError as error:
-        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path")
-    for key, array in arrays.items():
-        if array.dtype.kind not in "biuf":
-            sys.exit(f"error: {path}: {key} holds {array.dtype} values, not numbers; the file is not D4RL data")
-        rank = 2 if key in ("observations", "actions", "next_observations") else 1
-        if array.ndim == 0 or array.ndim != rank and array.shape[1:] != (1,):
-            rows = "(transitions, size)" if rank == 2 else "(transitions,)"
-            sys.exit(f"error: {path}: {key} has shape {array.shape}, where D4RL has {rows}")
+        sys.exit(
+            f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path"
+        )
+    for key in D4RL_KEYS:
+        require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
+        array, rank = (
+            arrays[key],
+            2 if key in ("observations", "actions", "next_observations") else 1,
+        )
+        require(
+            array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} values, not numbers"
+        )
+        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
+        shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
+        require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
         arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
-    if n == 0:
-        sys.exit(f"error: {path} holds no transitions")
+    require(n > 0, f"{path} holds no transitions")
     for key, array in arrays.items():
-        if len(array) != n:
-            sys.exit(f"error: {path}: {key} has {len(array)} rows but observations has {n}")
-        if array.dtype.kind == "f" and not np.isfinite(array).all():
-            sys.exit(f"error: {path}: {key} holds NaN or inf values; the file is corrupt")
+        require(len(array) == n, f"{path}: {key} has {len(array)} rows but observations has {n}")
+        finite = array.dtype.kind != "f" or np.isfinite(array).all()
+        require(finite, f"{path}: {key} holds NaN or inf values; the file is corrupt")
     for key in ("terminals", "timeouts"):
-        if not np.isin(arrays[key], (0, 1)).all():
-            sys.exit(f"error: {path}: {key} holds values other than 0 and 1; it must flag episode ends")
-    if arrays["observations"].shape != arrays["next_observations"].shape:
-        sys.exit(f"error: {path}: next_observations and observations have different shapes")
-    probe = gym.make(eval_env)
-    env_dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
-    probe.close()
-    data_dims = (arrays["observations"].shape[1], arrays["actions"].shape[1])
-    if env_dims != data_dims:
-        sys.exit(f"error: {eval_env} has (obs, act) sizes {env_dims} but {path} has {data_dims}; fix --eval-env")
-    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep them), and
-    # at an unflagged seam where the next row does not continue this one (the original IQL code splits there
-    # too: the join of a concatenated medium-expert file, say); a file that stops mid-episode ends there.
-    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    jumps = np.linalg.norm(arrays["observations"][1:] - arrays["next_observations"][:-1], axis=1)
-    ends = np.union1d(np.union1d(flagged, np.flatnonzero(jumps > 1e-6) + 1), [n])
-    return Dataset(
-        name=name,
-        task=task,
-        eval_env=eval_env,
-        observations=arrays["observations"].astype(np.float32),
-        actions=arrays["actions"].astype(np.float32),
-        rewards=arrays["rewards"].astype(np.float32),
-        next_observations=arrays["next_observations"].astype(np.float32),
-        terminals=arrays["terminals"].astype(bool),
-        episode_ends=ends,
+        flags = np.isin(arrays[key], (0, 1)).all()
+        require(flags, f"{path}: {key} holds values other than 0 and 1; it must flag episode ends")
+    obs, next_obs = arrays["observations"], arrays["next_observations"]
+    require(
+        obs.shape == next_obs.shape,
+        f"{path}: next_observations and observations have different shapes",
     )
+    eval_env, dims = eval_env or TASKS[task]["eval_env"], (obs.shape[1], arrays["actions"].shape[1])
+    env_dims = TASKS[task]["dims"]
+    require(dims == env_dims, f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}")
+    # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
+    # them), and where a row does not continue the one before (a seam, such as the join of
+    # medium-expert's two parts; the original IQL code splits there too).
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
+    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6) + 1
+    ends = np.union1d(np.union1d(flagged, seams), [n])
+    columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
+    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends)
 
 
 def normalized_score(task: str, episode_return: float) -> float:
-    """D4RL normalized score on its 0-100 scale (the paper's tables divide it by 100)."""
-    return 100.0 * (episode_return - TASKS[task]["random"]) / (TASKS[task]["expert"] - TASKS[task]["random"])
+    """D4RL's normalized score, 0 random to 100 expert (the paper's tables divide it by 100)."""
+    spec = TASKS[task]
+    return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
@@ -662,44 +739,58 @@ def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
 
 
 # --- copied block: run-utilities (keep identical in every script) ---
-def check_args(args, intervals: dict[str, str]) -> None:
-    """Stop with one line on stderr, before any data is read or file written, on an argument that makes no sense.
+def require(ok: bool, message: str) -> None:
+    """Stop with a one-line error: a bad input is never a traceback."""
+    if not ok:
+        sys.exit(f"error: {message}")
 
-    `intervals` gives each numeric flag of the script its range, "[" and "]" including the end, "(" and ")"
-    excluding it; a float must also be finite, and an unset optional (None) takes its default later. The
-    experiment flags that every script has are checked here too.
-    """
-    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds are 32-bit
+
+def check_args(args, intervals: dict[str, str]) -> None:
+    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives each
+    numeric flag's range ("[" includes the end, "(" excludes it); None takes its default later."""
+    for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
-        if value is None:
-            continue
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        above = value > low or (interval[0] == "[" and value == low)
-        below = value < high or (interval[-1] == "]" and value == high)
-        if not (above and below and math.isfinite(value)):
-            sys.exit(f"error: --{name.replace('_', '-')} must be in {interval}, got {value}")
-    if not args.exp_name or os.sep in args.exp_name:
-        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+        if value is not None:
+            low, high = (float(end) for end in interval[1:-1].split(","))
+            above = value > low or interval[0] == "[" and value == low
+            below = value < high or interval[-1] == "]" and value == high
+            flag = f"--{name.replace('_', '-')}"
+            require(
+                above and below and math.isfinite(value),
+                f"{flag} must be in {interval}, got {value}",
+            )
+    name = args.exp_name
+    require(
+        bool(name) and os.sep not in name,
+        f"--exp-name {name!r} must be a non-empty name without {os.sep!r}",
+    )
     for flag in ("output_dir", "data_dir"):
         folder = Path(getattr(args, flag)).expanduser().absolute()
         existing = next(path for path in (folder, *folder.parents) if path.exists())
-        if not existing.is_dir() or not os.access(existing, os.W_OK):
-            sys.exit(f"error: --{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        sys.exit("error: --track logs to Weights & Biases, which is not installed; pip install wandb")
-    if args.track and not args.wandb_project_name:
-        sys.exit("error: --wandb-project-name must not be empty with --track")
+        writable = existing.is_dir() and os.access(existing, os.W_OK)
+        require(
+            writable, f"--{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}"
+        )
+    if args.track:
+        installed = importlib.util.find_spec("wandb") is not None
+        require(
+            installed, "--track logs to Weights & Biases, which is not installed: pip install wandb"
+        )
+        require(
+            bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
+        )
 
 
 def resolve_device(choice: str) -> torch.device:
-    if choice == "cuda" and not torch.cuda.is_available():
-        sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    cuda = torch.cuda.is_available()
+    require(
+        choice != "cuda" or cuda, "--device cuda but no CUDA device is available; use cpu or auto"
+    )
+    return torch.device("cuda" if choice == "cuda" or choice == "auto" and cuda else "cpu")
 
 
 def save_atomically(payload: dict, path: Path) -> None:
-    """Write to a temporary file beside `path`, then rename it: an interrupted run never leaves half a file.
-
+    """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
     A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -747,11 +838,16 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         terminal = bool(dataset.terminals[end - 1])
         pad = horizon - 1 if terminal else 0
         states = np.concatenate(
-            [dataset.observations[begin:end], np.repeat(dataset.next_observations[end - 1 : end], pad, 0)]
+            [
+                dataset.observations[begin:end],
+                np.repeat(dataset.next_observations[end - 1 : end], pad, 0),
+            ]
         )
         rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
         terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
-        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)])
+        actions = np.concatenate(
+            [dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)]
+        )
         rtg = np.zeros(length + pad, np.float64)
         running = 0.0
         for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
@@ -783,17 +879,15 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
-    """Clips the TD targets to the returns the data can produce (the bound) and watches the raw ones (the alarm).
+    """Clips TD targets to the returns the data can produce (the bound); watches the raw ones (the alarm).
 
-    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma); 0 is
-    inside because an episode may end at any step. A target outside it is the critic extrapolating where the
-    data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The watch measures the targets before the
-    clip: a mean taken after it could never leave the range, so an alarm on it could never fire. Per window
-    between two checks, the alarm says
-    - WARNING when more than 1% of the raw targets lie outside the range (the bound is changing what the critic
-      learns) or the raw mean is above the largest discounted return-to-go of the data (no policy's value,
-      averaged over the data's states, should exceed the best return the data ever saw; an unbounded walker2d
-      run crossed it with its score at a fifth of where it started, long before it reached the range's top);
+    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma) (0
+    as an episode may end at any step). A target outside it is the critic extrapolating where the data has
+    no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets before the clip,
+    since after it their mean could never leave the range. Per window between two checks it says
+    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the critic
+      learns) or their mean is above the data's best discounted return-to-go (no policy's value, averaged
+      over the data's states, should be: an unbounded walker2d run crossed it long before the range's top);
     - DIVERGED when the raw mean leaves the range.
     """
 
@@ -806,26 +900,27 @@ class TargetWatch:
             running = values[t] + (0.0 if t in last_steps else gamma * running)
             self.data_return_max = max(self.data_return_max, running)
         self.bound, self.warned_at, self.diverged_at, self.warning = bound, None, None, ""
-        self.sums = torch.zeros(2, 2, device=rewards.device)  # rows: this window, the run; columns: mean, outside
-        self.batches = [0, 0]
-        self.last = (math.nan, math.nan)
+        self.sums = torch.zeros(
+            2, 2, device=rewards.device
+        )  # rows: window, run; columns: mean, outside
+        self.batches, self.last = [0, 0], (math.nan, math.nan)
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
-        """Record a batch of raw targets; return them clipped to the range with the bound on, else unchanged."""
+        """Record a batch of raw targets; return them clipped to the range with the bound on."""
         outside = ((target < self.low) | (target > self.high)).float().mean()
         self.sums += torch.stack([target.mean(), outside])
         self.batches = [self.batches[0] + 1, self.batches[1] + 1]
         return target.clamp(self.low, self.high) if self.bound else target
 
     def check(self, iteration: int) -> tuple[float, float]:
-        """The raw mean target and the share outside the range since the last check (or the last window's)."""
+        """The raw mean target and the share outside the range since the last check."""
         if self.batches[0]:
             self.last = mean, outside = tuple((self.sums[0] / self.batches[0]).tolist())
             self.sums[0], self.batches[0] = 0.0, 0
             if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
                 self.warned_at = iteration
-                self.warning = f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f}"
-                self.warning += f" (the data's best return {self.data_return_max:.1f})"
+                self.warning = (f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f} "
+                                f"(the data's best return {self.data_return_max:.1f})")  # fmt: skip
             if self.diverged_at is None and not self.low <= mean <= self.high:
                 self.diverged_at = iteration
         return self.last
@@ -836,76 +931,78 @@ class TargetWatch:
 
     def alarm(self) -> str:
         """What the progress line says once the alarm has gone off."""
-        text = f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        text = (
+            f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
+        )
         if self.diverged_at is not None:
             text += f" | DIVERGED at {self.diverged_at}: raw mean target left [{self.low:.1f}, {self.high:.1f}]"
         return text
 
     def report(self) -> dict:
-        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()
-        return {
-            "mean_raw_target": mean,  # over the run, before the bound
-            "target_outside_fraction": outside,  # the share the bound clipped (or would have, with it off)
-            "feasible_target_range": [self.low, self.high],
-            "data_return_max": self.data_return_max,
-            "target_bound": self.bound,
-            "warned": self.warned_at is not None,
-            "warned_at": self.warned_at,
-            "diverged": self.diverged_at is not None,
-            "diverged_at": self.diverged_at,
-        }
+        mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
+        return {"mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
+                "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
+                "warned": self.warned_at is not None, "warned_at": self.warned_at,
+                "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at}  # fmt: skip
 
 
 # --- end copied block ---
 
 
 # --- copied block: rollout-cache (keep identical in every script) ---
-def free_memory(device: torch.device) -> int | None:
-    """Bytes free on the device: CUDA's own count, or Linux's MemAvailable; None where neither is known."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    try:
-        meminfo = Path("/proc/meminfo").read_text().split()
-    except OSError:
-        return None
-    return int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if "MemAvailable:" in meminfo else None
+def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple:
+    """Sample M futures for every dataset pair once, before RL, for Diff-MVE to reuse (the rollout cache).
 
-
-def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple[torch.Tensor, ...]:
-    """Sample M imagined futures for every dataset pair once, before RL, for Diff-MVE to reuse (docs/usage.md).
-
-    The DWM's future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
-    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple of
-    per-pair tensors; the cache holds each of them as (N, M, ...) on the device of `data`.
+    A DWM future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
+    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple
+    of per-pair tensors; the cache holds each as (N, M, ...) on the device of `data`.
     """
-    num_pairs, pairs_per_call = len(data.rewards), max(batch_size // futures_per_pair, 1)
+    device, num_pairs = data.rewards.device, len(data.rewards)
     one_future = rollout(Transitions(*(column[:1] for column in data)))
-    needed = 2 * num_pairs * futures_per_pair * sum(x.numel() * x.element_size() for x in one_future)  # chunks + cat
-    free = free_memory(data.rewards.device)
-    if free is not None and needed > free:
-        sys.exit(
-            f"error: the rollout cache of --futures-per-pair {futures_per_pair} needs {needed / 2**30:.1f} GiB and "
-            f"{data.rewards.device} has {free / 2**30:.1f} GiB free; lower it, or 0 samples on the fly"
+    needed = (
+        2 * num_pairs * futures_per_pair * sum(x.nbytes for x in one_future)
+    )  # the chunks and the cat
+    if device.type == "cuda":
+        free = torch.cuda.mem_get_info(device)[0]
+    else:  # Linux's MemAvailable (free memory and reclaimable cache); unchecked where there is none
+        meminfo = (
+            Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
         )
-    chunks, start = [], time.time()
+        free = (
+            int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024
+            if "MemAvailable:" in meminfo
+            else math.inf
+        )
+    size = f"needs {needed / 2**30:.1f} GiB and {device} has {free / 2**30:.1f} GiB free"
+    print(f"the rollout cache of {futures_per_pair} futures per pair {size}")
+    require(
+        needed <= free,
+        f"the rollout cache of --futures-per-pair {futures_per_pair} {size}; lower it, or 0 samples on the fly",
+    )
+    chunks, start, pairs_per_call = [], time.time(), max(batch_size // futures_per_pair, 1)
     for first in range(0, num_pairs, pairs_per_call):
-        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=data.rewards.device)
-        batch = Transitions(*(column[index].repeat_interleave(futures_per_pair, 0) for column in data))
-        chunks.append([x.reshape(len(index), futures_per_pair, *x.shape[1:]) for x in rollout(batch)])
+        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=device)
+        batch = Transitions(
+            *(column[index].repeat_interleave(futures_per_pair, 0) for column in data)
+        )
+        chunks.append(
+            [x.reshape(len(index), futures_per_pair, *x.shape[1:]) for x in rollout(batch)]
+        )
         done = first + len(index)
-        print(f"\rcaching futures: {done}/{num_pairs} pairs, {done / (time.time() - start):.0f} pairs/s", end="")
-    cache = tuple(torch.cat(parts) for parts in zip(*chunks))
-    memory = sum(x.numel() * x.element_size() for x in cache) / 2**20
-    print(f"\ncached {futures_per_pair} futures per pair in {time.time() - start:.1f} s ({memory:.1f} MiB)")
-    return cache
+        print(
+            f"\rcaching futures: {done}/{num_pairs} pairs, {done / (time.time() - start):.0f} pairs/s",
+            end="",
+        )
+    print(f"\ncached {futures_per_pair} futures per pair in {time.time() - start:.1f} s")
+    return tuple(torch.cat(parts) for parts in zip(*chunks))
 
 
 # --- end copied block ---
 
 
 # --- copied block: evaluation (keep identical in every script) ---
-def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean: torch.Tensor, obs_std: torch.Tensor):
-    """Returns of `episodes` episodes of the deterministic policy, side by side in a gymnasium vector env.
+def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
+    """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
 
     Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
     does after that no longer counts.
@@ -915,8 +1012,8 @@ def evaluate(actor: nn.Module, eval_env: str, episodes: int, seed: int, obs_mean
     returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
     while not done.all():
         with torch.no_grad():
-            obs_tensor = (torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device) - obs_mean) / obs_std
-            actions = actor(obs_tensor).cpu().numpy()
+            obs_tensor = torch.as_tensor(obs, dtype=torch.float32, device=obs_mean.device)
+            actions = actor((obs_tensor - obs_mean) / obs_std).cpu().numpy()
         obs, rewards, terminations, truncations, _ = envs.step(actions)
         returns += np.where(done, 0.0, rewards)
         done |= terminations | truncations
@@ -939,13 +1036,19 @@ if __name__ == "__main__":
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
 
     # the Transformer world model: loaded from disk when it exists, else trained once per dataset and saved
-    model_path = Path(args.model_checkpoint or Path(args.output_dir) / "transformer" / f"{dataset.name}.pt")
+    model_path = Path(
+        args.model_checkpoint or Path(args.output_dir) / "transformer" / f"{dataset.name}.pt"
+    )
     if model_path.is_dir():
-        sys.exit(f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write")
+        sys.exit(
+            f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write"
+        )
     world_model = load_world_model(model_path, dataset, device) if model_path.exists() else None
     sequence_length = world_model.horizon if world_model else args.sequence_length
     if not args.model_only and args.horizon >= sequence_length:  # before any training
-        sys.exit(f"error: --horizon {args.horizon} must be in [1, T) with the Transformer's T = {sequence_length}")
+        sys.exit(
+            f"error: --horizon {args.horizon} must be in [1, T) with the Transformer's T = {sequence_length}"
+        )
     # Decision Transformer's undiscounted return-to-go (gamma = 1): the paper conditions the Transformer on DT's
     # target returns, over the same RTG scale as the DWM's.
     windows = build_windows(dataset, sequence_length, gamma=1.0)
@@ -960,13 +1063,21 @@ if __name__ == "__main__":
                 f"{len(dataset.episode_ends)} episodes held out, and one cut by a timeout must be at least T long); "
                 "lower --sequence-length or --holdout-fraction"
             )
-        world_model = train_world_model(dataset, windows, windows.starts[train], heldout, args, device)
-        save_atomically({"config": world_model.config, "model": world_model.state_dict()}, model_path)
+        world_model = train_world_model(
+            dataset, windows, windows.starts[train], heldout, args, device
+        )
+        save_atomically(
+            {"config": world_model.config, "model": world_model.state_dict()}, model_path
+        )
         print(f"wrote {model_path}")
     if args.model_only:
         sys.exit(0)
 
-    rtg = args.rtg if args.rtg is not None else DEFAULT_RTG[dataset.task] / TASKS[dataset.task]["rtg_scale"]
+    rtg = (
+        args.rtg
+        if args.rtg is not None
+        else DEFAULT_RTG[dataset.task] / TASKS[dataset.task]["rtg_scale"]
+    )
     data = Transitions(
         torch.as_tensor(dataset.observations, device=device),
         torch.as_tensor(dataset.actions, device=device),
@@ -974,11 +1085,17 @@ if __name__ == "__main__":
         torch.as_tensor(dataset.next_observations, device=device),
         1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
     )
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # observation normalization
+    obs_mean, obs_std = (
+        data.observations.mean(0),
+        data.observations.std(0) + 1e-3,
+    )  # observation normalization
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
     reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
     watch = TargetWatch(
-        data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound=args.target_bound == "data"
+        data.rewards * reward_scale,
+        dataset.episode_ends,
+        args.gamma,
+        bound=args.target_bound == "data",
     )
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
@@ -1012,10 +1129,13 @@ if __name__ == "__main__":
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name)
+        wandb.init(
+            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
+        )
     writer = SummaryWriter(str(run_dir))
     writer.add_text(
-        "hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        "hyperparameters",
+        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
     )
 
     evaluations, train_time, tick = [], 0.0, time.time()
@@ -1039,8 +1159,12 @@ if __name__ == "__main__":
             # the DWM scripts' targets, bounded (docs/decisions.md): TD3+BC's and PQL's H-step Diff-MVE, IQL's
             # lambda-return
             if args.algo == "td3bc":  # target policy smoothing (TD3)
-                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
-                bootstrap = torch.min(*critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1)))
+                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(
+                    -args.noise_clip, args.noise_clip
+                )
+                bootstrap = torch.min(
+                    *critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1))
+                )
                 target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
             elif args.algo == "iql":
                 future_values = value(future_obs).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
@@ -1053,9 +1177,15 @@ if __name__ == "__main__":
             if args.algo != "td3bc":
                 target_q = torch.min(*critic_target(obs, batch.actions))
 
-        if args.algo != "td3bc":  # V: expectile regression (IQL, Eq. C.4) or MSE (PQL) on min of the target Qs
+        if (
+            args.algo != "td3bc"
+        ):  # V: expectile regression (IQL, Eq. C.4) or MSE (PQL) on min of the target Qs
             v = value(obs).squeeze(-1)
-            value_loss = expectile_loss(target_q - v, args.expectile) if args.algo == "iql" else F.mse_loss(v, target_q)
+            value_loss = (
+                expectile_loss(target_q - v, args.expectile)
+                if args.algo == "iql"
+                else F.mse_loss(v, target_q)
+            )
             value_optimizer.zero_grad(set_to_none=True)
             value_loss.backward()
             value_optimizer.step()
@@ -1067,16 +1197,22 @@ if __name__ == "__main__":
         critic_loss.backward()
         critic_optimizer.step()
 
-        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # TD3+BC's delayed actor and targets
+        if (
+            args.algo == "td3bc" and iteration % args.policy_frequency == 0
+        ):  # TD3+BC's delayed actor and targets
             policy_action = actor(obs)
             q = critic(obs, policy_action)[0]
-            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(policy_action, batch.actions)
+            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(
+                policy_action, batch.actions
+            )
             actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_optimizer.step()
             soft_update(actor, actor_target, args.tau)
             soft_update(critic, critic_target, args.tau)
-        elif args.algo != "td3bc":  # IQL's advantage-weighted regression (Eq. C.5), targets every iteration
+        elif (
+            args.algo != "td3bc"
+        ):  # IQL's advantage-weighted regression (Eq. C.5), targets every iteration
             with torch.no_grad():
                 weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
             actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
@@ -1088,7 +1224,10 @@ if __name__ == "__main__":
         if iteration % args.log_every == 0:
             losses = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item()}
             losses |= {"losses/value": value_loss.item()}
-            losses |= {"values/bootstrap": bootstrap.mean().item(), "values/q_data": q1.mean().item()}
+            losses |= {
+                "values/bootstrap": bootstrap.mean().item(),
+                "values/q_data": q1.mean().item(),
+            }
             for name, number in losses.items():
                 if not math.isfinite(number):
                     sys.exit(
@@ -1096,18 +1235,30 @@ if __name__ == "__main__":
                     )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {"values/mean_raw_target": mean_target, "values/target_outside_fraction": outside}
-            scalars |= {"charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # alarm: 0, 1 warned, 2
+            scalars = losses | {
+                "values/mean_raw_target": mean_target,
+                "values/target_outside_fraction": outside,
+            }
+            scalars |= {
+                "charts/alarm": watch.level(),
+                "charts/iterations_per_second": speed,
+            }  # alarm: 0, 1 warned, 2
             for name, number in scalars.items():
                 writer.add_scalar(name, number, iteration)
-            score = f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            score = (
+                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
+                if evaluations
+                else ""
+            )
             print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
                   f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
                   f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std)
+            returns = evaluate(
+                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
+            )
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
@@ -1148,4 +1299,6 @@ if __name__ == "__main__":
             tick = time.time()
 
     writer.close()
-    print(f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}")
+    print(
+        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
+    )
