@@ -223,7 +223,7 @@ D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
-# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG's scale (paper App. A).
+# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG scale (paper App. A).
 TASKS = {
     "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
                "rtg_scale": 400.0},
@@ -249,68 +249,49 @@ class Dataset(NamedTuple):
 def download_d4rl(path: Path) -> None:
     """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
     url, part = D4RL_URL.format(path.name), path.with_suffix(".part")
+
+    def progress(blocks: int, size: int, total: int) -> None:
+        print(f"\r{url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB", end="")
+
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        urllib.request.urlretrieve(
-            url,
-            part,
-            lambda blocks, size, total: print(
-                f"\rdownloading {url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB",
-                end="",
-            ),
-        )
+        urllib.request.urlretrieve(url, part, progress)
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(
-            f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path"
-        )
-    print()  # fmt: skip
+        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+    print()
 
 
-def load_dataset(
-    env: str, dataset_path: str | None, data_dir: str, eval_env: str | None
-) -> Dataset:
+def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None):
     """Read a D4RL-format HDF5 file (downloaded when missing); every problem is a one-line error."""
     names = [f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS]
-    if dataset_path is None:
-        require(
-            env in names,
-            f"unknown dataset {env!r}; choose one of {', '.join(names)} or pass --dataset-path",
-        )
-        path = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
-        if not path.exists():
-            download_d4rl(path)
-    path = Path(dataset_path or path)
+    unknown = dataset_path is None and env not in names
+    require(not unknown, f"unknown dataset {env!r}; choose one of {', '.join(names)}")
+    d4rl_file = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
+    path = Path(dataset_path or d4rl_file)
+    if dataset_path is None and not path.exists():
+        download_d4rl(path)
     require(path.exists(), f"no dataset file at {path}; check --dataset-path")
     name, task = (env if dataset_path is None else path.stem), env.split("-")[0]
     if eval_env is not None:
         task = next((task for task in TASKS if eval_env.lower().startswith(task)), "")
         known = ", ".join(spec["eval_env"] for spec in TASKS.values())
         require(task in TASKS, f"--eval-env {eval_env} is not one of {known}")
-    require(
-        task in TASKS, f"cannot tell the task of {env!r}; name it with --eval-env, e.g. Hopper-v4"
-    )
+    require(task in TASKS, f"cannot tell the task of {env!r}; name its env with --eval-env")
     try:
         with h5py.File(path, "r") as file:
-            arrays = {
-                key: file[key][()] for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)
-            }
+            keys = [key for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)]
+            arrays = {key: file[key][()] for key in keys}
     except OSError as error:
-        sys.exit(
-            f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path"
-        )
+        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or fix the path")
     for key in D4RL_KEYS:
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
-        array, rank = (
-            arrays[key],
-            2 if key in ("observations", "actions", "next_observations") else 1,
-        )
-        require(
-            array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} values, not numbers"
-        )
-        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
+        array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
+        numbers = array.dtype.kind in "biuf"
+        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
+        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
         arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
@@ -319,23 +300,20 @@ def load_dataset(
         require(len(array) == n, f"{path}: {key} has {len(array)} rows but observations has {n}")
         finite = array.dtype.kind != "f" or np.isfinite(array).all()
         require(finite, f"{path}: {key} holds NaN or inf values; the file is corrupt")
-    for key in ("terminals", "timeouts"):
-        flags = np.isin(arrays[key], (0, 1)).all()
-        require(flags, f"{path}: {key} holds values other than 0 and 1; it must flag episode ends")
+        flags = key not in ("terminals", "timeouts") or np.isin(array, (0, 1)).all()
+        require(flags, f"{path}: {key} holds values other than 0 and 1; it flags episode ends")
     obs, next_obs = arrays["observations"], arrays["next_observations"]
-    require(
-        obs.shape == next_obs.shape,
-        f"{path}: next_observations and observations have different shapes",
-    )
-    eval_env, dims = eval_env or TASKS[task]["eval_env"], (obs.shape[1], arrays["actions"].shape[1])
-    env_dims = TASKS[task]["dims"]
+    same = obs.shape == next_obs.shape
+    require(same, f"{path}: next_observations and observations have different shapes")
+    dims, env_dims = (obs.shape[1], arrays["actions"].shape[1]), TASKS[task]["dims"]
+    eval_env = eval_env or TASKS[task]["eval_env"]
     require(dims == env_dims, f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}")
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # them), and where a row does not continue the one before (a seam, such as the join of
     # medium-expert's two parts; the original IQL code splits there too).
-    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6) + 1
-    ends = np.union1d(np.union1d(flagged, seams), [n])
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
+    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
+    ends = np.union1d(np.union1d(flagged + 1, seams + 1), [n])
     columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
     return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends)
 
@@ -355,7 +333,7 @@ def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
 
 # --- copied block: dwm-network (keep identical in every script) ---
 def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
-    """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17), betas <= 0.999."""
+    """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17)."""
     k = torch.arange(diffusion_steps + 1, dtype=torch.float64)
     f = torch.cos((k / diffusion_steps + s) / (1 + s) * math.pi / 2) ** 2
     betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
@@ -363,7 +341,7 @@ def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
 
 
 def interpolate(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor) -> torch.Tensor:
-    """Piecewise-linear map per dimension: x (N, D), xp and fp (D, M) increasing; clamped at the ends."""
+    """Piecewise-linear map per dimension: x (N, D); xp, fp (D, M) increasing; clamped at ends."""
     xt = x.T.contiguous()  # (D, N)
     i = torch.searchsorted(xp, xt).clamp(1, xp.shape[1] - 1)
     x0, x1, f0, f1 = xp.gather(1, i - 1), xp.gather(1, i), fp.gather(1, i - 1), fp.gather(1, i)
@@ -393,10 +371,8 @@ class ResidualBlock(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, embed_dim: int):
         super().__init__()
-        self.block1, self.block2 = (
-            conv_block(in_channels, out_channels),
-            conv_block(out_channels, out_channels),
-        )
+        self.block1 = conv_block(in_channels, out_channels)
+        self.block2 = conv_block(out_channels, out_channels)
         self.embed = nn.Sequential(nn.Mish(), nn.Linear(embed_dim, out_channels))
         same = in_channels == out_channels
         self.skip = nn.Identity() if same else nn.Conv1d(in_channels, out_channels, 1)
@@ -408,18 +384,16 @@ class ResidualBlock(nn.Module):
 class TemporalUnet(nn.Module):
     """Noise predictor eps_theta(x_k, k, g, a_t): Decision Diffuser's temporal U-Net (paper App. A).
 
-    The step k goes through a sinusoidal embedding and a 2-layer MLP, the RTG g and the action a_t through
-    3-layer MLPs; the three embeddings are concatenated. Classifier-free guidance's null condition zeroes
-    the RTG's embedding (as Decision Diffuser does); s_t and a_t are always given.
+    The step k goes through a sinusoidal embedding and a 2-layer MLP, the RTG g and the action a_t
+    through 3-layer MLPs; the three embeddings are concatenated. Classifier-free guidance's null
+    condition zeroes the RTG's embedding (as Decision Diffuser does); s_t and a_t are always given.
     """
 
     def __init__(self, transition_dim: int, act_dim: int, dim: int, dim_mults: tuple[int, ...]):
         super().__init__()
 
-        def mlp(*first: nn.Module) -> nn.Sequential:  # then two more layers, to width dim
-            return nn.Sequential(
-                *first, nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim)
-            )
+        def mlp(*head: nn.Module) -> nn.Sequential:  # the head, then two more layers
+            return nn.Sequential(*head, nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
 
         self.step_mlp = mlp(SinusoidalEmbedding(dim))
         self.rtg_mlp = mlp(nn.Linear(1, dim), nn.Mish())
@@ -442,9 +416,8 @@ class TemporalUnet(nn.Module):
 
     def forward(self, x, k, rtg, action, use_rtg):
         # x (batch, T, transition_dim); k (batch,); rtg, use_rtg (batch, 1); action (batch, act_dim)
-        embedding = torch.cat(
-            [self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)], -1
-        )
+        conditions = [self.step_mlp(k), use_rtg * self.rtg_mlp(rtg), self.action_mlp(action)]
+        embedding = torch.cat(conditions, -1)
         h, skips = x.transpose(1, 2), []  # (batch, channels, T)
         for block1, block2, downsample in self.downs:
             h = block2(block1(h, embedding), embedding)
@@ -460,25 +433,23 @@ class TemporalUnet(nn.Module):
 class DiffusionWorldModel(nn.Module):
     """The U-Net, the noise schedule and the data's normalizers (so that `.to(device)` moves all).
 
-    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}], a = a_t
-    at h = 0 and zero after (future actions are not modelled, paper App. A), d_{t+h} = 1 once the episode
-    has reached a true terminal (decision: the flag lets Diff-MVE stop bootstrapping there). In the model's
-    space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to [-1, 1], d is -1 or 1.
-    The U-Net's output is read as the noise or as x0 (config["prediction"]).
+    A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}]:
+    a = a_t at h = 0 and zero after (future actions are not modelled, paper App. A); d_{t+h} = 1
+    once the episode has reached a true terminal (decision: Diff-MVE stops bootstrapping there). In
+    the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to
+    [-1, 1], d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
         super().__init__()
         self.config, obs_dim, act_dim = config, config["obs_dim"], config["act_dim"]
         self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, config["sequence_length"]
-        self.transition_dim = obs_dim + act_dim + 2
+        transition_dim = self.transition_dim = obs_dim + act_dim + 2
         self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
-        self.unet = TemporalUnet(
-            self.transition_dim, act_dim, config["dim"], tuple(config["dim_mults"])
-        )
+        self.unet = TemporalUnet(transition_dim, act_dim, config["dim"], tuple(config["dim_mults"]))
         self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
-        # What sampling is given (s_t, a_t, zero future actions), inpainted at every step (paper Alg. A.2).
-        known = torch.zeros(self.horizon, self.transition_dim, dtype=torch.bool)
+        # What sampling is given (s_t, a_t, zero future actions), inpainted every step (Alg. A.2).
+        known = torch.zeros(self.horizon, transition_dim, dtype=torch.bool)
         known[0, : obs_dim + act_dim] = known[1:, obs_dim : obs_dim + act_dim] = True
         self.register_buffer("known", known)
         levels = torch.linspace(-1, 1, config["num_quantiles"]).expand(obs_dim, -1).contiguous()
@@ -487,48 +458,43 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("state_mean", torch.zeros(obs_dim))
         self.register_buffer("state_std", torch.ones(obs_dim))
         self.register_buffer("reward_range", torch.zeros(2))
-        # The range of the training windows in the model's space, per entry: x0 estimates are clipped to it.
-        self.register_buffer("x0_low", -torch.ones(self.transition_dim))
-        self.register_buffer("x0_high", torch.ones(self.transition_dim))
+        # The training windows' range in the model's space, per entry: x0 estimates are clipped.
+        self.register_buffer("x0_low", -torch.ones(transition_dim))
+        self.register_buffer("x0_high", torch.ones(transition_dim))
 
-    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
-        """States to the model's space by their CDF (decision, from SynthER) or by mean and std."""
+    def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+        """States to the model's space (or back) by their CDF (decision, from SynthER) or mean, std."""
         if self.state_normalizer == "gaussian":
-            return (states - self.state_mean) / self.state_std
-        flat = interpolate(
-            states.reshape(-1, self.obs_dim), self.state_quantiles, self.quantile_levels
-        )
+            mean, std = self.state_mean, self.state_std
+            return states * std + mean if inverse else (states - mean) / std
+        cdf = (
+            self.state_quantiles,
+            self.quantile_levels,
+        )  # the CDF's values at the data's quantiles
+        flat = interpolate(states.reshape(-1, self.obs_dim), *(cdf[::-1] if inverse else cdf))
         return flat.reshape(states.shape)
 
     def unnormalize_states(self, states: torch.Tensor) -> torch.Tensor:
-        if self.state_normalizer == "gaussian":
-            return states * self.state_std + self.state_mean
-        flat = interpolate(
-            states.reshape(-1, self.obs_dim), self.quantile_levels, self.state_quantiles
-        )
-        return flat.reshape(states.shape)
+        return self.normalize_states(states, inverse=True)
 
     def unnormalize_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
         low, high = self.reward_range
         return (rewards + 1) / 2 * (high - low) + low
 
-    def known_values(self, normalized_states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """The known entries of x_k, (batch, T, transition_dim): s_t (model space) and a_t at step 0,
-        zeros elsewhere (no future action is ever shown). Training and sampling both inpaint these."""
-        values = normalized_states.new_zeros(
-            len(normalized_states), self.horizon, self.transition_dim
-        )
-        values[:, 0, : self.obs_dim + self.act_dim] = torch.cat([normalized_states, actions], -1)
+    def known_values(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The known entries of x_k, (batch, T, transition_dim): s_t (in the model's space) and a_t
+        at step 0, zeros elsewhere (no future action is ever shown). Training and sampling inpaint
+        these."""
+        values = states.new_zeros(len(states), self.horizon, self.transition_dim)
+        values[:, 0, : self.obs_dim + self.act_dim] = torch.cat([states, actions], -1)
         return values
 
     def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
         return torch.where(self.known, known_values, x)
 
-    def estimate_x0(
-        self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor
-    ) -> torch.Tensor:
-        """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision Diffuser's
-        clip_denoised). Both readings are affine in the output: guidance mixes either kind alike."""
+    def estimate_x0(self, x_k, output, alpha_bar) -> torch.Tensor:
+        """x0 from the U-Net's output at x_k, clipped to the training data's range (Decision
+        Diffuser's clip_denoised). Both readings are affine in the output: guidance mixes either."""
         if self.prediction == "epsilon":
             output = (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
         return output.clamp(self.x0_low, self.x0_high)
@@ -543,15 +509,12 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
         sys.exit(f"error: {path} is not a DWM checkpoint ({type(error).__name__}); retrain it")
-    state = "optimizer" in checkpoint
-    require(
-        not state, f"{path} is the training state of --resume, not the DWM; pass the .pt beside it"
-    )
+    if "optimizer" in checkpoint:
+        sys.exit(
+            f"error: {path} is the training state of --resume, not the DWM; use the .pt beside it"
+        )
     trained_on, name = config["dataset"], dataset.name
-    require(
-        trained_on == name,
-        f"{path} was trained on {trained_on!r}, not {name!r}; pass its --checkpoint",
-    )
+    require(trained_on == name, f"{path} was trained on {trained_on!r}, not {name!r}; retrain it")
     dims = (config["obs_dim"], config["act_dim"])
     data_dims = (dataset.observations.shape[1], dataset.actions.shape[1])
     require(
@@ -580,20 +543,16 @@ def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int
 
 
 def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
-    """Mean and std of q(x_{k-1} | x_k, x0) over one strided step (paper Eq. A.1; Ho et al. eq. 7)."""
+    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.1; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
     mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
     return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()
 
 
 @torch.no_grad()
-def denoise(
-    model, known_values, actions, rtg, guidance, sampling_steps, temperature
-) -> torch.Tensor:
-    """The guided reverse process, (s_t, a_t) inpainted before and after every step (paper Alg. A.2).
-
-    One network call per step gives the conditional and the null-RTG predictions, batched together.
-    """
+def denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature):
+    """The guided reverse process, (s_t, a_t) inpainted before and after every step (paper Alg.
+    A.2). One network call per step gives the conditional and the null-RTG predictions together."""
     batch = len(known_values)
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
@@ -608,13 +567,11 @@ def denoise(
     return x
 
 
-def sample_futures(
-    model, states, actions, rtg, guidance, sampling_steps=3, temperature=0.5
-) -> Futures:
-    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and an RTG (paper Alg. 2).
+def sample_futures(model, states, actions, rtg, guidance, sampling_steps=3, temperature=0.5):
+    """Sample r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} given (s_t, a_t) and an RTG (Alg. 2).
 
-    states (batch, obs_dim), actions (batch, act_dim) and the result in dataset units; rtg (batch,)
-    already divided by the RTG's scale.
+    states (batch, obs_dim), actions (batch, act_dim) and the Futures in dataset units; rtg (batch,)
+    already divided by the RTG scale.
     """
     known_values = model.known_values(model.normalize_states(states), actions)
     x = denoise(model, known_values, actions, rtg, guidance, sampling_steps, temperature)
@@ -635,36 +592,26 @@ def require(ok: bool, message: str) -> None:
 
 
 def check_args(args, intervals: dict[str, str]) -> None:
-    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives each
-    numeric flag's range ("[" includes the end, "(" excludes it); None takes its default later."""
+    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives
+    each numeric flag's range ("[" includes the end, "(" excludes it); None takes a default later."""
     for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
         if value is not None:
             low, high = (float(end) for end in interval[1:-1].split(","))
             above = value > low or interval[0] == "[" and value == low
             below = value < high or interval[-1] == "]" and value == high
-            flag = f"--{name.replace('_', '-')}"
-            require(
-                above and below and math.isfinite(value),
-                f"{flag} must be in {interval}, got {value}",
-            )
-    name = args.exp_name
-    require(
-        bool(name) and os.sep not in name,
-        f"--exp-name {name!r} must be a non-empty name without {os.sep!r}",
-    )
-    for flag in ("output_dir", "data_dir"):
-        folder = Path(getattr(args, flag)).expanduser().absolute()
+            inside = above and below and math.isfinite(value)
+            require(inside, f"--{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output-dir", "data-dir"):
+        folder = Path(getattr(args, flag.replace("-", "_"))).expanduser().absolute()
         existing = next(path for path in (folder, *folder.parents) if path.exists())
-        writable = existing.is_dir() and os.access(existing, os.W_OK)
-        require(
-            writable, f"--{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}"
-        )
+        usable = existing.is_dir() and os.access(existing, os.W_OK)
+        require(usable, f"--{flag} {folder}: cannot make a folder under {existing}")
     if args.track:
-        installed = importlib.util.find_spec("wandb") is not None
-        require(
-            installed, "--track logs to Weights & Biases, which is not installed: pip install wandb"
-        )
+        wandb = importlib.util.find_spec("wandb") is not None
+        require(wandb, "--track logs to wandb, which is not installed; pip install wandb")
         require(
             bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
         )
@@ -699,15 +646,16 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
-    """Clips TD targets to the returns the data can produce (the bound); watches the raw ones (the alarm).
+    """Clips TD targets to the data's feasible returns (the bound) and watches raw ones (the alarm).
 
-    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma) (0
-    as an episode may end at any step). A target outside it is the critic extrapolating where the data has
-    no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets before the clip,
-    since after it their mean could never leave the range. Per window between two checks it says
-    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the critic
-      learns) or their mean is above the data's best discounted return-to-go (no policy's value, averaged
-      over the data's states, should be: an unbounded walker2d run crossed it long before the range's top);
+    Every discounted return of the data's rewards is in [min(r_min, 0), max(r_max, 0)] / (1 - gamma)
+    (0 as an episode may end at any step): a target outside it is the critic extrapolating where the
+    data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets
+    before the clip, since after it their mean could never leave the range. Per window it says
+    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the
+      critic learns) or their mean is above the data's best discounted return-to-go (no value
+      averaged over the data's states should be: an unbounded walker2d run crossed it long before
+      the range's top);
     - DIVERGED when the raw mean leaves the range.
     """
 
@@ -720,9 +668,7 @@ class TargetWatch:
             running = values[t] + (0.0 if t in last_steps else gamma * running)
             self.data_return_max = max(self.data_return_max, running)
         self.bound, self.warned_at, self.diverged_at, self.warning = bound, None, None, ""
-        self.sums = torch.zeros(
-            2, 2, device=rewards.device
-        )  # rows: window, run; columns: mean, outside
+        self.sums = torch.zeros(2, 2, device=rewards.device)  # (window, run) x (mean, outside)
         self.batches, self.last = [0, 0], (math.nan, math.nan)
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
@@ -738,9 +684,9 @@ class TargetWatch:
             self.last = mean, outside = tuple((self.sums[0] / self.batches[0]).tolist())
             self.sums[0], self.batches[0] = 0.0, 0
             if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
-                self.warned_at = iteration
-                self.warning = (f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f} "
-                                f"(the data's best return {self.data_return_max:.1f})")  # fmt: skip
+                self.warned_at, best = iteration, self.data_return_max
+                self.warning = f"{outside:.1%} of raw targets outside the range, raw mean"
+                self.warning += f" {mean:.1f} (the data's best return {best:.1f})"
             if self.diverged_at is None and not self.low <= mean <= self.high:
                 self.diverged_at = iteration
         return self.last
@@ -751,19 +697,21 @@ class TargetWatch:
 
     def alarm(self) -> str:
         """What the progress line says once the alarm has gone off."""
-        text = (
-            f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
-        )
+        warned = self.warned_at is not None
+        text = f" | WARNING at {self.warned_at}: {self.warning}" if warned else ""
         if self.diverged_at is not None:
-            text += f" | DIVERGED at {self.diverged_at}: raw mean target left [{self.low:.1f}, {self.high:.1f}]"
+            text += f" | DIVERGED at {self.diverged_at}: raw mean target left"
+            text += f" [{self.low:.1f}, {self.high:.1f}]"
         return text
 
     def report(self) -> dict:
         mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
-        return {"mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
-                "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
-                "warned": self.warned_at is not None, "warned_at": self.warned_at,
-                "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at}  # fmt: skip
+        return {
+            "mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
+            "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
+            "warned": self.warned_at is not None, "warned_at": self.warned_at,
+            "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at,
+        }  # fmt: skip
 
 
 # --- end copied block ---
@@ -771,49 +719,31 @@ class TargetWatch:
 
 # --- copied block: rollout-cache (keep identical in every script) ---
 def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple:
-    """Sample M futures for every dataset pair once, before RL, for Diff-MVE to reuse (the rollout cache).
+    """Sample M futures per dataset pair once, before RL, for Diff-MVE to reuse (the rollout cache).
 
     A DWM future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
-    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a tuple
-    of per-pair tensors; the cache holds each as (N, M, ...) on the device of `data`.
+    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a
+    tuple of per-pair tensors; the cache holds each as (N, M, ...) on the device of `data`.
     """
-    device, num_pairs = data.rewards.device, len(data.rewards)
-    one_future = rollout(Transitions(*(column[:1] for column in data)))
-    needed = (
-        2 * num_pairs * futures_per_pair * sum(x.nbytes for x in one_future)
-    )  # the chunks and the cat
+    device, num_pairs, m = data.rewards.device, len(data.rewards), futures_per_pair
+    one = rollout(Transitions(*(column[:1] for column in data)))
+    needed = 2 * num_pairs * m * sum(x.nbytes for x in one)  # the chunks, then their concatenation
+    meminfo = Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
     if device.type == "cuda":
         free = torch.cuda.mem_get_info(device)[0]
-    else:  # Linux's MemAvailable (free memory and reclaimable cache); unchecked where there is none
-        meminfo = (
-            Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
-        )
-        free = (
-            int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024
-            if "MemAvailable:" in meminfo
-            else math.inf
-        )
+    else:  # Linux's MemAvailable (free and reclaimable); not checked where there is none
+        free = int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if meminfo else math.inf
     size = f"needs {needed / 2**30:.1f} GiB and {device} has {free / 2**30:.1f} GiB free"
-    print(f"the rollout cache of {futures_per_pair} futures per pair {size}")
-    require(
-        needed <= free,
-        f"the rollout cache of --futures-per-pair {futures_per_pair} {size}; lower it, or 0 samples on the fly",
-    )
-    chunks, start, pairs_per_call = [], time.time(), max(batch_size // futures_per_pair, 1)
+    print(f"the rollout cache of {m} futures per pair {size}")
+    require(needed <= free, f"the rollout cache of --futures-per-pair {m} {size}; lower it, or 0")
+    chunks, start, pairs_per_call = [], time.time(), max(batch_size // m, 1)
     for first in range(0, num_pairs, pairs_per_call):
         index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=device)
-        batch = Transitions(
-            *(column[index].repeat_interleave(futures_per_pair, 0) for column in data)
-        )
-        chunks.append(
-            [x.reshape(len(index), futures_per_pair, *x.shape[1:]) for x in rollout(batch)]
-        )
-        done = first + len(index)
-        print(
-            f"\rcaching futures: {done}/{num_pairs} pairs, {done / (time.time() - start):.0f} pairs/s",
-            end="",
-        )
-    print(f"\ncached {futures_per_pair} futures per pair in {time.time() - start:.1f} s")
+        batch = Transitions(*(column[index].repeat_interleave(m, 0) for column in data))
+        chunks.append([x.reshape(len(index), m, *x.shape[1:]) for x in rollout(batch)])
+        speed = (first + len(index)) / (time.time() - start)
+        print(f"\rcaching futures: {first + len(index)}/{num_pairs} pairs, {speed:.0f}/s", end="")
+    print(f"\ncached {m} futures per pair in {time.time() - start:.1f} s")
     return tuple(torch.cat(parts) for parts in zip(*chunks))
 
 
@@ -824,8 +754,8 @@ def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size:
 def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
     """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
 
-    Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
-    does after that no longer counts.
+    Episode i is reset with seed + i. A finished episode's env resets itself on its next step;
+    what it does after that no longer counts.
     """
     envs = gym.make_vec(eval_env, num_envs=episodes, vectorization_mode="sync")
     obs, _ = envs.reset(seed=seed)

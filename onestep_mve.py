@@ -415,7 +415,7 @@ D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
-# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG's scale (paper App. A).
+# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG scale (paper App. A).
 TASKS = {
     "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
                "rtg_scale": 400.0},
@@ -441,68 +441,49 @@ class Dataset(NamedTuple):
 def download_d4rl(path: Path) -> None:
     """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
     url, part = D4RL_URL.format(path.name), path.with_suffix(".part")
+
+    def progress(blocks: int, size: int, total: int) -> None:
+        print(f"\r{url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB", end="")
+
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        urllib.request.urlretrieve(
-            url,
-            part,
-            lambda blocks, size, total: print(
-                f"\rdownloading {url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB",
-                end="",
-            ),
-        )
+        urllib.request.urlretrieve(url, part, progress)
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(
-            f"error: could not download {url} ({error}); put the file at {path} or pass --dataset-path"
-        )
-    print()  # fmt: skip
+        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+    print()
 
 
-def load_dataset(
-    env: str, dataset_path: str | None, data_dir: str, eval_env: str | None
-) -> Dataset:
+def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None):
     """Read a D4RL-format HDF5 file (downloaded when missing); every problem is a one-line error."""
     names = [f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS]
-    if dataset_path is None:
-        require(
-            env in names,
-            f"unknown dataset {env!r}; choose one of {', '.join(names)} or pass --dataset-path",
-        )
-        path = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
-        if not path.exists():
-            download_d4rl(path)
-    path = Path(dataset_path or path)
+    unknown = dataset_path is None and env not in names
+    require(not unknown, f"unknown dataset {env!r}; choose one of {', '.join(names)}")
+    d4rl_file = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
+    path = Path(dataset_path or d4rl_file)
+    if dataset_path is None and not path.exists():
+        download_d4rl(path)
     require(path.exists(), f"no dataset file at {path}; check --dataset-path")
     name, task = (env if dataset_path is None else path.stem), env.split("-")[0]
     if eval_env is not None:
         task = next((task for task in TASKS if eval_env.lower().startswith(task)), "")
         known = ", ".join(spec["eval_env"] for spec in TASKS.values())
         require(task in TASKS, f"--eval-env {eval_env} is not one of {known}")
-    require(
-        task in TASKS, f"cannot tell the task of {env!r}; name it with --eval-env, e.g. Hopper-v4"
-    )
+    require(task in TASKS, f"cannot tell the task of {env!r}; name its env with --eval-env")
     try:
         with h5py.File(path, "r") as file:
-            arrays = {
-                key: file[key][()] for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)
-            }
+            keys = [key for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)]
+            arrays = {key: file[key][()] for key in keys}
     except OSError as error:
-        sys.exit(
-            f"error: cannot read {path} as HDF5 ({error}); re-download it or check --dataset-path"
-        )
+        sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or fix the path")
     for key in D4RL_KEYS:
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
-        array, rank = (
-            arrays[key],
-            2 if key in ("observations", "actions", "next_observations") else 1,
-        )
-        require(
-            array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} values, not numbers"
-        )
-        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
+        array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
+        numbers = array.dtype.kind in "biuf"
+        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
+        shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
         arrays[key] = array if rank == 2 else array.reshape(-1)
     n = len(arrays["observations"])
@@ -511,23 +492,20 @@ def load_dataset(
         require(len(array) == n, f"{path}: {key} has {len(array)} rows but observations has {n}")
         finite = array.dtype.kind != "f" or np.isfinite(array).all()
         require(finite, f"{path}: {key} holds NaN or inf values; the file is corrupt")
-    for key in ("terminals", "timeouts"):
-        flags = np.isin(arrays[key], (0, 1)).all()
-        require(flags, f"{path}: {key} holds values other than 0 and 1; it must flag episode ends")
+        flags = key not in ("terminals", "timeouts") or np.isin(array, (0, 1)).all()
+        require(flags, f"{path}: {key} holds values other than 0 and 1; it flags episode ends")
     obs, next_obs = arrays["observations"], arrays["next_observations"]
-    require(
-        obs.shape == next_obs.shape,
-        f"{path}: next_observations and observations have different shapes",
-    )
-    eval_env, dims = eval_env or TASKS[task]["eval_env"], (obs.shape[1], arrays["actions"].shape[1])
-    env_dims = TASKS[task]["dims"]
+    same = obs.shape == next_obs.shape
+    require(same, f"{path}: next_observations and observations have different shapes")
+    dims, env_dims = (obs.shape[1], arrays["actions"].shape[1]), TASKS[task]["dims"]
+    eval_env = eval_env or TASKS[task]["eval_env"]
     require(dims == env_dims, f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}")
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # them), and where a row does not continue the one before (a seam, such as the join of
     # medium-expert's two parts; the original IQL code splits there too).
-    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool)) + 1
-    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6) + 1
-    ends = np.union1d(np.union1d(flagged, seams), [n])
+    flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
+    seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
+    ends = np.union1d(np.union1d(flagged + 1, seams + 1), [n])
     columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
     return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends)
 
@@ -553,36 +531,26 @@ def require(ok: bool, message: str) -> None:
 
 
 def check_args(args, intervals: dict[str, str]) -> None:
-    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives each
-    numeric flag's range ("[" includes the end, "(" excludes it); None takes its default later."""
+    """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives
+    each numeric flag's range ("[" includes the end, "(" excludes it); None takes a default later."""
     for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
         if value is not None:
             low, high = (float(end) for end in interval[1:-1].split(","))
             above = value > low or interval[0] == "[" and value == low
             below = value < high or interval[-1] == "]" and value == high
-            flag = f"--{name.replace('_', '-')}"
-            require(
-                above and below and math.isfinite(value),
-                f"{flag} must be in {interval}, got {value}",
-            )
-    name = args.exp_name
-    require(
-        bool(name) and os.sep not in name,
-        f"--exp-name {name!r} must be a non-empty name without {os.sep!r}",
-    )
-    for flag in ("output_dir", "data_dir"):
-        folder = Path(getattr(args, flag)).expanduser().absolute()
+            inside = above and below and math.isfinite(value)
+            require(inside, f"--{name.replace('_', '-')} must be in {interval}, got {value}")
+    if not args.exp_name or os.sep in args.exp_name:
+        sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
+    for flag in ("output-dir", "data-dir"):
+        folder = Path(getattr(args, flag.replace("-", "_"))).expanduser().absolute()
         existing = next(path for path in (folder, *folder.parents) if path.exists())
-        writable = existing.is_dir() and os.access(existing, os.W_OK)
-        require(
-            writable, f"--{flag.replace('_', '-')} {folder}: cannot make a folder under {existing}"
-        )
+        usable = existing.is_dir() and os.access(existing, os.W_OK)
+        require(usable, f"--{flag} {folder}: cannot make a folder under {existing}")
     if args.track:
-        installed = importlib.util.find_spec("wandb") is not None
-        require(
-            installed, "--track logs to Weights & Biases, which is not installed: pip install wandb"
-        )
+        wandb = importlib.util.find_spec("wandb") is not None
+        require(wandb, "--track logs to wandb, which is not installed; pip install wandb")
         require(
             bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
         )
@@ -686,15 +654,16 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
-    """Clips TD targets to the returns the data can produce (the bound); watches the raw ones (the alarm).
+    """Clips TD targets to the data's feasible returns (the bound) and watches raw ones (the alarm).
 
-    Every discounted return of the data's rewards lies in [min(r_min, 0), max(r_max, 0)] / (1 - gamma) (0
-    as an episode may end at any step). A target outside it is the critic extrapolating where the data has
-    no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets before the clip,
-    since after it their mean could never leave the range. Per window between two checks it says
-    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the critic
-      learns) or their mean is above the data's best discounted return-to-go (no policy's value, averaged
-      over the data's states, should be: an unbounded walker2d run crossed it long before the range's top);
+    Every discounted return of the data's rewards is in [min(r_min, 0), max(r_max, 0)] / (1 - gamma)
+    (0 as an episode may end at any step): a target outside it is the critic extrapolating where the
+    data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets
+    before the clip, since after it their mean could never leave the range. Per window it says
+    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the
+      critic learns) or their mean is above the data's best discounted return-to-go (no value
+      averaged over the data's states should be: an unbounded walker2d run crossed it long before
+      the range's top);
     - DIVERGED when the raw mean leaves the range.
     """
 
@@ -707,9 +676,7 @@ class TargetWatch:
             running = values[t] + (0.0 if t in last_steps else gamma * running)
             self.data_return_max = max(self.data_return_max, running)
         self.bound, self.warned_at, self.diverged_at, self.warning = bound, None, None, ""
-        self.sums = torch.zeros(
-            2, 2, device=rewards.device
-        )  # rows: window, run; columns: mean, outside
+        self.sums = torch.zeros(2, 2, device=rewards.device)  # (window, run) x (mean, outside)
         self.batches, self.last = [0, 0], (math.nan, math.nan)
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
@@ -725,9 +692,9 @@ class TargetWatch:
             self.last = mean, outside = tuple((self.sums[0] / self.batches[0]).tolist())
             self.sums[0], self.batches[0] = 0.0, 0
             if self.warned_at is None and (outside > 0.01 or mean > self.data_return_max):
-                self.warned_at = iteration
-                self.warning = (f"{outside:.1%} of raw targets outside the range, raw mean {mean:.1f} "
-                                f"(the data's best return {self.data_return_max:.1f})")  # fmt: skip
+                self.warned_at, best = iteration, self.data_return_max
+                self.warning = f"{outside:.1%} of raw targets outside the range, raw mean"
+                self.warning += f" {mean:.1f} (the data's best return {best:.1f})"
             if self.diverged_at is None and not self.low <= mean <= self.high:
                 self.diverged_at = iteration
         return self.last
@@ -738,19 +705,21 @@ class TargetWatch:
 
     def alarm(self) -> str:
         """What the progress line says once the alarm has gone off."""
-        text = (
-            f" | WARNING at {self.warned_at}: {self.warning}" if self.warned_at is not None else ""
-        )
+        warned = self.warned_at is not None
+        text = f" | WARNING at {self.warned_at}: {self.warning}" if warned else ""
         if self.diverged_at is not None:
-            text += f" | DIVERGED at {self.diverged_at}: raw mean target left [{self.low:.1f}, {self.high:.1f}]"
+            text += f" | DIVERGED at {self.diverged_at}: raw mean target left"
+            text += f" [{self.low:.1f}, {self.high:.1f}]"
         return text
 
     def report(self) -> dict:
         mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
-        return {"mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
-                "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
-                "warned": self.warned_at is not None, "warned_at": self.warned_at,
-                "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at}  # fmt: skip
+        return {
+            "mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
+            "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
+            "warned": self.warned_at is not None, "warned_at": self.warned_at,
+            "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at,
+        }  # fmt: skip
 
 
 # --- end copied block ---
@@ -760,8 +729,8 @@ class TargetWatch:
 def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
     """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
 
-    Episode i is reset with seed + i. A finished episode's env resets itself on its next step; what it
-    does after that no longer counts.
+    Episode i is reset with seed + i. A finished episode's env resets itself on its next step;
+    what it does after that no longer counts.
     """
     envs = gym.make_vec(eval_env, num_envs=episodes, vectorization_mode="sync")
     obs, _ = envs.reset(seed=seed)
