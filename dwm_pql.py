@@ -523,7 +523,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by their CDF (decision, from SynthER) or mean, std."""
+        """States to the model's space (or back) by their CDF (decision, SynthER's) or z-scores."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -653,7 +653,7 @@ def require(ok: bool, message: str) -> None:
 
 def check_args(args, intervals: dict[str, str]) -> None:
     """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives
-    each numeric flag's range ("[" includes the end, "(" excludes it); None takes a default later."""
+    each numeric flag's range ("[" includes the end, "(" excludes it); None means a default."""
     for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
         if value is not None:

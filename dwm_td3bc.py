@@ -1,15 +1,16 @@
-"""DWM-TD3BC: TD3+BC whose critic targets come from futures imagined by a Diffusion World Model.
+"""DWM-TD3BC: TD3+BC whose critic learns from futures imagined by a Diffusion World Model.
 
-The critic regresses to the H-step Diffusion-MVE target (paper Definition 4.1, Alg. 2, App. C.1 Alg. C.1);
-`--world-model none` trains plain TD3+BC on the dataset's own transitions (the paper's model-free twin).
+The critic regresses to the H-step Diffusion-MVE target (paper Definition 4.1, Alg. 2, Alg. C.1);
+`--world-model none` trains plain TD3+BC on the dataset's transitions (the model-free twin).
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_td3bc.py --env hopper-medium-v2 --horizon 5
 
-Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the `# --- copied block` sections (data loading, the DWM's network and sampler, run utilities,
-identical in every script) can be skipped on a first read. DWM-TD3BC starts at `# ALGO LOGIC: DWM-TD3BC`
-(`diffusion_mve_target`, the networks), and the loop in `__main__` quotes each line of the paper's Alg. C.1.
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
+Reading map: DWM-TD3BC starts at `# ALGO LOGIC` (its networks and `diffusion_mve_target`); the
+`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch,
+the rollout cache, evaluation) are the same in every script and can be skipped on a first read;
+the loop in `__main__` quotes each line of the paper's Alg. C.1.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import random
 import sys
 import tempfile
 import time
-import urllib.error
 import urllib.request
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -56,26 +56,24 @@ class Args:
     """the wandb project name"""
     output_dir: str = "runs"
     """root folder of run directories; DWM checkpoints are looked up in {output-dir}/dwm"""
-
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2: the file, the evaluation env and the RTG scale"""
     dataset_path: str | None = None
-    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
-
+    """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     # --- world model and Diffusion-MVE (paper Alg. 2, App. D.3) ---
     world_model: Literal["dwm", "none"] = "dwm"
     """`dwm`: Diffusion-MVE targets from the DWM; `none`: TD3+BC on the dataset's transitions"""
     checkpoint: str | None = None
     """DWM checkpoint written by train_dwm.py (None: {output-dir}/dwm/{dataset}.pt)"""
     horizon: int = 5
-    """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
+    """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, docs/usage.md)"""
+    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -83,11 +81,9 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (the rollout
-    cache, docs/usage.md); 0 samples them in every iteration, as the paper does"""
+    """M > 0: sample M futures per pair once, before RL (rollout cache); 0: in every iteration"""
     cache_batch_size: int = 4096
-    """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
-
+    """futures per DWM call while the cache is built (on a GPU: as many as its memory holds)"""
     # --- TD3+BC (paper App. D, Table D.1) ---
     num_iterations: int = 500_000
     """RL iterations (paper: 5e5 for DWM methods, 1e6 for model-free ones)"""
@@ -96,24 +92,19 @@ class Args:
     gamma: float = 0.99
     """discount (the paper's value)"""
     learning_rate: float = 3e-4
-    """Adam learning rate of actor and critics (the paper's value)"""
+    """Adam learning rate of the actor and the critics (the paper's value)"""
     tau: float = 0.005
-    """target network EMA rate (the paper's w: 0.005)"""
+    """target networks' EMA rate (the paper's w)"""
     policy_noise: float = 0.2
-    """std of the target policy smoothing noise (the paper's value)"""
+    """std of the target policy's smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
-    """clip C of the target policy smoothing noise (the paper's value)"""
+    """clip C of the target policy's smoothing noise (the paper's value)"""
     policy_frequency: int = 2
     """actor and target updates every this many iterations (the paper's value)"""
     alpha: float = 2.5
-    """TD3+BC's alpha, lambda = alpha / mean |Q| (the paper's value)"""
-
-    # --- the TD target of every mode ---
+    """TD3+BC's alpha: lambda = alpha / mean |Q| (the paper's value)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's
-    target"""
-
+    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -125,22 +116,20 @@ class Args:
 
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
-    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)", "sampling_steps": "[1, inf)",
-    "temperature": "[0, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
-    "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)",
-    "tau": "(0, 1]", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
-    "policy_noise": "[0, inf)", "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)",
+    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)", "temperature": "[0, inf)",
+    "sampling_steps": "[1, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
+    "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)", "tau": "(0, 1]",
+    "learning_rate": "(0, inf)", "policy_noise": "[0, inf)", "noise_clip": "[0, inf)",
+    "policy_frequency": "[1, inf)", "alpha": "[0, inf)", "eval_every": "[1, inf)",
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
 }  # fmt: skip
 
 
-# ALGO LOGIC: DWM-TD3BC (paper App. C.1) starts here; the copied blocks after it are infrastructure.
+# ALGO LOGIC: DWM-TD3BC (paper App. C.1); the copied blocks after it are the infrastructure.
 
-# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
-DEFAULT_RTG = {
-    "hopper": (0.7, 0.8),
-    "walker2d": (0.7, 0.9),
-    "halfcheetah": (0.5, 0.7),
-}  # (others, medium-expert)
+# g_eval by default: the middle of the paper's searched range (App. D, Table D.3), per task
+# (others, medium-expert).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
 class Transitions(NamedTuple):
@@ -154,14 +143,9 @@ class Transitions(NamedTuple):
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers, 256 ReLU units (the original TD3+BC networks, paper App. D)."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, out_dim),
-    )
+    """Three linear layers of 256 ReLU units (the original TD3+BC networks, paper App. D)."""
+    layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
 class Actor(nn.Module):
@@ -187,14 +171,12 @@ class Critic(nn.Module):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
-def diffusion_mve_target(
-    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
-) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Definition 4.1, Alg. 2).
+def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
+    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (Def. 4.1, Alg. 2).
 
-    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (docs/decisions.md).
-    bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
+    rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the episode in a
+    true terminal: past it nothing more is added, neither reward nor bootstrap. bootstrap (batch,)
+    is the value at s_{t+H}. With H = 1 and the data's transitions it is the one-step TD target.
     """
     target = bootstrap
     for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
@@ -202,18 +184,15 @@ def diffusion_mve_target(
     return target
 
 
-def imagined_rollout(
-    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sample DWM futures from the dataset's (s_t, a_t); return r_t..r_{t+H-1}, continues and s_hat_{t+H}.
+def imagined_rollout(model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args):
+    """DWM futures of the dataset's (s_t, a_t): r_t..r_{t+H-1}, their continues and s_hat_{t+H}.
 
     The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated, its continues are 0, so the target never bootstraps through a terminal.
+    terminated its continues are 0, so the target never bootstraps through a terminal.
     """
-    futures = sample_futures(
-        model, batch.observations, batch.actions, torch.full((len(batch.actions),), rtg, device=batch.actions.device),
-        args.guidance, args.sampling_steps, args.temperature,
-    )  # fmt: skip
+    g_eval = torch.full((len(batch.actions),), rtg, device=batch.actions.device)
+    futures = sample_futures(model, batch.observations, batch.actions, g_eval, args.guidance,
+                             args.sampling_steps, args.temperature)  # fmt: skip
     continues = 1.0 - futures.terminals[:, : args.horizon].float()
     return futures.rewards[:, : args.horizon], continues, futures.states[:, args.horizon]
 
@@ -463,7 +442,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by their CDF (decision, from SynthER) or mean, std."""
+        """States to the model's space (or back) by their CDF (decision, SynthER's) or z-scores."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -593,7 +572,7 @@ def require(ok: bool, message: str) -> None:
 
 def check_args(args, intervals: dict[str, str]) -> None:
     """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives
-    each numeric flag's range ("[" includes the end, "(" excludes it); None takes a default later."""
+    each numeric flag's range ("[" includes the end, "(" excludes it); None means a default."""
     for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
         if value is not None:
@@ -786,83 +765,49 @@ if __name__ == "__main__":
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     checkpoint_path, world_model = None, None
     if args.world_model == "dwm":
-        checkpoint_path = (
-            Path(args.checkpoint)
-            if args.checkpoint
-            else default_checkpoint_path(args.output_dir, dataset.name)
-        )
+        default_path = default_checkpoint_path(args.output_dir, dataset.name)
+        checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
         world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        if args.horizon >= world_model.horizon:
-            sys.exit(
-                f"error: --horizon {args.horizon} must be in [1, T) with T = {world_model.horizon} of {checkpoint_path}"
-            )
-        if args.sampling_steps > len(world_model.alpha_bar) - 1:
-            sys.exit(
-                f"error: --sampling-steps must be at most the checkpoint's K = {len(world_model.alpha_bar) - 1}"
-            )
-    rtg = (
-        args.rtg
-        if args.rtg is not None
-        else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
-    )
+        T, K = world_model.horizon, len(world_model.alpha_bar) - 1
+        require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
+        k_ok = args.sampling_steps <= K
+        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
+    default_rtg = DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    rtg = args.rtg if args.rtg is not None else default_rtg
 
-    data = Transitions(
-        torch.as_tensor(dataset.observations, device=device),
-        torch.as_tensor(dataset.actions, device=device),
-        torch.as_tensor(dataset.rewards, device=device),
-        torch.as_tensor(dataset.next_observations, device=device),
-        1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
-    )
-    obs_mean, obs_std = (
-        data.observations.mean(0),
-        data.observations.std(0) + 1e-3,
-    )  # TD3+BC's normalization
-    watch = TargetWatch(
-        data.rewards, dataset.episode_ends, args.gamma, bound=args.target_bound == "data"
-    )
-
-    def normalize(obs: torch.Tensor) -> torch.Tensor:
-        return (obs - obs_mean) / obs_std
-
-    actor = Actor(obs_dim, act_dim).to(device)
-    critic = Critic(obs_dim, act_dim).to(device)
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # TD3+BC's
+    watch = TargetWatch(data.rewards, dataset.episode_ends, args.gamma, args.target_bound == "data")
+    actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
     actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
 
     algorithm = "DWM-TD3BC" if world_model else "TD3+BC"
-    setting = (
-        f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}"
-        if world_model
-        else "dataset transitions"
-    )
-    print(
-        f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}"
-    )
+    setting = f"DWM {checkpoint_path}, H {args.horizon}, g_eval {rtg}" if world_model else "data"
+    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, {device}")
     start_time, cache = time.time(), None
     if world_model and args.futures_per_pair > 0:
-        cache = cache_futures(
-            lambda batch: imagined_rollout(world_model, batch, rtg, args), data, args.futures_per_pair,
-            args.cache_batch_size,
-        )  # fmt: skip
+
+        def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
+            return imagined_rollout(world_model, batch, rtg, args)
+
+        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
     cache_build_s = time.time() - start_time
 
-    exp_name = (
-        args.exp_name if world_model else args.exp_name.removeprefix("dwm_")
-    )  # td3bc for the model-free twin
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: td3bc
     run_name = f"{dataset.name}__{exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.output_dir) / run_name
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
-        )
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = [], 0.0, time.time()
     actor_loss = torch.zeros((), device=device)  # logged as 0 until the first delayed actor update
@@ -870,7 +815,7 @@ if __name__ == "__main__":
         # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
-        obs = normalize(batch.observations)
+        obs = (batch.observations - obs_mean) / obs_std
 
         with torch.no_grad():
             # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
@@ -880,19 +825,15 @@ if __name__ == "__main__":
             elif world_model:
                 rewards, continues, last_obs = imagined_rollout(world_model, batch, rtg, args)
             else:  # model-free TD3+BC: the dataset's own next state
-                rewards, continues, last_obs = (
-                    batch.rewards[:, None],
-                    batch.continues[:, None],
-                    batch.next_observations,
-                )
-            last_obs = normalize(last_obs)
-            # "Sample eps ~ N(0, sigma^2 I)"; "a_hat_{t+H} = Clip(pi_bar(s_hat_{t+H}) + eps, -C, C)" (eps clipped to
-            # [-C, C] and the action to [-1, 1], as TD3 does)
-            noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(
-                -args.noise_clip, args.noise_clip
-            )
+                rewards, continues = batch.rewards[:, None], batch.continues[:, None]
+                last_obs = batch.next_observations
+            last_obs = (last_obs - obs_mean) / obs_std
+            # "Sample eps ~ N(0, sigma^2 I)"; "a_hat_{t+H} = Clip(pi_bar(s_hat_{t+H}) + eps, -C, C)"
+            # (eps clipped to [-C, C] and the action to [-1, 1], as TD3 does)
+            noise = torch.randn_like(batch.actions) * args.policy_noise
+            noise = noise.clamp(-args.noise_clip, args.noise_clip)
             last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
-            # "y = sum_h gamma^h r_{t+h} + gamma^H min_i Q_bar_i(s_hat_{t+H}, a_hat_{t+H})", bounded (docs/decisions.md)
+            # "y = sum_h gamma^h r_{t+h} + gamma^H min_i Q_bar_i(s_hat_{t+H}, a_hat_{t+H})", bounded
             bootstrap = torch.min(*critic_target(last_obs, last_action))
             target = watch(diffusion_mve_target(rewards, continues, bootstrap, args.gamma))
 
@@ -918,82 +859,56 @@ if __name__ == "__main__":
                         target_param.lerp_(param, args.tau)
 
         if iteration % args.log_every == 0:
-            losses = {
-                "losses/critic": critic_loss.item(),
-                "losses/actor": actor_loss.item(),
-                "values/bootstrap": bootstrap.mean().item(),  # Q at s_hat_{t+H}, against ...
-                "values/q_data": q1.mean().item(),  # ... Q at the dataset's (s_t, a_t)
-            }
-            for name, number in losses.items():
-                if not math.isfinite(number):
-                    sys.exit(
-                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
-                    )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {
-                "values/mean_raw_target": mean_target,
-                "values/target_outside_fraction": outside,
-            }
-            scalars |= {
-                "charts/alarm": watch.level(),
-                "charts/iterations_per_second": speed,
-            }  # alarm: 0, 1 warned, 2
+            scalars = {
+                "losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                "values/bootstrap": bootstrap.mean().item(),  # Q at s_hat_{t+H}, against ...
+                "values/q_data": q1.mean().item(),  # ... Q at the dataset's (s_t, a_t)
+                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
+            }  # fmt: skip
             for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
                 writer.add_scalar(name, number, iteration)
-            score = (
-                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
-                if evaluations
-                else ""
-            )
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
-                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(
-                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
-            )
+            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
                 "mean_raw_target": mean_target, "target_outside_fraction": outside,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # the policy and results.json after every evaluation, so that an interrupted run keeps them
-            policy = {  # README, "Loading a trained policy"
-                "actor": actor.state_dict(),
-                "act_dim": act_dim,
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
-                "eval_env": dataset.eval_env,
-            }
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "eval_env": dataset.eval_env}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {
-                "algorithm": algorithm,
-                "dataset": dataset.name,
-                "eval_env": dataset.eval_env,
+                "algorithm": algorithm, "dataset": dataset.name,
                 "config": vars(args) | {"rtg": rtg},
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
-                "iterations_done": iteration,
-                "evaluations": evaluations,
-                "final_normalized_mean": evaluations[-1]["normalized_mean"],
-                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
-                "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time,
-                "cache_build_s": cache_build_s,
-                **watch.report(),
-            }
+                "iterations_done": iteration, "evaluations": evaluations,
+                "iterations_per_second": iteration / train_time, "cache_build_s": cache_build_s,
+                "wall_time_s": time.time() - start_time, **watch.report(),
+            }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()
-    print(
-        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
-    )
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")

@@ -725,7 +725,7 @@ def require(ok: bool, message: str) -> None:
 
 def check_args(args, intervals: dict[str, str]) -> None:
     """Refuse a flag that makes no sense before any data is read or file written. `intervals` gives
-    each numeric flag's range ("[" includes the end, "(" excludes it); None takes a default later."""
+    each numeric flag's range ("[" includes the end, "(" excludes it); None means a default."""
     for name, interval in (intervals | {"seed": "[0, 4294967295]"}).items():  # numpy seeds: 32 bits
         value = getattr(args, name)
         if value is not None:
