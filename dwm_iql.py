@@ -1,15 +1,16 @@
 """DWM-IQL: IQL whose Q targets come from futures imagined by a Diffusion World Model.
 
-Q regresses to the lambda-return variant of Diffusion-MVE through V at the imagined states (paper Alg. 2,
-App. C.2 Alg. C.2, App. E lambda-return); `--world-model none` trains plain IQL on the dataset's transitions.
+Q regresses to the lambda-return of Diffusion-MVE through V at the imagined states (paper Alg. 2,
+Alg. C.2, App. E); `--world-model none` trains plain IQL on the dataset's transitions.
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_iql.py --env hopper-medium-v2 --horizon 5
 
-Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the `# --- copied block` sections (data loading, the DWM's network and sampler, run utilities,
-identical in every script) can be skipped on a first read. DWM-IQL starts at `# ALGO LOGIC: DWM-IQL`
-(`lambda_return`, `expectile_loss`, the networks), and the loop in `__main__` quotes each line of Alg. C.2.
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
+Reading map: DWM-IQL starts at `# ALGO LOGIC` (its networks, `lambda_return`, `expectile_loss`);
+the `# --- copied block` sections (data, the DWM's network and sampler, utilities, the target
+watch, the rollout cache, evaluation) are the same in every script and can be skipped on a first
+read; the loop in `__main__` quotes each line of the paper's Alg. C.2.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import random
 import sys
 import tempfile
 import time
-import urllib.error
 import urllib.request
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -57,26 +57,24 @@ class Args:
     """the wandb project name"""
     output_dir: str = "runs"
     """root folder of run directories; DWM checkpoints are looked up in {output-dir}/dwm"""
-
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2: the file, the evaluation env and the RTG scale"""
     dataset_path: str | None = None
-    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
-
+    """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     # --- world model and Diffusion-MVE (paper Alg. 2, App. D.3) ---
     world_model: Literal["dwm", "none"] = "dwm"
     """`dwm`: Diffusion-MVE targets from the DWM; `none`: IQL on the dataset's transitions"""
     checkpoint: str | None = None
     """DWM checkpoint written by train_dwm.py (None: {output-dir}/dwm/{dataset}.pt)"""
     horizon: int = 5
-    """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
+    """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, docs/usage.md)"""
+    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -84,14 +82,11 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (the rollout
-    cache, docs/usage.md); 0 samples them in every iteration, as the paper does"""
+    """M > 0: sample M futures per pair once, before RL (rollout cache); 0: in every iteration"""
     cache_batch_size: int = 4096
-    """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
+    """futures per DWM call while the cache is built (on a GPU: as many as its memory holds)"""
     lam: float = 0.95
-    """lambda of the lambda-return variant of Diff-MVE, DWM-IQL's choice (paper App. E, after DreamerV3);
-    1 is plain Diff-MVE"""
-
+    """lambda of Diff-MVE's lambda-return, DWM-IQL's choice (paper App. E); 1: plain Diff-MVE"""
     # --- IQL (paper App. D, Table D.1) ---
     num_iterations: int = 500_000
     """RL iterations (paper: 5e5 for DWM methods, 1e6 for model-free ones)"""
@@ -100,22 +95,17 @@ class Args:
     gamma: float = 0.99
     """discount (the paper's value)"""
     learning_rate: float = 3e-4
-    """Adam learning rate of actor, critics and value network (the paper's value)"""
+    """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target network EMA rate (the paper's w: 0.005)"""
+    """target network's EMA rate (the paper's w)"""
     expectile: float = 0.7
-    """expectile of the value loss (the paper's tau: 0.7)"""
+    """expectile of the value loss (the paper's tau)"""
     beta: float = 3.0
     """inverse temperature of the advantage weights (the paper's value)"""
     max_weight: float = 100.0
     """clip of the advantage weights (the paper's value)"""
-
-    # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's
-    target"""
-
+    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -127,22 +117,20 @@ class Args:
 
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
-    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)", "sampling_steps": "[1, inf)",
-    "temperature": "[0, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
-    "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)",
-    "tau": "(0, 1]", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
-    "lam": "[0, 1]", "expectile": "(0, 1)", "beta": "[0, inf)", "max_weight": "(0, inf)",
+    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)", "temperature": "[0, inf)",
+    "sampling_steps": "[1, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
+    "lam": "[0, 1]", "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)",
+    "learning_rate": "(0, inf)", "tau": "(0, 1]", "expectile": "(0, 1)", "beta": "[0, inf)",
+    "max_weight": "(0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
+    "log_every": "[1, inf)",
 }  # fmt: skip
 
 
-# ALGO LOGIC: DWM-IQL (paper App. C.2) starts here; the copied blocks after it are infrastructure.
+# ALGO LOGIC: DWM-IQL (paper App. C.2); the copied blocks after it are the infrastructure.
 
-# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
-DEFAULT_RTG = {
-    "hopper": (0.7, 0.8),
-    "walker2d": (0.7, 0.9),
-    "halfcheetah": (0.5, 0.7),
-}  # (others, medium-expert)
+# g_eval by default: the middle of the paper's searched range (App. D, Table D.3), per task
+# (others, medium-expert).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
 class Transitions(NamedTuple):
@@ -156,18 +144,13 @@ class Transitions(NamedTuple):
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers, 256 ReLU units (the original IQL networks, paper App. D)."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, out_dim),
-    )
+    """Three linear layers of 256 ReLU units (the original IQL networks, paper App. D)."""
+    layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
 class Actor(nn.Module):
-    """Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std as in IQL."""
+    """Tanh-Normal policy a = tanh(u), u ~ N(mu(s), exp(log_std)^2), a state-free std as in IQL."""
 
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
@@ -177,8 +160,8 @@ class Actor(nn.Module):
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
-        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
+        Actions are first pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where
+        atanh is infinite, and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss.
         """
         action = action.clamp(-0.999, 0.999)
         normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
@@ -201,15 +184,13 @@ class Critic(nn.Module):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
-def lambda_return(
-    rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
-) -> torch.Tensor:
-    """lambda-return of Diff-MVE (paper App. E, Eq. E.1, read as docs/decisions.md does); lam = 1 is plain Diff-MVE.
+def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch.Tensor:
+    """Diff-MVE's lambda-return (paper App. E, Eq. E.1, as docs/decisions.md reads it).
 
-    rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true terminal;
-    values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
-    Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
-    Past a terminal nothing more is added, neither reward nor value (docs/decisions.md).
+    rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true
+    terminal; values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H})
+    back to h = 0: Q_{t+h} = r_{t+h} + gamma c_{t+h} ((1 - lam) V(s_hat_{t+h+1}) + lam Q_{t+h+1}).
+    Past a terminal nothing more is added, neither reward nor value.
     """
     target = values[:, -1]
     for h in reversed(range(rewards.shape[1])):
@@ -222,26 +203,23 @@ def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
     return (torch.abs(expectile - (difference < 0).float()) * difference.pow(2)).mean()
 
 
-def imagined_rollout(
-    model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sample DWM futures from the dataset's (s_t, a_t); return r_t..r_{t+H-1}, continues, s_hat_{t+1..t+H}.
-
-    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated, its continues are 0, so the target never bootstraps through a terminal.
-    """
-    futures = sample_futures(
-        model, batch.observations, batch.actions, torch.full((len(batch.actions),), rtg, device=batch.actions.device),
-        args.guidance, args.sampling_steps, args.temperature,
-    )  # fmt: skip
-    continues = 1.0 - futures.terminals[:, : args.horizon].float()
-    return futures.rewards[:, : args.horizon], continues, futures.states[:, 1 : args.horizon + 1]
-
-
 def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    """IQL's reward scale for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
+
+
+def imagined_rollout(model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args):
+    """DWM futures of the dataset's (s_t, a_t): r_t..r_{t+H-1}, continues, s_hat_{t+1..t+H}.
+
+    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
+    terminated its continues are 0, so the target never bootstraps through a terminal.
+    """
+    g_eval = torch.full((len(batch.actions),), rtg, device=batch.actions.device)
+    futures = sample_futures(model, batch.observations, batch.actions, g_eval, args.guidance,
+                             args.sampling_steps, args.temperature)  # fmt: skip
+    continues = 1.0 - futures.terminals[:, : args.horizon].float()
+    return futures.rewards[:, : args.horizon], continues, futures.states[:, 1 : args.horizon + 1]
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -812,50 +790,24 @@ if __name__ == "__main__":
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     checkpoint_path, world_model = None, None
     if args.world_model == "dwm":
-        checkpoint_path = (
-            Path(args.checkpoint)
-            if args.checkpoint
-            else default_checkpoint_path(args.output_dir, dataset.name)
-        )
+        default_path = default_checkpoint_path(args.output_dir, dataset.name)
+        checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
         world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        if args.horizon >= world_model.horizon:
-            sys.exit(
-                f"error: --horizon {args.horizon} must be in [1, T) with T = {world_model.horizon} of {checkpoint_path}"
-            )
-        if args.sampling_steps > len(world_model.alpha_bar) - 1:
-            sys.exit(
-                f"error: --sampling-steps must be at most the checkpoint's K = {len(world_model.alpha_bar) - 1}"
-            )
-    rtg = (
-        args.rtg
-        if args.rtg is not None
-        else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
-    )
+        T, K = world_model.horizon, len(world_model.alpha_bar) - 1
+        require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
+        k_ok = args.sampling_steps <= K
+        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
+    default_rtg = DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    rtg = args.rtg if args.rtg is not None else default_rtg
 
-    data = Transitions(
-        torch.as_tensor(dataset.observations, device=device),
-        torch.as_tensor(dataset.actions, device=device),
-        torch.as_tensor(dataset.rewards, device=device),
-        torch.as_tensor(dataset.next_observations, device=device),
-        1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
-    )
-    obs_mean, obs_std = (
-        data.observations.mean(0),
-        data.observations.std(0) + 1e-3,
-    )  # observation normalization
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
     reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
-    watch = TargetWatch(
-        data.rewards * reward_scale,
-        dataset.episode_ends,
-        args.gamma,
-        bound=args.target_bound == "data",
-    )
-
-    def normalize(obs: torch.Tensor) -> torch.Tensor:
-        return (obs - obs_mean) / obs_std
-
-    actor = Actor(obs_dim, act_dim).to(device)
-    critic = Critic(obs_dim, act_dim).to(device)
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
+    actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
     value = mlp(obs_dim, 1).to(device)
     critic_target = copy.deepcopy(critic)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
@@ -863,42 +815,36 @@ if __name__ == "__main__":
     value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
 
     algorithm = "DWM-IQL" if world_model else "IQL"
-    setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, lambda = {args.lam}"
-    setting = setting if world_model else "dataset transitions"
-    print(
-        f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}"
-    )
+    setting = f"DWM {checkpoint_path}, H {args.horizon}, g_eval {rtg}, lambda {args.lam}"
+    setting = setting if world_model else "data"
+    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, {device}")
     start_time, cache = time.time(), None
     if world_model and args.futures_per_pair > 0:
-        cache = cache_futures(
-            lambda batch: imagined_rollout(world_model, batch, rtg, args), data, args.futures_per_pair,
-            args.cache_batch_size,
-        )  # fmt: skip
+
+        def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
+            return imagined_rollout(world_model, batch, rtg, args)
+
+        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
     cache_build_s = time.time() - start_time
 
-    exp_name = (
-        args.exp_name if world_model else args.exp_name.removeprefix("dwm_")
-    )  # iql for the model-free twin
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: iql
     run_name = f"{dataset.name}__{exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.output_dir) / run_name
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
-        )
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = [], 0.0, time.time()
     for iteration in range(1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
-        obs = normalize(batch.observations)
+        obs = (batch.observations - obs_mean) / obs_std
 
         with torch.no_grad():
             # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
@@ -908,24 +854,15 @@ if __name__ == "__main__":
             elif world_model:
                 rewards, continues, future_obs = imagined_rollout(world_model, batch, rtg, args)
             else:  # model-free IQL: the dataset's own next state
-                rewards, continues, future_obs = (
-                    batch.rewards[:, None],
-                    batch.continues[:, None],
-                    batch.next_observations[:, None],
-                )
-            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", here its lambda-return (App. E), bounded
-            # (docs/decisions.md)
-            future_values = value(normalize(future_obs)).squeeze(
-                -1
-            )  # (batch, H): V(s_hat_{t+1..t+H})
-            target = watch(
-                lambda_return(
-                    rewards * reward_scale, continues, future_values, args.gamma, args.lam
-                )
-            )
+                rewards, continues = batch.rewards[:, None], batch.continues[:, None]
+                future_obs = batch.next_observations[:, None]
+            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", as its lambda-return (App. E)
+            future_values = value((future_obs - obs_mean) / obs_std).squeeze(-1)  # (batch, H)
+            rewards = rewards * reward_scale
+            target = watch(lambda_return(rewards, continues, future_values, args.gamma, args.lam))
             target_q = torch.min(*critic_target(obs, batch.actions))
 
-        # "update the V-value network": expectile regression on min_i Q_bar_i(s, a) at dataset pairs (Eq. C.4)
+        # "update the V-value network": expectile regression on min_i Q_bar_i(s, a) (Eq. C.4)
         v = value(obs).squeeze(-1)
         value_loss = expectile_loss(target_q - v, args.expectile)
         value_optimizer.zero_grad(set_to_none=True)
@@ -939,101 +876,71 @@ if __name__ == "__main__":
         critic_loss.backward()
         critic_optimizer.step()
 
-        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i(s, a) - V(s))) clipped (Eq. C.5)
+        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
         with torch.no_grad():
-            advantage = torch.min(q1, q2).detach() - v.detach()
+            advantage = torch.min(q1, q2) - v
             weights = torch.exp(args.beta * advantage).clamp(max=args.max_weight)
         actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
         actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_optimizer.step()
 
-        with (
-            torch.no_grad()
-        ):  # "update the target networks", every iteration (update frequency 1, Table D.1)
+        with torch.no_grad():  # "update the target networks", every iteration (Table D.1)
             for param, target_param in zip(critic.parameters(), critic_target.parameters()):
                 target_param.lerp_(param, args.tau)
 
         if iteration % args.log_every == 0:
-            losses = {
-                "losses/critic": critic_loss.item(),
-                "losses/value": value_loss.item(),
-                "losses/actor": actor_loss.item(),
-                "values/bootstrap": future_values[:, -1]
-                .mean()
-                .item(),  # V at s_hat_{t+H}, against ...
-                "values/v_data": v.mean().item(),  # ... V at the dataset's s_t
-            }
-            for name, number in losses.items():
-                if not math.isfinite(number):
-                    sys.exit(
-                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
-                    )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {
-                "values/mean_raw_target": mean_target,
-                "values/target_outside_fraction": outside,
-            }
-            scalars |= {
-                "charts/alarm": watch.level(),
-                "charts/iterations_per_second": speed,
-            }  # alarm: 0, 1 warned, 2
+            scalars = {
+                "losses/critic": critic_loss.item(), "losses/value": value_loss.item(),
+                "losses/actor": actor_loss.item(),
+                "values/bootstrap": future_values[:, -1].mean().item(),  # V at s_hat_{t+H}, against
+                "values/v_data": v.mean().item(),  # ... V at the dataset's s_t
+                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
+            }  # fmt: skip
             for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
                 writer.add_scalar(name, number, iteration)
-            score = (
-                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
-                if evaluations
-                else ""
-            )
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
-                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(
-                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
-            )
+            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
                 "mean_raw_target": mean_target, "target_outside_fraction": outside,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # the policy and results.json after every evaluation, so that an interrupted run keeps them
-            policy = {  # README, "Loading a trained policy"
-                "actor": actor.state_dict(),
-                "act_dim": act_dim,
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
-                "eval_env": dataset.eval_env,
-            }
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "eval_env": dataset.eval_env}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {
-                "algorithm": algorithm,
-                "dataset": dataset.name,
-                "eval_env": dataset.eval_env,
+                "algorithm": algorithm, "dataset": dataset.name,
                 "config": vars(args) | {"rtg": rtg},
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
-                "iterations_done": iteration,
-                "evaluations": evaluations,
-                "final_normalized_mean": evaluations[-1]["normalized_mean"],
-                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
-                "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time,
-                "cache_build_s": cache_build_s,
-                **watch.report(),
-            }
+                "iterations_done": iteration, "evaluations": evaluations,
+                "iterations_per_second": iteration / train_time, "cache_build_s": cache_build_s,
+                "wall_time_s": time.time() - start_time, **watch.report(),
+            }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()
-    print(
-        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
-    )
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
