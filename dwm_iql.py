@@ -815,9 +815,10 @@ if __name__ == "__main__":
     value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
 
     algorithm = "DWM-IQL" if world_model else "IQL"
-    setting = f"DWM {checkpoint_path}, H {args.horizon}, g_eval {rtg}, lambda {args.lam}"
-    setting = setting if world_model else "data"
-    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, {device}")
+    setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, lambda = {args.lam}"
+    setting = setting if world_model else "dataset transitions"
+    size = f"{len(data.rewards)} transitions"
+    print(f"{algorithm} on {dataset.name} ({size}), {setting}, device {device}")
     start_time, cache = time.time(), None
     if world_model and args.futures_per_pair > 0:
 

@@ -1,16 +1,17 @@
 """DWM-PQL: pessimistic Q-learning on futures imagined by a Diffusion World Model.
 
-Imagined rewards are penalized by the spread of m DWM samples (paper App. C.3, Eq. C.7, Alg. C.3), then IQL
-with an MSE value loss learns from the Diff-MVE target; `--world-model none` runs the same learner on the
-dataset's transitions (no model, so no penalty: not a row of the paper).
+IQL with an MSE value loss whose Q targets are H-step Diffusion-MVE targets over rewards penalized
+by the spread of m DWM samples (paper App. C.3, Alg. C.3, Eq. C.7); `--world-model none` trains the
+same learner on the dataset's transitions.
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_pql.py --env hopper-medium-v2 --horizon 5
 
-Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the `# --- copied block` sections (data loading, the DWM's network and sampler, run utilities,
-identical in every script) can be skipped on a first read. DWM-PQL starts at `# ALGO LOGIC: DWM-PQL`
-(`penalized_rewards`, the networks), and the loop in `__main__` quotes each line of the paper's Alg. C.3.
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
+Reading map: DWM-PQL starts at `# ALGO LOGIC` (its networks, `penalized_rewards`, the target);
+the `# --- copied block` sections (data, the DWM's network and sampler, utilities, the target
+watch, the rollout cache, evaluation) are the same in every script and can be skipped on a first
+read; the loop in `__main__` quotes each line of the paper's Alg. C.3.
 """
 
 from __future__ import annotations
@@ -25,7 +26,6 @@ import random
 import sys
 import tempfile
 import time
-import urllib.error
 import urllib.request
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -58,26 +58,24 @@ class Args:
     """the wandb project name"""
     output_dir: str = "runs"
     """root folder of run directories; DWM checkpoints are looked up in {output-dir}/dwm"""
-
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2: the file, the evaluation env and the RTG scale"""
     dataset_path: str | None = None
-    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
-
+    """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     # --- world model and Diffusion-MVE (paper Alg. 2, App. D.3) ---
     world_model: Literal["dwm", "none"] = "dwm"
-    """`dwm`: penalized Diffusion-MVE targets from the DWM; `none`: the learner on the dataset's transitions"""
+    """`dwm`: penalized Diffusion-MVE targets; `none`: the learner on the dataset's transitions"""
     checkpoint: str | None = None
     """DWM checkpoint written by train_dwm.py (None: {output-dir}/dwm/{dataset}.pt)"""
     horizon: int = 5
-    """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
+    """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range, docs/usage.md)"""
+    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -85,15 +83,13 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (the rollout
-    cache, docs/usage.md); 0 samples them in every iteration, as the paper does"""
+    """M > 0: sample M futures per pair once, before RL (rollout cache); 0: in every iteration"""
     cache_batch_size: int = 4096
-    """futures per DWM call while the cache is built (on a GPU, as many as its memory holds)"""
+    """futures per DWM call while the cache is built (on a GPU: as many as its memory holds)"""
     num_samples: int = 4
-    """m, DWM samples per pair for the uncertainty (paper: not given; decision: 4, MOReL's ensemble size)"""
+    """m, DWM samples per pair for the uncertainty (paper: none given; decision: MOReL's 4)"""
     kappa: float = 0.1
-    """pessimism coefficient of the penalty (paper searches 0.01, 0.1, 1.0)"""
-
+    """pessimism coefficient of the penalty (the paper searches 0.01, 0.1, 1.0)"""
     # --- PQL: IQL with an MSE value loss (paper App. C.3, D) ---
     num_iterations: int = 500_000
     """RL iterations (paper: 5e5 for DWM methods, 1e6 for model-free ones)"""
@@ -102,20 +98,15 @@ class Args:
     gamma: float = 0.99
     """discount (the paper's value)"""
     learning_rate: float = 3e-4
-    """Adam learning rate of actor, critics and value network (the paper's value)"""
+    """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target network EMA rate (the paper's w: 0.005)"""
+    """target network's EMA rate (the paper's w)"""
     beta: float = 3.0
     """inverse temperature of the advantage weights (the paper's value)"""
     max_weight: float = 100.0
     """clip of the advantage weights (the paper's value)"""
-
-    # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's
-    target"""
-
+    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -127,22 +118,20 @@ class Args:
 
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
-    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)", "sampling_steps": "[1, inf)",
-    "temperature": "[0, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
-    "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)",
-    "tau": "(0, 1]", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
-    "num_samples": "[2, inf)", "kappa": "[0, inf)", "beta": "[0, inf)", "max_weight": "(0, inf)",
+    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)", "temperature": "[0, inf)",
+    "sampling_steps": "[1, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
+    "num_samples": "[2, inf)", "kappa": "[0, inf)", "num_iterations": "[1, inf)",
+    "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]",
+    "beta": "[0, inf)", "max_weight": "(0, inf)", "eval_every": "[1, inf)",
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
 }  # fmt: skip
 
 
-# ALGO LOGIC: DWM-PQL (paper App. C.3) starts here; the copied blocks after it are infrastructure.
+# ALGO LOGIC: DWM-PQL (paper App. C.3); the copied blocks after it are the infrastructure.
 
-# The evaluation RTG by default: the middle of the paper's searched range (App. D, Table D.3).
-DEFAULT_RTG = {
-    "hopper": (0.7, 0.8),
-    "walker2d": (0.7, 0.9),
-    "halfcheetah": (0.5, 0.7),
-}  # (others, medium-expert)
+# g_eval by default: the middle of the paper's searched range (App. D, Table D.3), per task
+# (others, medium-expert).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
 class Transitions(NamedTuple):
@@ -156,18 +145,13 @@ class Transitions(NamedTuple):
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers, 256 ReLU units (the original IQL networks, paper App. D)."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, out_dim),
-    )
+    """Three linear layers of 256 ReLU units (the original IQL networks, paper App. D)."""
+    layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
 class Actor(nn.Module):
-    """Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std as in IQL."""
+    """Tanh-Normal policy a = tanh(u), u ~ N(mu(s), exp(log_std)^2), a state-free std as in IQL."""
 
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
@@ -177,8 +161,8 @@ class Actor(nn.Module):
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
-        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
+        Actions are first pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where
+        atanh is infinite, and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss.
         """
         action = action.clamp(-0.999, 0.999)
         normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
@@ -201,14 +185,12 @@ class Critic(nn.Module):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
-def diffusion_mve_target(
-    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
-) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (paper Definition 4.1, Alg. C.3).
+def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
+    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Def. 4.1, Alg. C.3).
 
-    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (docs/decisions.md).
-    bootstrap (batch,) is the value at s_{t+H}. With H = 1 and data it is the one-step TD target.
+    rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the episode in a
+    true terminal: past it nothing more is added, neither reward nor bootstrap. bootstrap (batch,)
+    is the value at s_{t+H}. With H = 1 and the data's transitions it is the one-step TD target.
     """
     target = bootstrap
     for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
@@ -216,66 +198,50 @@ def diffusion_mve_target(
     return target
 
 
-def penalized_rewards(
-    rewards: torch.Tensor, states: torch.Tensor, terminals: torch.Tensor, kappa: float
-):
-    """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2) (paper Eq. C.7).
+def penalized_rewards(rewards, states, terminals, kappa: float) -> torch.Tensor:
+    """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2)
+    (paper Eq. C.7).
 
-    rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals (batch, m, T) of m samples; returns
-    (batch, T - 1): every step but the window's last, which has no next state. Decisions (docs/decisions.md):
-    distances in the learner's normalized units; the mean and the max at step t' run over the samples still
-    running there (not terminated before t'), so that a sample which has ended adds no absorbing zeros to the
-    mean and no frozen state to the spread. Sample 1, whose terminals the target follows, runs at every step it reads.
+    rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals (batch, m, T) of m samples;
+    returns (batch, T - 1): every step but the window's last, which has no next state. Decisions:
+    distances in the learner's normalized units; the mean and the max at step t' run over the
+    samples still running there (not terminated before t'), so that a sample which has ended adds
+    no absorbing zeros to the mean and no frozen state to the spread. Sample 1, whose terminals the
+    target follows, runs at every step it reads.
     """
-    running = torch.cat(
-        [torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-2]], 2
-    ).float()  # (batch, m, T-1)
+    first = torch.ones_like(terminals[:, :, :1])
+    running = torch.cat([first, ~terminals[:, :, :-2]], 2).float()  # (batch, m, T - 1)
     mean = (rewards[:, :, :-1] * running).sum(1) / running.sum(1).clamp(min=1)
-    reward_gaps = (rewards[:, :, None, :-1] - rewards[:, None, :, :-1]).pow(
-        2
-    )  # (batch, m, m, T - 1)
-    state_gaps = (
-        (states[:, :, None, 1:] - states[:, None, :, 1:]).pow(2).sum(-1)
-    )  # (batch, m, m, T - 1)
+    reward_gaps = (rewards[:, :, None, :-1] - rewards[:, None, :, :-1]).pow(2)  # (batch, m, m, T-1)
+    state_gaps = (states[:, :, None, 1:] - states[:, None, :, 1:]).pow(2).sum(-1)  # the same
     both_running = running[:, :, None] * running[:, None]  # (batch, m, m, T - 1)
     return mean - kappa * ((reward_gaps + state_gaps) * both_running).amax(dim=(1, 2))
 
 
-def imagined_rollout(
-    model: DiffusionWorldModel,
-    batch: Transitions,
-    rtg: float,
-    args: Args,
-    normalize,
-    reward_scale: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """m DWM futures per dataset (s_t, a_t); return penalized r~_t..r~_{t+H-1}, continues, s_hat^1_{t+H}.
-
-    Rewards come back scaled and states normalized as the learner sees them. The DWM flags true terminals
-    (train_dwm.py models a terminal flag d): once sample 1 has terminated, its continues are 0, so the
-    target never bootstraps through a terminal.
-    """
-    batch_size, m, horizon = len(batch.actions), args.num_samples, args.horizon
-    futures = sample_futures(
-        model, batch.observations.repeat_interleave(m, 0), batch.actions.repeat_interleave(m, 0),
-        torch.full((batch_size * m,), rtg, device=batch.actions.device), args.guidance, args.sampling_steps,
-        args.temperature,
-    )  # fmt: skip
-    states = normalize(futures.states).reshape(
-        batch_size, m, *futures.states.shape[1:]
-    )  # (batch, m, T, obs_dim)
-    terminals = futures.terminals.reshape(batch_size, m, -1)  # (batch, m, T)
-    rewards = penalized_rewards(
-        futures.rewards.reshape(batch_size, m, -1) * reward_scale, states, terminals, args.kappa
-    )
-    continues = 1.0 - terminals[:, 0, :horizon].float()
-    return rewards[:, :horizon], continues, states[:, 0, horizon]
-
-
 def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    """IQL's reward scale for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
+
+
+def imagined_rollout(model, batch: Transitions, rtg: float, args: Args, normalize, reward_scale):
+    """m DWM futures per dataset (s_t, a_t): penalized r~_t..r~_{t+H-1}, continues, s_hat^1_{t+H}.
+
+    Rewards come back scaled and states normalized as the learner sees them. The DWM flags true
+    terminals (train_dwm.py models a terminal flag d): once sample 1 has terminated its continues
+    are 0, so the target never bootstraps through a terminal.
+    """
+    batch_size, m, horizon = len(batch.actions), args.num_samples, args.horizon
+    g_eval = torch.full((batch_size * m,), rtg, device=batch.actions.device)
+    states, actions = (column.repeat_interleave(m, 0) for column in batch[:2])  # m copies of each
+    futures = sample_futures(model, states, actions, g_eval, args.guidance, args.sampling_steps,
+                             args.temperature)  # fmt: skip
+    states = normalize(futures.states).reshape(batch_size, m, *futures.states.shape[1:])
+    terminals = futures.terminals.reshape(batch_size, m, -1)  # (batch, m, T)
+    rewards = futures.rewards.reshape(batch_size, m, -1) * reward_scale
+    rewards = penalized_rewards(rewards, states, terminals, args.kappa)
+    continues = 1.0 - terminals[:, 0, :horizon].float()
+    return rewards[:, :horizon], continues, states[:, 0, horizon]
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -846,50 +812,28 @@ if __name__ == "__main__":
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     checkpoint_path, world_model = None, None
     if args.world_model == "dwm":
-        checkpoint_path = (
-            Path(args.checkpoint)
-            if args.checkpoint
-            else default_checkpoint_path(args.output_dir, dataset.name)
-        )
+        default_path = default_checkpoint_path(args.output_dir, dataset.name)
+        checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
         world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        if args.horizon >= world_model.horizon:
-            sys.exit(
-                f"error: --horizon {args.horizon} must be in [1, T) with T = {world_model.horizon} of {checkpoint_path}"
-            )
-        if args.sampling_steps > len(world_model.alpha_bar) - 1:
-            sys.exit(
-                f"error: --sampling-steps must be at most the checkpoint's K = {len(world_model.alpha_bar) - 1}"
-            )
-    rtg = (
-        args.rtg
-        if args.rtg is not None
-        else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
-    )
+        T, K = world_model.horizon, len(world_model.alpha_bar) - 1
+        require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
+        k_ok = args.sampling_steps <= K
+        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
+    default_rtg = DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    rtg = args.rtg if args.rtg is not None else default_rtg
 
-    data = Transitions(
-        torch.as_tensor(dataset.observations, device=device),
-        torch.as_tensor(dataset.actions, device=device),
-        torch.as_tensor(dataset.rewards, device=device),
-        torch.as_tensor(dataset.next_observations, device=device),
-        1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
-    )
-    obs_mean, obs_std = (
-        data.observations.mean(0),
-        data.observations.std(0) + 1e-3,
-    )  # observation normalization
-    reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
-    watch = TargetWatch(
-        data.rewards * reward_scale,
-        dataset.episode_ends,
-        args.gamma,
-        bound=args.target_bound == "data",
-    )
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
 
-    actor = Actor(obs_dim, act_dim).to(device)
-    critic = Critic(obs_dim, act_dim).to(device)
+    reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
+    actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
     value = mlp(obs_dim, 1).to(device)
     critic_target = copy.deepcopy(critic)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
@@ -897,36 +841,30 @@ if __name__ == "__main__":
     value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
 
     algorithm = "DWM-PQL" if world_model else "PQL (no model)"
-    setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, m = {args.num_samples}, kappa = {args.kappa}"
-    setting = setting if world_model else "dataset transitions"
-    print(
-        f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, device {device}"
-    )
-
+    setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, m = {args.num_samples}"
+    setting = f"{setting}, kappa = {args.kappa}" if world_model else "dataset transitions"
+    size = f"{len(data.rewards)} transitions"
+    print(f"{algorithm} on {dataset.name} ({size}), {setting}, device {device}")
     start_time, cache = time.time(), None
     if world_model and args.futures_per_pair > 0:
-        cache = cache_futures(
-            lambda batch: imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale), data,
-            args.futures_per_pair, args.cache_batch_size,
-        )  # fmt: skip
+
+        def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
+            return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
+
+        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
     cache_build_s = time.time() - start_time
 
-    exp_name = (
-        args.exp_name if world_model else args.exp_name.removeprefix("dwm_")
-    )  # pql without a model
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # pql, no model
     run_name = f"{dataset.name}__{exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.output_dir) / run_name
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
-        )
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = [], 0.0, time.time()
     for iteration in range(1, args.num_iterations + 1):
@@ -936,25 +874,23 @@ if __name__ == "__main__":
         obs = normalize(batch.observations)
 
         with torch.no_grad():
-            # "Sample m subtrajectories ~ p_theta(. | s_t, a_t, g_eval)"; "Modify the rewards of the first
-            # subtrajectory as in Eq. C.7" (inside imagined_rollout)
+            # "Sample m subtrajectories ~ p_theta(. | s_t, a_t, g_eval)"; "Modify the rewards of the
+            # first subtrajectory as in Eq. C.7" (inside imagined_rollout)
             if cache:  # one of the M cached futures of each pair
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
                 rewards, continues, last_obs = (x[index, choice] for x in cache)
             elif world_model:
-                rewards, continues, last_obs = imagined_rollout(
-                    world_model, batch, rtg, args, normalize, reward_scale
-                )
+                rollout = imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
+                rewards, continues, last_obs = rollout
             else:  # no model: the dataset's own next state, unpenalized
                 rewards, continues = batch.rewards[:, None] * reward_scale, batch.continues[:, None]
                 last_obs = normalize(batch.next_observations)
-            # "y = sum_h gamma^h r~_{t+h} + gamma^H V(s_hat^1_{t+H})", bounded (docs/decisions.md)
-            target = watch(
-                diffusion_mve_target(rewards, continues, value(last_obs).squeeze(-1), args.gamma)
-            )
+            # "y = sum_h gamma^h r~_{t+h} + gamma^H V(s_hat^1_{t+H})", bounded
+            bootstrap = value(last_obs).squeeze(-1)
+            target = watch(diffusion_mve_target(rewards, continues, bootstrap, args.gamma))
             target_q = torch.min(*critic_target(obs, batch.actions))
 
-        # "update the V-value network": MSE regression on min_i Q_bar_i(s, a) at dataset pairs (PQL)
+        # "update the V-value network": MSE regression on min_i Q_bar_i(s, a) (PQL)
         v = value(obs).squeeze(-1)
         value_loss = F.mse_loss(v, target_q)
         value_optimizer.zero_grad(set_to_none=True)
@@ -968,97 +904,69 @@ if __name__ == "__main__":
         critic_loss.backward()
         critic_optimizer.step()
 
-        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i(s, a) - V(s))) clipped (Eq. C.5)
+        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
         with torch.no_grad():
-            advantage = torch.min(q1, q2).detach() - v.detach()
+            advantage = torch.min(q1, q2) - v
             weights = torch.exp(args.beta * advantage).clamp(max=args.max_weight)
         actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
         actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_optimizer.step()
 
-        with (
-            torch.no_grad()
-        ):  # "update the target networks", every iteration (update frequency 1, Table D.1)
+        with torch.no_grad():  # "update the target networks", every iteration (Table D.1)
             for param, target_param in zip(critic.parameters(), critic_target.parameters()):
                 target_param.lerp_(param, args.tau)
 
         if iteration % args.log_every == 0:
-            losses = {
-                "losses/critic": critic_loss.item(),
-                "losses/value": value_loss.item(),
-                "losses/actor": actor_loss.item(),
-            }
-            for name, number in losses.items():
-                if not math.isfinite(number):
-                    sys.exit(
-                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
-                    )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {
-                "values/mean_raw_target": mean_target,
-                "values/target_outside_fraction": outside,
-            }
-            scalars |= {
-                "charts/alarm": watch.level(),
-                "charts/iterations_per_second": speed,
-            }  # alarm: 0, 1 warned, 2
+            scalars = {
+                "losses/critic": critic_loss.item(), "losses/value": value_loss.item(),
+                "losses/actor": actor_loss.item(),
+                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
+            }  # fmt: skip
             for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
                 writer.add_scalar(name, number, iteration)
-            score = (
-                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
-                if evaluations
-                else ""
-            )
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
-                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(
-                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
-            )
+            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
                 "mean_raw_target": mean_target, "target_outside_fraction": outside,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # the policy and results.json after every evaluation, so that an interrupted run keeps them
-            policy = {  # README, "Loading a trained policy"
-                "actor": actor.state_dict(),
-                "act_dim": act_dim,
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
-                "eval_env": dataset.eval_env,
-            }
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "eval_env": dataset.eval_env}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {
-                "algorithm": algorithm,
-                "dataset": dataset.name,
-                "eval_env": dataset.eval_env,
+                "algorithm": algorithm, "dataset": dataset.name,
                 "config": vars(args) | {"rtg": rtg},
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
-                "iterations_done": iteration,
-                "evaluations": evaluations,
-                "final_normalized_mean": evaluations[-1]["normalized_mean"],
-                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
-                "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time,
-                "cache_build_s": cache_build_s,
-                **watch.report(),
-            }
+                "iterations_done": iteration, "evaluations": evaluations,
+                "iterations_per_second": iteration / train_time, "cache_build_s": cache_build_s,
+                "wall_time_s": time.time() - start_time, **watch.report(),
+            }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()
-    print(
-        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
-    )
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")

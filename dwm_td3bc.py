@@ -786,8 +786,10 @@ if __name__ == "__main__":
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
 
     algorithm = "DWM-TD3BC" if world_model else "TD3+BC"
-    setting = f"DWM {checkpoint_path}, H {args.horizon}, g_eval {rtg}" if world_model else "data"
-    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), {setting}, {device}")
+    setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}"
+    setting = setting if world_model else "dataset transitions"
+    size = f"{len(data.rewards)} transitions"
+    print(f"{algorithm} on {dataset.name} ({size}), {setting}, device {device}")
     start_time, cache = time.time(), None
     if world_model and args.futures_per_pair > 0:
 
