@@ -223,7 +223,7 @@ def imagined_rollout(model: DiffusionWorldModel, batch: Transitions, rtg: float,
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{}"
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
@@ -252,7 +252,7 @@ class Dataset(NamedTuple):
 
 def download_d4rl(path: Path) -> None:
     """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
-    url, part = D4RL_URL.format(path.name), path.with_suffix(".part")
+    url, part = D4RL_URL.format(file=path.name), path.with_suffix(".part")
 
     def progress(blocks: int, size: int, total: int) -> None:
         print(f"\r{url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB", end="")
