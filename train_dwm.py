@@ -1,17 +1,17 @@
-"""Train the Diffusion World Model (DWM) on a D4RL dataset and write the checkpoint the RL scripts load.
+"""Train the Diffusion World Model (DWM) on a D4RL dataset: the checkpoint the RL scripts load.
 
-The DWM is a conditional diffusion model over a length-T window of the future,
-p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 4.1, Alg. 1, App. A).
+The DWM is a conditional diffusion model of a length-T window of the future,
+p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 4.1, Alg. 1, A).
 
     python train_dwm.py --env hopper-medium-v2
-    python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE on held-out windows
+    python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE, held-out data
 
-Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: training starts at `# ALGO LOGIC: training the DWM`, right after `Args` (the presets, the
-normalizers, `diffusion_loss` of Alg. 1, `prediction_error`); the DWM itself is the `dwm-network` block
-(`TemporalUnet`, and `DiffusionWorldModel` with its normalizers and inpainting) and the `dwm-sampler` block
-(Alg. 2), which the RL scripts copy; `d4rl-data` and `run-utilities` can be skipped on a first read. Training
-windows and their RTG are in `dwm-windows` (`build_windows`), and the loop of Alg. 1 is in `__main__`.
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
+Reading map: training starts at `# ALGO LOGIC` (the presets, the normalizers, `diffusion_loss` of
+Alg. 1, `prediction_error`); the DWM itself is the `dwm-network` block (`TemporalUnet`, and
+`DiffusionWorldModel` with its normalizers and inpainting) and the `dwm-sampler` block (Alg. 2),
+which the RL scripts copy; `d4rl-data` and `run-utilities` can be skipped on a first read. The
+training windows and their RTG are in `dwm-windows`, and the loop of Alg. 1 is in `__main__`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import random
 import sys
 import tempfile
 import time
-import urllib.error
 import urllib.request
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -56,42 +55,37 @@ class Args:
     output_dir: str = "runs"
     """root folder of run directories and DWM checkpoints"""
     checkpoint: str | None = None
-    """DWM checkpoint to write (or read with --prediction-error); None: {output-dir}/dwm/{dataset}.pt"""
+    """the DWM checkpoint to write (or read) (None: {output-dir}/dwm/{dataset}.pt)"""
     resume: bool = False
     """continue an interrupted run from the training state saved beside the checkpoint"""
     checkpoint_every: int = 10_000
     """write the checkpoint and the training state every this many iterations"""
     log_every: int = 1_000
     """print progress and log scalars every this many iterations"""
-
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2: the file, the evaluation env and the RTG scale"""
     dataset_path: str | None = None
-    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
+    """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     holdout_fraction: float = 0.0
-    """fraction of episodes kept out of training for --prediction-error (the paper trains on them all)"""
-
-    # --- DWM (paper Appendix A) ---
+    """fraction of episodes kept out of training for --prediction-error (the paper trains on all)"""
+    # --- DWM (paper App. A) ---
     sequence_length: int = 8
     """T, length of the modelled window (the paper's value)"""
     diffusion_steps: int = 5
     """K, diffusion steps of training (the paper's value)"""
     preset: Literal["paper", "small"] = "paper"
-    """`paper`: the paper's DWM (U-Net dim 128, multipliers 1,4,8, as Decision Diffuser; noise prediction, CDF
-    normalizer); `small`: a U-Net of dim 32, multipliers 1,2,4 for CPU, predicting x0 of standardized states"""
+    """`paper`: the paper's DWM; `small`: a U-Net of dim 32 predicting x0 of standardized states"""
     prediction: Literal["epsilon", "x0"] | None = None
-    """what the U-Net predicts: the noise (paper Eq. 1) or the clean window x0; None: from --preset (paper:
-    epsilon, small: x0)"""
+    """what the U-Net predicts: the noise (paper Eq. 1) or the clean window x0 (None: preset's)"""
     state_normalizer: Literal["cdf", "gaussian"] | None = None
-    """states to the model's space by their marginal CDF (to [-1, 1]) or by mean and std; None: from --preset
-    (paper: cdf, small: gaussian)"""
+    """states by their marginal CDF (to [-1, 1]) or by mean and std (None: the preset's)"""
     p_uncond: float = 0.25
-    """probability of the null RTG condition in training, for classifier-free guidance (the paper's value)"""
+    """probability of the null RTG condition in training, for classifier-free guidance (paper)"""
     gamma: float = 0.99
     """discount of the return-to-go (the paper's value)"""
     batch_size: int = 64
@@ -105,11 +99,10 @@ class Args:
     ema_decay: float = 0.995
     """EMA decay (the paper's value)"""
     ema_start: int = 2_000
-    """the EMA copies the weights until this iteration (Decision Diffuser's step_start_ema; paper silent)"""
-
+    """the EMA copies the weights until this iteration (Decision Diffuser's; the paper is silent)"""
     # --- world-model quality (paper App. E, prediction error analysis) ---
     prediction_error: bool = False
-    """instead of training: per-step observation and reward MSE of DWM samples on held-out windows"""
+    """instead of training: per-step observation and reward MSE of DWM samples, held-out windows"""
     prediction_windows: int = 100
     """held-out windows to sample for --prediction-error (paper: 100 sequences per model)"""
     guidance: float = 1.2
@@ -123,39 +116,38 @@ class Args:
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
     "checkpoint_every": "[1, inf)", "log_every": "[1, inf)", "holdout_fraction": "[0, 1)",
-    "sequence_length": "[2, inf)", "diffusion_steps": "[1, inf)", "p_uncond": "[0, 1]", "gamma": "[0, 1]",
-    "batch_size": "[1, inf)", "learning_rate": "(0, inf)", "num_iterations": "[1, inf)", "ema_every": "[1, inf)",
-    "ema_decay": "[0, 1]", "ema_start": "[0, inf)", "prediction_windows": "[1, inf)", "guidance": "[0, inf)",
+    "sequence_length": "[2, inf)", "diffusion_steps": "[1, inf)", "p_uncond": "[0, 1]",
+    "gamma": "[0, 1]", "batch_size": "[1, inf)", "learning_rate": "(0, inf)",
+    "num_iterations": "[1, inf)", "ema_every": "[1, inf)", "ema_decay": "[0, 1]",
+    "ema_start": "[0, inf)", "prediction_windows": "[1, inf)", "guidance": "[0, inf)",
     "sampling_steps": "[1, inf)", "temperature": "[0, inf)",
 }  # fmt: skip
 
 
-# ALGO LOGIC: training the DWM (paper Alg. 1, App. A) starts here; the copied blocks after it are the
-# network, the sampler and the data.
+# ALGO LOGIC: training the DWM (paper Alg. 1, App. A); the copied blocks after it are the network,
+# the sampler and the data.
 
-# U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the paper's DWM
-# (App. A); `small` reads the U-Net's output as x0 and standardizes states, which learns a useful DWM in far
-# fewer iterations (BENCHMARKS.md, "How fast the DWM learns").
+# U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the
+# paper's DWM (App. A: as Decision Diffuser); `small` reads the U-Net's output as x0 and
+# standardizes states, which learns a useful DWM in far fewer iterations on a CPU (BENCHMARKS.md).
 PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
 
 
 def normalize_rewards(model: DiffusionWorldModel, rewards: torch.Tensor) -> torch.Tensor:
-    """Rewards min-max to [-1, 1] (the DWM's preprocessing; the sampler's `unnormalize_rewards` inverts it)."""
+    """Rewards min-max to [-1, 1] (the DWM's preprocessing; `unnormalize_rewards` inverts it)."""
     low, high = model.reward_range
     return 2 * (rewards - low) / (high - low).clamp(min=1e-6) - 1
 
 
-def regression_target(
-    model: DiffusionWorldModel, x0: torch.Tensor, noise: torch.Tensor
-) -> torch.Tensor:
-    """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise: the noise (paper Eq. 1)
-    or x0 (the small preset), as `estimate_x0` reads it."""
+def regression_target(model: DiffusionWorldModel, x0, noise) -> torch.Tensor:
+    """What the U-Net learns to output for x_k = sqrt(abar) x0 + sqrt(1 - abar) noise: the noise
+    (paper Eq. 1) or x0 (the small preset), as `estimate_x0` reads it."""
     return noise if model.prediction == "epsilon" else x0
 
 
 def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
-    """State quantiles (the CDF normalizer) or mean and std, and the reward range, from the data's real steps
-    (not the absorbing padding); then the range of every entry of the training windows in the model's space."""
+    """State quantiles (the CDF normalizer) or mean and std, and the reward range, from the data's
+    real steps (not the absorbing padding); then each entry's range in the model's space."""
     states, rewards = windows.states[windows.real], windows.rewards[windows.real]
     levels = np.linspace(0, 1, model.state_quantiles.shape[1])
     model.state_quantiles.copy_(torch.as_tensor(np.quantile(states, levels, axis=0).T))
@@ -167,31 +159,20 @@ def fit_normalizers(model: DiffusionWorldModel, windows: Windows) -> None:
     model.x0_high.copy_(rows.max(0).values)
 
 
-def window_tensors(
-    model: DiffusionWorldModel, windows: Windows, device: torch.device
-) -> tuple[torch.Tensor, torch.Tensor]:
+def window_tensors(model: DiffusionWorldModel, windows: Windows, device: torch.device):
     """The whole step table in the model's space, (rows, transition_dim), and the RTG per row."""
-    states = torch.as_tensor(windows.states, device=device)
-    rows = torch.cat(
-        [
-            model.normalize_states(states),
-            torch.as_tensor(windows.actions, device=device),
-            normalize_rewards(model, torch.as_tensor(windows.rewards, device=device))[:, None],
-            torch.as_tensor(windows.terminated, device=device).float()[:, None] * 2 - 1,
-        ],
-        dim=1,
-    )
-    return rows, torch.as_tensor(windows.rtg, device=device)
+    columns = (windows.states, windows.actions, windows.rewards, windows.terminated, windows.rtg)
+    states, actions, rewards, terminated, rtg = (torch.as_tensor(x, device=device) for x in columns)
+    rewards, flags = normalize_rewards(model, rewards)[:, None], terminated.float()[:, None] * 2 - 1
+    return torch.cat([model.normalize_states(states), actions, rewards, flags], dim=1), rtg
 
 
-def diffusion_loss(
-    model: DiffusionWorldModel, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float
-) -> torch.Tensor:
-    """Denoising loss with classifier-free guidance (paper Eq. 1, Alg. 1; the noise or x0 as the target).
+def diffusion_loss(model: DiffusionWorldModel, x0, rtg, p_uncond: float) -> torch.Tensor:
+    """Denoising loss with classifier-free guidance (paper Eq. 1, Alg. 1; noise or x0 as target).
 
-    The network sees what sampling will show it: the known entries of x_k are the ones the sampler inpaints,
-    built by the same `known_values` from s_t and a_t alone (so no future action of the data ever enters),
-    and they are left out of the loss (decision: they are given, not predicted).
+    The network sees what sampling will show it: the known entries of x_k are the ones the sampler
+    inpaints, built by the same `known_values` from s_t and a_t alone (so no future action of the
+    data ever enters), and they are left out of the loss (decision: they are given, not predicted).
     """
     batch = len(x0)
     k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
@@ -200,59 +181,40 @@ def diffusion_loss(
     action = x0[:, 0, model.obs_dim : model.obs_dim + model.act_dim]
     known_values = model.known_values(x0[:, 0, : model.obs_dim], action)
     x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, known_values)
-    use_rtg = (
-        torch.rand(batch, 1, device=x0.device) >= p_uncond
-    ).float()  # b ~ Bernoulli(p_uncond)
+    use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p)
     output = model.unet(x_k, k, rtg[:, None], action, use_rtg)
     return ((output - regression_target(model, x0, noise)) ** 2)[:, ~model.known].mean()
 
 
-def prediction_error(
-    model: DiffusionWorldModel, windows: Windows, args: Args, device: torch.device
-) -> dict:
-    """Per-step MSE of DWM samples against held-out windows, in dataset units (paper App. E, Table E.1).
-
-    As in the paper: a window (s_t, ..., s_{t+T-1}) lying inside one held-out episode; the DWM is given s_t,
-    the true a_t and the window's true RTG; step 1 is s_t itself (error 0) and r_t.
-    """
-    heldout = np.flatnonzero(
-        np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside
-    )
-    if len(heldout) == 0:
-        sys.exit(
-            "error: no held-out windows in this checkpoint; train it with --holdout-fraction above 0"
-        )
-    chosen = np.random.default_rng(args.seed).choice(
-        heldout, min(args.prediction_windows, len(heldout)), replace=False
-    )
+def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, device) -> dict:
+    """Per-step MSE of DWM samples against held-out windows, in dataset units (paper App. E, Table
+    E.1). As in the paper: a window (s_t, ..., s_{t+T-1}) inside one held-out episode; the DWM is
+    given s_t, the true a_t and the window's true RTG; step 1 is s_t itself (error 0) and r_t."""
+    held_out = np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside
+    heldout = np.flatnonzero(held_out)
+    require(len(heldout) > 0, "this checkpoint has no held-out windows; use --holdout-fraction")
+    count = min(args.prediction_windows, len(heldout))
+    chosen = np.random.default_rng(args.seed).choice(heldout, count, replace=False)
     rows = windows.starts[chosen][:, None] + np.arange(model.horizon)  # (windows, T)
-    true_states = torch.as_tensor(windows.states[rows], device=device)
-    true_rewards = torch.as_tensor(windows.rewards[rows], device=device)
-    futures = sample_futures(
-        model,
-        true_states[:, 0],
-        torch.as_tensor(windows.actions[rows[:, 0]], device=device),
-        torch.as_tensor(windows.rtg[rows[:, 0]], device=device),
-        args.guidance,
-        args.sampling_steps,
-        args.temperature,
-    )
+    true_states, true_rewards, actions, rtg = (
+        torch.as_tensor(column, device=device)
+        for column in (windows.states[rows], windows.rewards[rows], windows.actions[rows[:, 0]],
+                       windows.rtg[rows[:, 0]])
+    )  # fmt: skip
+    futures = sample_futures(model, true_states[:, 0], actions, rtg, args.guidance,
+                             args.sampling_steps, args.temperature)  # fmt: skip
     observation_mse = ((futures.states - true_states) ** 2).mean(dim=2)  # (windows, T)
     reward_mse = (futures.rewards - true_rewards) ** 2
     return {
-        "dataset": model.config["dataset"],
-        "windows": len(chosen),
-        "window_starts": windows.starts[chosen].tolist(),
-        "guidance": args.guidance,
-        "sampling_steps": args.sampling_steps,
-        "temperature": args.temperature,
+        "dataset": model.config["dataset"], "windows": len(chosen),
+        "window_starts": windows.starts[chosen].tolist(), "guidance": args.guidance,
+        "sampling_steps": args.sampling_steps, "temperature": args.temperature,
         "units": "dataset units (raw observations and rewards)",
         "steps": list(range(1, model.horizon + 1)),
         "observation_mse": observation_mse.mean(0).tolist(),
         "observation_mse_std": observation_mse.std(0).tolist(),
-        "reward_mse": reward_mse.mean(0).tolist(),
-        "reward_mse_std": reward_mse.std(0).tolist(),
-    }
+        "reward_mse": reward_mse.mean(0).tolist(), "reward_mse_std": reward_mse.std(0).tolist(),
+    }  # fmt: skip
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -697,32 +659,24 @@ class Windows(NamedTuple):
 
 
 def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
-    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
+    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to its end.
 
-    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
-    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
-    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
-    windows that fit inside them are used.
+    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state,
+    zero reward, terminated) so that windows starting in the last T - 1 steps exist and teach the
+    DWM that a terminal ends the future. Episodes cut by a timeout are not padded: their future is
+    unknown, so only windows that fit inside them are used.
     """
-    rtg_scale = TASKS[dataset.task]["rtg_scale"]
+    rtg_scale, act_dim = TASKS[dataset.task]["rtg_scale"], dataset.actions.shape[1]
     starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
     for episode, end in enumerate(dataset.episode_ends):
-        length = end - begin
-        terminal = bool(dataset.terminals[end - 1])
+        length, terminal = end - begin, bool(dataset.terminals[end - 1])
         pad = horizon - 1 if terminal else 0
-        states = np.concatenate(
-            [
-                dataset.observations[begin:end],
-                np.repeat(dataset.next_observations[end - 1 : end], pad, 0),
-            ]
-        )
+        last_state = np.repeat(dataset.next_observations[end - 1 : end], pad, 0)
+        states = np.concatenate([dataset.observations[begin:end], last_state])
         rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
         terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
-        actions = np.concatenate(
-            [dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)]
-        )
-        rtg = np.zeros(length + pad, np.float64)
-        running = 0.0
+        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, act_dim), np.float32)])
+        rtg, running = np.zeros(length + pad, np.float64), 0.0
         for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
             running = dataset.rewards[begin + t] + gamma * running
             rtg[t] = running
@@ -732,17 +686,15 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         inside.append(np.arange(count) + horizon <= length)
         real = np.arange(length + pad) < length
         tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
-        row += length + pad
-        begin = end
-    columns = [np.concatenate(column) for column in zip(*tables)]
-    return Windows(
-        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), *columns[:5],
-        columns[5].astype(np.float32),
-    )  # fmt: skip
+        row, begin = row + length + pad, end
+    *columns, rtg = (np.concatenate(column) for column in zip(*tables))
+    index = (np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside))
+    return Windows(*index, *columns, rtg.astype(np.float32))
 
 
 def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
-    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
+    """Episodes kept out of training, fixed by the dataset alone (not --seed): all models share
+    them."""
     count = round(fraction * num_episodes) if num_episodes > 1 else 0
     return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
 
@@ -753,79 +705,56 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args, ARG_INTERVALS)
-    resolutions = 2 ** (
-        len(PRESETS[args.preset][1]) - 1
-    )  # the U-Net halves the window this often, then doubles it
-    if args.sequence_length % resolutions:
-        sys.exit(
-            f"error: --sequence-length must be a multiple of {resolutions} for the {args.preset} U-Net"
-        )
-    if args.checkpoint and Path(args.checkpoint).is_dir():
-        sys.exit(
-            f"error: --checkpoint {args.checkpoint} is a folder; name the .pt file to write or read"
-        )
+    halvings = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often
+    multiple = args.sequence_length % halvings == 0
+    unet = f"the {args.preset} U-Net"
+    require(multiple, f"--sequence-length must be a multiple of {halvings} for {unet}")
+    folder = bool(args.checkpoint) and Path(args.checkpoint).is_dir()
+    require(not folder, f"--checkpoint {args.checkpoint} is a folder; name the .pt file to write")
     device = resolve_device(args.device)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    checkpoint_path = (
-        Path(args.checkpoint)
-        if args.checkpoint
-        else default_checkpoint_path(args.output_dir, dataset.name)
-    )
+    default_path = default_checkpoint_path(args.output_dir, dataset.name)
+    checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
     if args.prediction_error:
         model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        if args.sampling_steps > len(model.alpha_bar) - 1:
-            sys.exit(
-                f"error: --sampling-steps must be at most the checkpoint's K = {len(model.alpha_bar) - 1}"
-            )
+        K = len(model.alpha_bar) - 1
+        k_ok = args.sampling_steps <= K
+        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
         windows = build_windows(dataset, model.horizon, model.config["gamma"])
         report = prediction_error(model, windows, args, device)
         report_path = checkpoint_path.with_suffix(".prediction_error.json")
         save_atomically(report, report_path)
-        print(
-            f"DWM prediction error on {report['windows']} held-out windows of {dataset.name} ({report['units']})"
-        )
+        print(f"DWM prediction error on {report['windows']} held-out windows of {dataset.name} "
+              f"({report['units']})")  # fmt: skip
         print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
-        for step, obs_mse, reward_mse in zip(
-            report["steps"], report["observation_mse"], report["reward_mse"]
-        ):
+        for step, obs_mse, reward_mse in zip(report["steps"], report["observation_mse"],
+                                             report["reward_mse"]):  # fmt: skip
             print(f"{step:>4} {obs_mse:>16.4f} {reward_mse:>12.6f}")
-        print(
-            f"mean {np.mean(report['observation_mse']):>16.4f} {np.mean(report['reward_mse']):>12.6f}"
-        )
-        print(f"wrote {report_path}")
+        means = np.mean(report["observation_mse"]), np.mean(report["reward_mse"])
+        print(f"mean {means[0]:>16.4f} {means[1]:>12.6f}\nwrote {report_path}")
         sys.exit(0)
 
     windows = build_windows(dataset, args.sequence_length, args.gamma)
     heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
     train_windows = np.flatnonzero(~np.isin(windows.episodes, heldout))
-    if len(train_windows) == 0:
-        sys.exit(
-            f"error: {dataset.name} has no window of {args.sequence_length} steps to train on ({len(heldout)} of "
-            f"{len(dataset.episode_ends)} episodes held out, and one cut by a timeout must be at least T long); "
-            "lower --sequence-length or --holdout-fraction"
-        )
+    held_out = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
+    require(len(train_windows) > 0, f"{dataset.name} has no window of {args.sequence_length} "
+            f"steps to train on ({held_out}, and one cut by a timeout must be at least T long); "
+            "lower --sequence-length or --holdout-fraction")  # fmt: skip
     dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
     config = {
-        "dataset": dataset.name,
-        "task": dataset.task,
-        "eval_env": dataset.eval_env,
-        "obs_dim": dataset.observations.shape[1],
-        "act_dim": dataset.actions.shape[1],
-        "sequence_length": args.sequence_length,
-        "diffusion_steps": args.diffusion_steps,
-        "dim": dim,
-        "dim_mults": list(dim_mults),
-        "prediction": args.prediction or prediction,
-        "state_normalizer": args.state_normalizer or state_normalizer,
-        "num_quantiles": 1001,
-        "gamma": args.gamma,
-        "rtg_scale": TASKS[dataset.task]["rtg_scale"],
+        "dataset": dataset.name, "task": dataset.task, "eval_env": dataset.eval_env,
+        "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
+        "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps,
+        "dim": dim, "dim_mults": list(dim_mults), "prediction": args.prediction or prediction,
+        "state_normalizer": args.state_normalizer or state_normalizer, "num_quantiles": 1001,
+        "gamma": args.gamma, "rtg_scale": TASKS[dataset.task]["rtg_scale"],
         "heldout_episodes": heldout.tolist(),
-    }
+    }  # fmt: skip
     model = DiffusionWorldModel(config).to(device)
     fit_normalizers(model, windows)
     ema = DiffusionWorldModel(config).to(device).requires_grad_(False)
@@ -835,18 +764,12 @@ if __name__ == "__main__":
     starts = torch.as_tensor(windows.starts[train_windows], device=device)
     offsets = torch.arange(args.sequence_length, device=device)
 
-    state_path = checkpoint_path.with_suffix(".resume.pt")
-    start_iteration = 0
+    state_path, start_iteration = checkpoint_path.with_suffix(".resume.pt"), 0
     if args.resume:
-        if not state_path.exists():
-            sys.exit(
-                f"error: --resume but no training state at {state_path}; start without --resume"
-            )
+        require(state_path.exists(), f"--resume but no training state at {state_path}; start anew")
         state = torch.load(state_path, map_location=device, weights_only=True)
-        if state["config"] != config:
-            sys.exit(
-                f"error: {state_path} was made with other data or settings; rerun without --resume"
-            )
+        same = state["config"] == config
+        require(same, f"{state_path} was made with other data or settings; rerun without --resume")
         model.load_state_dict(state["model"])
         ema.load_state_dict(state["ema"])
         optimizer.load_state_dict(state["optimizer"])
@@ -855,53 +778,45 @@ if __name__ == "__main__":
             torch.cuda.set_rng_state(state["cuda_rng"])
         start_iteration = state["iteration"]
         print(f"resuming from iteration {start_iteration} of {state_path}")
+    more = start_iteration < args.num_iterations
+    require(more, f"{state_path} is at iteration {start_iteration}; raise --num-iterations")
 
     run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
     if args.track:
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
-        )
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(f"{args.output_dir}/{run_name}")
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     num_parameters = sum(p.numel() for p in model.unet.parameters())
-    print(f"DWM on {dataset.name}: {len(train_windows)} training windows, {len(heldout)} held-out episodes, "
-          f"{num_parameters / 1e6:.2f}M parameters ({args.preset} preset, predicts {config['prediction']}, "
+    preset = f"{args.preset} preset, predicts {config['prediction']}"
+    print(f"DWM on {dataset.name}: {len(train_windows)} training windows, {len(heldout)} held-out "
+          f"episodes, {num_parameters / 1e6:.2f}M parameters ({preset}, "
           f"{config['state_normalizer']} states), device {device}")  # fmt: skip
 
     def save(iteration: int) -> None:
-        save_atomically(
-            {"config": config, "model": ema.state_dict(), "iteration": iteration}, checkpoint_path
-        )
-        training_state = {
-            "config": config,
-            "model": model.state_dict(),
-            "ema": ema.state_dict(),
-            "iteration": iteration,
-        }
-        training_state |= {"optimizer": optimizer.state_dict(), "torch_rng": torch.get_rng_state()}
+        """The EMA DWM that the RL scripts load, and the training state of --resume beside it."""
+        save_atomically({"config": config, "model": ema.state_dict(), "iteration": iteration},
+                        checkpoint_path)  # fmt: skip
+        training_state = {"config": config, "model": model.state_dict(), "ema": ema.state_dict(),
+                          "iteration": iteration, "optimizer": optimizer.state_dict(),
+                          "torch_rng": torch.get_rng_state()}  # fmt: skip
         if device.type == "cuda":
             training_state["cuda_rng"] = torch.cuda.get_rng_state()
         save_atomically(training_state, state_path)
 
-    if start_iteration >= args.num_iterations:
-        sys.exit(
-            f"error: {state_path} is already at iteration {start_iteration}; raise --num-iterations to continue"
-        )
     start_time, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
     for iteration in range(start_iteration + 1, args.num_iterations + 1):
+        # ALGO LOGIC (paper Alg. 1): a batch of windows, the denoising loss, one Adam step
         batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
         x0 = rows[batch[:, None] + offsets]  # (batch, T, transition_dim)
         loss = diffusion_loss(model, x0, rtg_rows[batch], args.p_uncond)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        loss_sum += loss.detach()
-        loss_count += 1
+        loss_sum, loss_count = loss_sum + loss.detach(), loss_count + 1
 
         if iteration % args.ema_every == 0:  # EMA of the weights (paper App. A)
             with torch.no_grad():
@@ -911,19 +826,15 @@ if __name__ == "__main__":
 
         if iteration % args.log_every == 0 or iteration == args.num_iterations:
             mean_loss = loss_sum.item() / loss_count
-            if not math.isfinite(mean_loss):
-                sys.exit(
-                    f"error: diffusion loss is {mean_loss} at iteration {iteration}; lower --learning-rate or check the data"
-                )
+            nan = f"diffusion loss is {mean_loss} at iteration {iteration}"
+            require(math.isfinite(mean_loss), f"{nan}; lower --learning-rate or check the data")
             speed = (iteration - start_iteration) / (time.time() - start_time)
             writer.add_scalar("losses/diffusion", mean_loss, iteration)
             writer.add_scalar("charts/iterations_per_second", speed, iteration)
-            eta = (args.num_iterations - iteration) / speed
-            print(
-                f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | loss {mean_loss:.4f} | eta {eta / 60:.0f} min"
-            )
-            loss_sum.zero_()
-            loss_count = 0
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | loss "
+                  f"{mean_loss:.4f} | eta {eta:.0f} min")  # fmt: skip
+            loss_sum, loss_count = torch.zeros((), device=device), 0
         if iteration % args.checkpoint_every == 0 or iteration == args.num_iterations:
             save(iteration)
 

@@ -792,32 +792,24 @@ class Windows(NamedTuple):
 
 
 def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
-    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to the episode's end.
+    """Cut every episode into length-T windows (paper Alg. 1, line 3) with the RTG to its end.
 
-    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state, zero
-    reward, terminated) so that windows starting in the last T - 1 steps exist and teach the DWM that a
-    terminal ends the future. Episodes cut by a timeout are not padded: their future is unknown, so only
-    windows that fit inside them are used.
+    Episodes that end in a true terminal are padded with T - 1 absorbing steps (the terminal state,
+    zero reward, terminated) so that windows starting in the last T - 1 steps exist and teach the
+    DWM that a terminal ends the future. Episodes cut by a timeout are not padded: their future is
+    unknown, so only windows that fit inside them are used.
     """
-    rtg_scale = TASKS[dataset.task]["rtg_scale"]
+    rtg_scale, act_dim = TASKS[dataset.task]["rtg_scale"], dataset.actions.shape[1]
     starts, episodes, inside, tables, row, begin = [], [], [], [], 0, 0
     for episode, end in enumerate(dataset.episode_ends):
-        length = end - begin
-        terminal = bool(dataset.terminals[end - 1])
+        length, terminal = end - begin, bool(dataset.terminals[end - 1])
         pad = horizon - 1 if terminal else 0
-        states = np.concatenate(
-            [
-                dataset.observations[begin:end],
-                np.repeat(dataset.next_observations[end - 1 : end], pad, 0),
-            ]
-        )
+        last_state = np.repeat(dataset.next_observations[end - 1 : end], pad, 0)
+        states = np.concatenate([dataset.observations[begin:end], last_state])
         rewards = np.concatenate([dataset.rewards[begin:end], np.zeros(pad, np.float32)])
         terminated = np.concatenate([dataset.terminals[begin:end], np.ones(pad, bool)])
-        actions = np.concatenate(
-            [dataset.actions[begin:end], np.zeros((pad, dataset.actions.shape[1]), np.float32)]
-        )
-        rtg = np.zeros(length + pad, np.float64)
-        running = 0.0
+        actions = np.concatenate([dataset.actions[begin:end], np.zeros((pad, act_dim), np.float32)])
+        rtg, running = np.zeros(length + pad, np.float64), 0.0
         for t in reversed(range(length)):  # g_t = r_t + gamma * g_{t+1}
             running = dataset.rewards[begin + t] + gamma * running
             rtg[t] = running
@@ -827,17 +819,15 @@ def build_windows(dataset: Dataset, horizon: int, gamma: float) -> Windows:
         inside.append(np.arange(count) + horizon <= length)
         real = np.arange(length + pad) < length
         tables.append((real, states, actions, rewards, terminated, rtg / rtg_scale))
-        row += length + pad
-        begin = end
-    columns = [np.concatenate(column) for column in zip(*tables)]
-    return Windows(
-        np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside), *columns[:5],
-        columns[5].astype(np.float32),
-    )  # fmt: skip
+        row, begin = row + length + pad, end
+    *columns, rtg = (np.concatenate(column) for column in zip(*tables))
+    index = (np.concatenate(starts), np.concatenate(episodes), np.concatenate(inside))
+    return Windows(*index, *columns, rtg.astype(np.float32))
 
 
 def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
-    """Episodes kept out of training, fixed by the dataset alone (not --seed) so every model shares them."""
+    """Episodes kept out of training, fixed by the dataset alone (not --seed): all models share
+    them."""
     count = round(fraction * num_episodes) if num_episodes > 1 else 0
     return np.sort(np.random.default_rng(0).permutation(num_episodes)[:count])
 
