@@ -1,17 +1,18 @@
 """OneStep-TD3BC / -IQL / -PQL: the one-step Gaussian dynamics baseline with standard MVE.
 
-The dynamics model of the paper's Appendix B is trained (or loaded from disk); the imagined trajectory then
-alternates it and the current policy from the dataset's (s_t, a_t) (App. C, end), and the critic regresses to
-the H-step MVE target (Feinberg et al. 2018). `benchmarks/prediction_error.py` compares the model's per-step
-prediction error with a DWM's on the same held-out windows (paper App. E, prediction error analysis).
+The dynamics model of the paper's App. B is trained (or loaded from disk); the imagined trajectory
+then alternates it and the current policy from the dataset's (s_t, a_t) (App. C, end), and the
+critic regresses to the H-step MVE target (Feinberg et al. 2018). `benchmarks/prediction_error.py`
+compares its per-step prediction error with a DWM's on the same held-out windows (paper App. E).
 
     python onestep_mve.py --env hopper-medium-v2 --algo iql --horizon 3
-    python onestep_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only   # the model alone
+    python onestep_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only   # the model
 
-Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the `# --- copied block` sections (data loading, run utilities, the held-out split of the training
-windows, the target watch, evaluation) can be skipped on a first read. The baseline starts at `# ALGO LOGIC:
-OneStep-MVE` (`GaussianDynamics`, `imagined_rollout`, the three learners), and the loop is in `__main__`.
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
+Reading map: the baseline starts at `# ALGO LOGIC` (`GaussianDynamics`, `imagined_rollout`, the
+three learners); the `# --- copied block` sections (data, utilities, the held-out split of the
+training windows, the target watch, evaluation) can be skipped on a first read; the loop is in
+`__main__`.
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ import random
 import sys
 import tempfile
 import time
-import urllib.error
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,22 +58,20 @@ class Args:
     """the wandb project name"""
     output_dir: str = "runs"
     """root folder of run directories; dynamics checkpoints go to {output-dir}/onestep"""
-
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2: the file and the evaluation env"""
     dataset_path: str | None = None
-    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
+    """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     holdout_fraction: float = 0.0
-    """fraction of episodes the dynamics model does not train on, the same ones as train_dwm.py's"""
-
+    """fraction of episodes the dynamics model does not train on, the same as train_dwm.py's"""
     # --- one-step dynamics model (paper App. B) ---
     model_checkpoint: str | None = None
-    """one-step model checkpoint, trained here when missing (None: {output-dir}/onestep/{dataset}.pt)"""
+    """one-step model, trained here when missing (None: {output-dir}/onestep/{dataset}.pt)"""
     model_iterations: int = 1_000_000
     """training iterations of the dynamics model (the paper's value)"""
     model_batch_size: int = 256
@@ -81,8 +79,7 @@ class Args:
     model_learning_rate: float = 1e-4
     """Adam learning rate of the dynamics model (the paper's value)"""
     model_only: bool = False
-    """train (or find) the dynamics model and stop: the first stage of benchmarks/sweep.py, before its RL runs"""
-
+    """train (or find) the dynamics model and stop (benchmarks/sweep.py's first stage)"""
     # --- offline RL with MVE (paper App. C end, D.3) ---
     algo: Literal["td3bc", "iql", "pql"] = "iql"
     """OneStep-TD3BC, OneStep-IQL or OneStep-PQL"""
@@ -95,32 +92,27 @@ class Args:
     gamma: float = 0.99
     """discount (the paper's value)"""
     learning_rate: float = 3e-4
-    """Adam learning rate of actor, critics and value network (the paper's value)"""
+    """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target network EMA rate (the paper's w: 0.005)"""
+    """target networks' EMA rate (the paper's w)"""
     policy_noise: float = 0.2
-    """TD3+BC: std of the target policy smoothing noise (the paper's value)"""
+    """TD3+BC: std of the target policy's smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
-    """TD3+BC: clip C of the target policy smoothing noise (the paper's value)"""
+    """TD3+BC: clip C of the target policy's smoothing noise (the paper's value)"""
     policy_frequency: int = 2
     """TD3+BC: actor and target updates every this many iterations (the paper's value)"""
     alpha: float = 2.5
     """TD3+BC: alpha, lambda = alpha / mean |Q| (the paper's value)"""
     expectile: float = 0.7
-    """IQL: expectile of the value loss (the paper's tau: 0.7); PQL uses an MSE value loss"""
+    """IQL: expectile of the value loss (the paper's tau); PQL uses an MSE value loss"""
     beta: float = 3.0
     """IQL and PQL: inverse temperature of the advantage weights (the paper's value)"""
     max_weight: float = 100.0
     """IQL and PQL: clip of the advantage weights (the paper's value)"""
     kappa: float = 0.1
-    """PQL: pessimism coefficient of the uncertainty penalty (paper searches 0.01, 0.1, 1.0)"""
-
-    # --- the TD target of every mode ---
+    """PQL: pessimism coefficient of the uncertainty penalty (the paper searches 0.01, 0.1, 1)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's
-    target"""
-
+    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -133,15 +125,16 @@ class Args:
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
     "holdout_fraction": "[0, 1)", "model_iterations": "[1, inf)", "model_batch_size": "[1, inf)",
-    "model_learning_rate": "(0, inf)", "horizon": "[1, inf)", "num_iterations": "[1, inf)", "batch_size": "[1, inf)",
-    "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
-    "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)", "expectile": "(0, 1)",
-    "beta": "[0, inf)", "max_weight": "(0, inf)", "kappa": "[0, inf)", "eval_every": "[1, inf)",
-    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
+    "model_learning_rate": "(0, inf)", "horizon": "[1, inf)", "num_iterations": "[1, inf)",
+    "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]",
+    "policy_noise": "[0, inf)", "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)",
+    "alpha": "[0, inf)", "expectile": "(0, 1)", "beta": "[0, inf)", "max_weight": "(0, inf)",
+    "kappa": "[0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
+    "log_every": "[1, inf)",
 }  # fmt: skip
 
 
-# ALGO LOGIC: OneStep-MVE (paper App. B and C) starts here; the copied blocks after it are infrastructure.
+# ALGO LOGIC: OneStep-MVE (paper App. B and C); the copied blocks after it are the infrastructure.
 
 
 class Transitions(NamedTuple):
@@ -155,8 +148,8 @@ class Transitions(NamedTuple):
 
 
 def terminated(task: str, obs: torch.Tensor) -> torch.Tensor:
-    """The environment's own termination rule on observations [qpos[1:], qvel] (gymnasium's hopper_v4.py and
-    walker2d_v4.py `is_healthy`): True where the episode would end. HalfCheetah never terminates."""
+    """The env's own termination rule on observations [qpos[1:], qvel] (gymnasium's hopper_v4.py
+    and walker2d_v4.py `is_healthy`): True where the episode would end. HalfCheetah never ends."""
     z, angle = obs[..., 0], obs[..., 1]
     if task == "hopper":
         healthy = (obs[..., 1:].abs() < 100).all(-1) & (z > 0.7) & (angle.abs() < 0.2)
@@ -168,148 +161,113 @@ def terminated(task: str, obs: torch.Tensor) -> torch.Tensor:
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256, layers: int = 3) -> nn.Sequential:
-    """`layers` linear layers of `hidden` ReLU units: 3 for actors and critics (the original TD3+BC and IQL
-    networks, paper App. D), 4 for the dynamics model (App. B)."""
+    """`layers` linear layers of `hidden` ReLU units: 3 for actors and critics (the original TD3+BC
+    and IQL networks, paper App. D), 4 for the dynamics model (App. B)."""
     sizes = [in_dim] + [hidden] * (layers - 1)
-    hidden_layers = [
-        module for a, b in itertools.pairwise(sizes) for module in (nn.Linear(a, b), nn.ReLU())
-    ]
+    hidden_layers = [m for a, b in itertools.pairwise(sizes) for m in (nn.Linear(a, b), nn.ReLU())]
     return nn.Sequential(*hidden_layers, nn.Linear(sizes[-1], out_dim))
 
 
 class GaussianDynamics(nn.Module):
-    """f(s_{t+1}, r_t | s_t, a_t) = N(mu, diag(sigma^2)) with mean and variance heads, each a 4-layer MLP of 256
-    ReLU units, SoftPlus on the variance (paper App. B, after MOReL).
+    """f(s_{t+1}, r_t | s_t, a_t) = N(mu, diag(sigma^2)), mean and variance heads each a 4-layer MLP
+    of 256 ReLU units, SoftPlus on the variance (paper App. B, after MOReL).
 
-    Inputs and targets are standardized with the training data's statistics. Decision: the target is
-    (s_{t+1} - s_t, r_t), the state change, as MOPO and MBPO predict it; it is the same Gaussian over s_{t+1}.
+    Inputs and targets are standardized with the training data's statistics. Decision: the target
+    is (s_{t+1} - s_t, r_t), the state change, as MOPO and MBPO predict it (the same Gaussian).
     """
 
     def __init__(self, config: dict):
         super().__init__()
         self.config = config
-        obs_dim, act_dim = config["obs_dim"], config["act_dim"]
-        self.mean_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
-        self.variance_net = mlp(obs_dim + act_dim, obs_dim + 1, layers=4)
-        for name, size in (("input_mean", obs_dim + act_dim), ("input_std", obs_dim + act_dim)):
-            self.register_buffer(name, torch.zeros(size))
-        for name, size in (("target_mean", obs_dim + 1), ("target_std", obs_dim + 1)):
+        in_dim, out_dim = config["obs_dim"] + config["act_dim"], config["obs_dim"] + 1
+        self.mean_net = mlp(in_dim, out_dim, layers=4)
+        self.variance_net = mlp(in_dim, out_dim, layers=4)
+        for name, size in (("input_mean", in_dim), ("input_std", in_dim), ("target_mean", out_dim),
+                           ("target_std", out_dim)):  # fmt: skip
             self.register_buffer(name, torch.zeros(size))
 
-    def forward(
-        self, states: torch.Tensor, actions: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, states: torch.Tensor, actions: torch.Tensor):
         """Mean and variance of the standardized target."""
         x = (torch.cat([states, actions], dim=-1) - self.input_mean) / self.input_std
         return self.mean_net(x), F.softplus(self.variance_net(x)) + 1e-6
 
     def standardize_targets(self, states, actions, rewards, next_states) -> torch.Tensor:
-        return (
-            torch.cat([next_states - states, rewards[:, None]], dim=-1) - self.target_mean
-        ) / self.target_std
+        targets = torch.cat([next_states - states, rewards[:, None]], dim=-1)
+        return (targets - self.target_mean) / self.target_std
 
-    def sample(
-        self, states: torch.Tensor, actions: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """s_hat_{t+1}, r_hat_t in dataset units, and sigma in standardized units (for the PQL penalty)."""
+    def sample(self, states: torch.Tensor, actions: torch.Tensor):
+        """s_hat_{t+1}, r_hat_t in dataset units, and sigma in standardized units (PQL's)."""
         mean, variance = self(states, actions)
-        target = (
-            mean + variance.sqrt() * torch.randn_like(mean)
-        ) * self.target_std + self.target_mean
+        target = mean + variance.sqrt() * torch.randn_like(mean)
+        target = target * self.target_std + self.target_mean
         return states + target[:, :-1], target[:, -1], variance.sqrt()
 
 
-def gaussian_nll(mean: torch.Tensor, variance: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """-log N(target; mean, diag(variance)), averaged over the batch: the maximum-likelihood loss (App. B)."""
-    return (
-        0.5
-        * (math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance)
-        .sum(-1)
-        .mean()
-    )
+def gaussian_nll(mean, variance, target) -> torch.Tensor:
+    """-log N(target; mean, diag(variance)), averaged over the batch: the model's loss (App. B)."""
+    nll = math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance
+    return 0.5 * nll.sum(-1).mean()
 
 
-def train_dynamics(
-    dataset: Dataset, data: Transitions, train: torch.Tensor, heldout: np.ndarray, args: Args
-):
+def train_dynamics(dataset: Dataset, data: Transitions, train, heldout: np.ndarray, args: Args):
     """Maximum likelihood on the training transitions with Adam (paper App. B)."""
-    config = {
-        "dataset": dataset.name,
-        "obs_dim": data.observations.shape[1],
-        "act_dim": data.actions.shape[1],
-    }
-    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()}).to(
-        data.actions.device
-    )
+    obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
+    config = {"dataset": dataset.name, "obs_dim": obs_dim, "act_dim": act_dim}
+    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()})
+    model = model.to(data.actions.device)
     inputs = torch.cat([data.observations, data.actions], dim=-1)[train]
     model.input_mean.copy_(inputs.mean(0))
     model.input_std.copy_(inputs.std(0) + 1e-3)
-    targets = torch.cat(
-        [data.next_observations - data.observations, data.rewards[:, None]], dim=-1
-    )[train]
-    model.target_mean.copy_(targets.mean(0))
-    model.target_std.copy_(targets.std(0) + 1e-3)
+    targets = torch.cat([data.next_observations - data.observations, data.rewards[:, None]], -1)
+    model.target_mean.copy_(targets[train].mean(0))
+    model.target_std.copy_(targets[train].std(0) + 1e-3)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.model_learning_rate)
     start, loss_sum, loss_count = time.time(), torch.zeros((), device=data.actions.device), 0
     for iteration in range(1, args.model_iterations + 1):
         index = train[torch.randint(len(train), (args.model_batch_size,), device=train.device)]
-        mean, variance = model(data.observations[index], data.actions[index])
-        target = model.standardize_targets(
-            data.observations[index],
-            data.actions[index],
-            data.rewards[index],
-            data.next_observations[index],
-        )
+        batch = Transitions(*(column[index] for column in data))
+        mean, variance = model(batch.observations, batch.actions)
+        target = model.standardize_targets(*batch[:4])
         loss = gaussian_nll(mean, variance, target)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        loss_sum += loss.detach()
-        loss_count += 1
+        loss_sum, loss_count = loss_sum + loss.detach(), loss_count + 1
         if iteration % args.log_every == 0 or iteration == args.model_iterations:
             mean_loss = loss_sum.item() / loss_count
-            if not math.isfinite(mean_loss):
-                sys.exit(
-                    f"error: dynamics loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate"
-                )
+            nan = f"dynamics loss is {mean_loss} at iteration {iteration}"
+            require(math.isfinite(mean_loss), f"{nan}; lower --model-learning-rate")
             speed = iteration / (time.time() - start)
-            print(
-                f"dynamics iteration {iteration}/{args.model_iterations} | {speed:.0f} it/s | NLL {mean_loss:.3f}"
-            )
-            loss_sum.zero_()
-            loss_count = 0
+            print(f"dynamics iteration {iteration}/{args.model_iterations} | {speed:.0f} it/s | "
+                  f"NLL {mean_loss:.3f}")  # fmt: skip
+            loss_sum, loss_count = torch.zeros((), device=data.actions.device), 0
     return model.eval().requires_grad_(False)
 
 
 def load_dynamics(path: Path, dataset: Dataset, device: torch.device) -> GaussianDynamics:
-    """Load a one-step model written by this script, refusing one of another dataset or other dimensions."""
+    """A one-step model written by this script; one of other data or other sizes is refused."""
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(
-            f"error: {path} is not a one-step model checkpoint ({type(error).__name__}); delete it to retrain"
-        )
-    if config["dataset"] != dataset.name:
-        sys.exit(
-            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint"
-        )
-    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
-    if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(
-            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}"
-        )
+        sys.exit(f"error: {path} is not a one-step model checkpoint ({type(error).__name__}); "
+                 "delete it to retrain")  # fmt: skip
+    trained_on, name = config["dataset"], dataset.name
+    require(trained_on == name, f"{path} was trained on {trained_on!r}, not {name!r}; retrain it")
+    dims = (config["obs_dim"], config["act_dim"])
+    data_dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    require(dims == data_dims, f"{path} has (obs, act) sizes {dims}, the data {data_dims}")
     model = GaussianDynamics(config).to(device)
     model.load_state_dict(checkpoint["model"])
     return model.eval().requires_grad_(False)
 
 
 def imagined_rollout(dynamics: GaussianDynamics, policy, states, actions, horizon: int, task: str):
-    """Standard MVE rollout: the dataset's (s_t, a_t), then a_{t+h} = pi(s_hat_{t+h}) (paper App. C, end).
+    """Standard MVE rollout: the dataset's (s_t, a_t), then a_{t+h} = pi(s_hat_{t+h}) (App. C).
 
-    Returns rewards r_hat_t..r_hat_{t+H-1} (batch, H), continues (batch, H), states s_hat_{t+1..t+H}
-    (batch, H, obs_dim) and sigma norms (batch, H). continues[:, h] = 0 where s_hat_{t+h+1} breaks the
-    environment's termination rule, so the target stops bootstrapping at predicted terminals.
+    Returns rewards r_hat_t..r_hat_{t+H-1} (batch, H), continues (batch, H), states
+    s_hat_{t+1..t+H} (batch, H, obs_dim) and sigma norms (batch, H). continues[:, h] = 0 where
+    s_hat_{t+h+1} breaks the env's termination rule: the target stops at predicted terminals.
     """
     rewards, continues, future_states, uncertainty = [], [], [], []
     for h in range(horizon):
@@ -320,21 +278,12 @@ def imagined_rollout(dynamics: GaussianDynamics, policy, states, actions, horizo
         continues.append(1.0 - terminated(task, states).float())
         future_states.append(states)
         uncertainty.append(sigma.norm(dim=-1))
-    return (
-        torch.stack(rewards, 1),
-        torch.stack(continues, 1),
-        torch.stack(future_states, 1),
-        torch.stack(uncertainty, 1),
-    )
+    return tuple(torch.stack(x, 1) for x in (rewards, continues, future_states, uncertainty))
 
 
-def mve_target(
-    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
-) -> torch.Tensor:
-    """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (standard MVE, Feinberg et al. 2018; paper Sec. 4.2).
-
-    rewards, continues (batch, H); past a terminal nothing more is added, neither reward nor bootstrap.
-    """
+def mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
+    """H-step MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (Feinberg et al. 2018;
+    paper Sec. 4.2). rewards, continues (batch, H); past a terminal nothing more is added."""
     target = bootstrap
     for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
         target = rewards[:, h] + gamma * continues[:, h] * target
@@ -353,7 +302,7 @@ class DeterministicActor(nn.Module):
 
 
 class TanhNormalActor(nn.Module):
-    """IQL's Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std."""
+    """IQL's Tanh-Normal policy a = tanh(u), u ~ N(mu(s), exp(log_std)^2), a state-free std."""
 
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
@@ -367,11 +316,10 @@ class TanhNormalActor(nn.Module):
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
-        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
+        Actions are first pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where
+        atanh is infinite, and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss.
         """
-        action = action.clamp(-0.999, 0.999)
-        return self.distribution(obs).log_prob(action).sum(-1)
+        return self.distribution(obs).log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
     def sample(self, obs: torch.Tensor) -> torch.Tensor:
         return self.distribution(obs).sample()
@@ -399,7 +347,7 @@ def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
 
 
 def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    """IQL's reward scale for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
@@ -749,52 +697,36 @@ if __name__ == "__main__":
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
-    data = Transitions(
-        torch.as_tensor(dataset.observations, device=device),
-        torch.as_tensor(dataset.actions, device=device),
-        torch.as_tensor(dataset.rewards, device=device),
-        torch.as_tensor(dataset.next_observations, device=device),
-        1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
-    )
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
 
-    # the one-step dynamics model: loaded from disk when it exists, else trained and saved (paper App. B)
-    model_path = Path(
-        args.model_checkpoint or Path(args.output_dir) / "onestep" / f"{dataset.name}.pt"
-    )
-    if model_path.is_dir():
-        sys.exit(
-            f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write"
-        )
+    # The one-step dynamics model: loaded from disk when it exists, else trained and saved (App. B).
+    default_path = Path(args.output_dir) / "onestep" / f"{dataset.name}.pt"
+    model_path = Path(args.model_checkpoint or default_path)
+    folder = model_path.is_dir()
+    require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
     if model_path.exists():
         dynamics = load_dynamics(model_path, dataset, device)
         print(f"loaded the one-step model {model_path}")
     else:
         heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
-        episode_of_step = np.repeat(
-            np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0)
-        )
+        lengths = np.diff(dataset.episode_ends, prepend=0)
+        episode_of_step = np.repeat(np.arange(len(dataset.episode_ends)), lengths)
         train = torch.as_tensor(np.flatnonzero(~np.isin(episode_of_step, heldout)), device=device)
-        print(
-            f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out episodes)"
-        )
+        print(f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out "
+              "episodes)")  # fmt: skip
         dynamics = train_dynamics(dataset, data, train, heldout, args)
         save_atomically({"config": dynamics.config, "model": dynamics.state_dict()}, model_path)
         print(f"wrote {model_path}")
     if args.model_only:
         sys.exit(0)
 
-    obs_mean, obs_std = (
-        data.observations.mean(0),
-        data.observations.std(0) + 1e-3,
-    )  # observation normalization
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
     reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
-    watch = TargetWatch(
-        data.rewards * reward_scale,
-        dataset.episode_ends,
-        args.gamma,
-        bound=args.target_bound == "data",
-    )
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -823,18 +755,14 @@ if __name__ == "__main__":
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
-        )
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     algorithm = {"td3bc": "OneStep-TD3BC", "iql": "OneStep-IQL", "pql": "OneStep-PQL"}[args.algo]
-    print(
-        f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), H = {args.horizon}, device {device}"
-    )
+    size = f"{len(data.rewards)} transitions"
+    print(f"{algorithm} on {dataset.name} ({size}), H = {args.horizon}, device {device}")
 
     evaluations, train_time = [], 0.0
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
@@ -846,40 +774,28 @@ if __name__ == "__main__":
 
         with torch.no_grad():  # MVE: H steps of the model and the current policy from (s_t, a_t)
             rewards, continues, future_states, uncertainty = imagined_rollout(
-                dynamics,
-                rollout_policy,
-                batch.observations,
-                batch.actions,
-                args.horizon,
-                dataset.task,
-            )
+                dynamics, rollout_policy, batch.observations, batch.actions, args.horizon,
+                dataset.task)  # fmt: skip
             rewards = rewards * reward_scale
-            if (
-                args.algo == "pql"
-            ):  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma|| of the one model
+            if args.algo == "pql":  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma||
                 rewards = rewards - args.kappa * uncertainty
             last_obs = normalize(future_states[:, -1])
             if args.algo == "td3bc":  # target policy smoothing (TD3)
-                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(
-                    -args.noise_clip, args.noise_clip
-                )
-                bootstrap = torch.min(
-                    *critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1))
-                )
+                noise = torch.randn_like(batch.actions) * args.policy_noise
+                noise = noise.clamp(-args.noise_clip, args.noise_clip)
+                last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
+                bootstrap = torch.min(*critic_target(last_obs, last_action))
             else:
                 bootstrap = value(last_obs).squeeze(-1)
                 target_q = torch.min(*critic_target(obs, batch.actions))
             target = watch(mve_target(rewards, continues, bootstrap, args.gamma))
 
-        if (
-            args.algo != "td3bc"
-        ):  # V: expectile regression (IQL) or MSE (PQL) on min of the target Qs
+        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
             v = value(obs).squeeze(-1)
-            value_loss = (
-                expectile_loss(target_q - v, args.expectile)
-                if args.algo == "iql"
-                else F.mse_loss(v, target_q)
-            )
+            if args.algo == "iql":
+                value_loss = expectile_loss(target_q - v, args.expectile)
+            else:
+                value_loss = F.mse_loss(v, target_q)
             value_optimizer.zero_grad(set_to_none=True)
             value_loss.backward()
             value_optimizer.step()
@@ -890,14 +806,11 @@ if __name__ == "__main__":
         critic_loss.backward()
         critic_optimizer.step()
 
-        if (
-            args.algo == "td3bc" and iteration % args.policy_frequency == 0
-        ):  # TD3+BC's delayed actor and targets
+        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
             policy_action = actor(obs)
             q = critic(obs, policy_action)[0]
-            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(
-                policy_action, batch.actions
-            )
+            bc_weight = args.alpha / q.abs().mean().detach()
+            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
             actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_optimizer.step()
@@ -913,78 +826,54 @@ if __name__ == "__main__":
             soft_update(critic, critic_target, args.tau)
 
         if iteration % args.log_every == 0:
-            losses = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item()}
-            losses |= {"losses/value": value_loss.item()}
-            for name, number in losses.items():
-                if not math.isfinite(number):
-                    sys.exit(
-                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
-                    )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {
-                "values/mean_raw_target": mean_target,
-                "values/target_outside_fraction": outside,
-            }
-            scalars |= {
-                "charts/alarm": watch.level(),
-                "charts/iterations_per_second": speed,
-            }  # alarm: 0, 1 warned, 2
+            scalars = {
+                "losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                "losses/value": value_loss.item(),
+                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
+            }  # fmt: skip
             for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
                 writer.add_scalar(name, number, iteration)
-            score = (
-                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
-                if evaluations
-                else ""
-            )
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
-                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(
-                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
-            )
+            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
                 "mean_raw_target": mean_target, "target_outside_fraction": outside,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # the policy and results.json after every evaluation, so that an interrupted run keeps them
-            policy = {  # README, "Loading a trained policy"
-                "actor": actor.state_dict(),
-                "act_dim": act_dim,
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
-                "eval_env": dataset.eval_env,
-            }
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "eval_env": dataset.eval_env}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {
-                "algorithm": algorithm,
-                "dataset": dataset.name,
-                "eval_env": dataset.eval_env,
-                "config": vars(args),
-                "model_checkpoint": str(model_path),
-                "dwm_checkpoint": None,
-                "iterations_done": iteration,
-                "evaluations": evaluations,
-                "final_normalized_mean": evaluations[-1]["normalized_mean"],
-                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
+                "algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
+                "model_checkpoint": str(model_path), "dwm_checkpoint": None,
+                "iterations_done": iteration, "evaluations": evaluations,
                 "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time,
-                **watch.report(),
-            }
+                "wall_time_s": time.time() - start_time, **watch.report(),
+            }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()
-    print(
-        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
-    )
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
