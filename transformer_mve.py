@@ -1,19 +1,19 @@
 """T-TD3BC / T-IQL / T-PQL: Diffusion-MVE with a Transformer world model in place of the DWM.
 
-The paper's ablation "Diffusion Model v.s. Transformer" (Sec. 5.3, App. "Algorithm with Transformer-based World
-Model"): a causal Transformer in the style of Online Decision Transformer predicts the same future state-reward
-sequence as the DWM from (s_t, a_t) and a target RTG, but autoregressively, one step at a time. The RL side is
-the DWM scripts' own (the Diff-MVE target of Definition 4.1, DWM-IQL's lambda-return, DWM-PQL's penalty), so
-that only the world model differs. `benchmarks/prediction_error.py` gives its per-step prediction error on the
-held-out windows of `train_dwm.py --prediction-error` (paper App. E), for the compounding-error figure.
+The paper's ablation "Diffusion Model v.s. Transformer" (Sec. 5.3, App. "Algorithm with
+Transformer-based World Model"): a causal Transformer in the style of Online Decision Transformer
+predicts the DWM's future state-reward sequence from (s_t, a_t) and a target RTG, but one step at a
+time. The RL side is the DWM scripts' own (Definition 4.1's target, DWM-IQL's lambda-return,
+DWM-PQL's penalty), so that only the world model differs. `benchmarks/prediction_error.py` gives
+its per-step prediction error on the held-out windows of the DWM's (paper App. E).
 
     python transformer_mve.py --env hopper-medium-v2 --algo td3bc --horizon 5
-    python transformer_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only   # the model alone
+    python transformer_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only
 
-Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the `# --- copied block` sections (data loading, run utilities, training windows, the target
-watch, the rollout cache, evaluation) can be skipped on a first read. The method starts at `# ALGO LOGIC:
-Transformer-MVE` (`TransformerWorldModel`, `sample_futures`, the targets), and the loop is in `__main__`.
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
+Reading map: the method starts at `# ALGO LOGIC` (`TransformerWorldModel`, `sample_futures`, the
+targets); the `# --- copied block` sections (data, utilities, training windows, the target watch,
+the rollout cache, evaluation) can be skipped on a first read; the loop is in `__main__`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ import random
 import sys
 import tempfile
 import time
-import urllib.error
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,28 +58,26 @@ class Args:
     """the wandb project name"""
     output_dir: str = "runs"
     """root folder of run directories; Transformer checkpoints go to {output-dir}/transformer"""
-
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2: the file, the evaluation env and the RTG scale"""
     dataset_path: str | None = None
-    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
+    """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     holdout_fraction: float = 0.0
-    """fraction of episodes the Transformer does not train on, the same ones as train_dwm.py's"""
-
-    # --- the Transformer world model (paper App. "Algorithm with Transformer-based World Model", ODT) ---
+    """fraction of episodes the Transformer does not train on, the same as train_dwm.py's"""
+    # --- the Transformer world model (paper App., after ODT) ---
     model_checkpoint: str | None = None
-    """Transformer checkpoint, trained here when missing (None: {output-dir}/transformer/{dataset}.pt)"""
+    """the Transformer, trained here when missing (None: {output-dir}/transformer/{dataset}.pt)"""
     preset: Literal["paper", "small"] = "paper"
-    """`paper`: embedding size 512 (Online Decision Transformer's); `small`: 128, for CPU; both 4 layers, 4 heads"""
+    """`paper`: embedding size 512 (ODT's); `small`: 128, for a CPU; both 4 layers, 4 heads"""
     sequence_length: int = 8
     """T, steps of a training window: the DWM's, so that both models learn the same windows"""
     model_iterations: int = 100_000
-    """training iterations of the Transformer (Decision Transformer's 10 x 10,000 on locomotion; docs/decisions.md)"""
+    """training iterations of the Transformer (Decision Transformer's 10 x 10,000, decision)"""
     model_batch_size: int = 256
     """windows per Transformer batch (ODT's value)"""
     model_learning_rate: float = 1e-4
@@ -94,28 +91,24 @@ class Args:
     grad_clip: float = 0.25
     """gradient-norm clip of the Transformer (ODT's value)"""
     model_only: bool = False
-    """train (or find) the Transformer and stop: the first stage of benchmarks/sweep.py, before its RL runs"""
-
+    """train (or find) the Transformer and stop (benchmarks/sweep.py's first stage)"""
     # --- Diffusion-MVE with the Transformer's futures (paper Alg. 2, App. D.3) ---
     algo: Literal["td3bc", "iql", "pql"] = "td3bc"
     """T-TD3BC, T-IQL or T-PQL"""
     horizon: int = 5
-    """H, imagined steps in the target, 1 <= H < T (paper searches 1, 3, 5, 7)"""
+    """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """the RTG the Transformer is conditioned on, over the RTG scale (None: Decision Transformer's target return,
-    3600/400, 5000/550, 6000/1200, as the paper takes it)"""
+    """the RTG the Transformer is conditioned on, over the RTG scale (None: DT's target return)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per dataset pair once before RL and draw one per iteration (the rollout
-    cache, docs/usage.md); 0 samples them in every iteration"""
+    """M > 0: sample M futures per pair once, before RL (rollout cache); 0: in every iteration"""
     cache_batch_size: int = 4096
-    """futures per Transformer rollout while the cache is built (on a GPU, as many as its memory holds)"""
+    """futures per Transformer rollout while the cache is built (on a GPU: as many as fit)"""
     lam: float = 0.95
-    """T-IQL: lambda of the lambda-return, DWM-IQL's (paper App. E); 1 is plain Diff-MVE"""
+    """T-IQL: lambda of the lambda-return, DWM-IQL's (paper App. E); 1: plain Diff-MVE"""
     num_samples: int = 4
     """T-PQL: m, futures per pair for the uncertainty penalty (DWM-PQL's 4)"""
     kappa: float = 0.1
-    """T-PQL: pessimism coefficient of the penalty (paper searches 0.01, 0.1, 1.0)"""
-
+    """T-PQL: pessimism coefficient of the penalty (the paper searches 0.01, 0.1, 1.0)"""
     # --- offline RL (paper App. D, Table D.1) ---
     num_iterations: int = 500_000
     """RL iterations (paper: 5e5 for DWM methods)"""
@@ -124,30 +117,25 @@ class Args:
     gamma: float = 0.99
     """discount (the paper's value)"""
     learning_rate: float = 3e-4
-    """Adam learning rate of actor, critics and value network (the paper's value)"""
+    """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target network EMA rate (the paper's w: 0.005)"""
+    """target networks' EMA rate (the paper's w)"""
     policy_noise: float = 0.2
-    """TD3+BC: std of the target policy smoothing noise (the paper's value)"""
+    """TD3+BC: std of the target policy's smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
-    """TD3+BC: clip C of the target policy smoothing noise (the paper's value)"""
+    """TD3+BC: clip C of the target policy's smoothing noise (the paper's value)"""
     policy_frequency: int = 2
     """TD3+BC: actor and target updates every this many iterations (the paper's value)"""
     alpha: float = 2.5
     """TD3+BC: alpha, lambda = alpha / mean |Q| (the paper's value)"""
     expectile: float = 0.7
-    """IQL: expectile of the value loss (the paper's tau: 0.7); PQL uses an MSE value loss"""
+    """IQL: expectile of the value loss (the paper's tau); PQL uses an MSE value loss"""
     beta: float = 3.0
     """IQL and PQL: inverse temperature of the advantage weights (the paper's value)"""
     max_weight: float = 100.0
     """IQL and PQL: clip of the advantage weights (the paper's value)"""
-
-    # --- the TD target of every mode ---
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip every TD target to the discounted returns the data's rewards can produce, [min(r_min, 0),
-    max(r_max, 0)] / (1 - gamma) (decision, docs/decisions.md: Diff-MVE can diverge without it); `none`: the paper's
-    target"""
-
+    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -161,22 +149,23 @@ class Args:
 ARG_INTERVALS = {
     "holdout_fraction": "[0, 1)", "sequence_length": "[2, inf)", "model_iterations": "[1, inf)",
     "model_batch_size": "[1, inf)", "model_learning_rate": "(0, inf)", "weight_decay": "[0, inf)",
-    "warmup_steps": "[1, inf)", "dropout": "[0, 1)", "grad_clip": "(0, inf)", "horizon": "[1, inf)",
-    "rtg": "(-inf, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)", "lam": "[0, 1]",
-    "num_samples": "[2, inf)", "kappa": "[0, inf)", "num_iterations": "[1, inf)", "batch_size": "[1, inf)",
-    "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
-    "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)", "expectile": "(0, 1)",
-    "beta": "[0, inf)", "max_weight": "(0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
-    "log_every": "[1, inf)",
+    "warmup_steps": "[1, inf)", "dropout": "[0, 1)", "grad_clip": "(0, inf)",
+    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "futures_per_pair": "[0, inf)",
+    "cache_batch_size": "[1, inf)", "lam": "[0, 1]", "num_samples": "[2, inf)",
+    "kappa": "[0, inf)", "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)",
+    "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
+    "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)",
+    "expectile": "(0, 1)", "beta": "[0, inf)", "max_weight": "(0, inf)", "eval_every": "[1, inf)",
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
 }  # fmt: skip
 
 
-# ALGO LOGIC: Transformer-MVE (paper App. "Algorithm with Transformer-based World Model") starts here; the copied
-# blocks after it are infrastructure.
+# ALGO LOGIC: Transformer-MVE (paper App. "Algorithm with Transformer-based World Model"); the
+# copied blocks after it are the infrastructure.
 
 # The embedding size of each --preset; 4 layers and 4 heads in both (paper App., after ODT).
 PRESETS = {"paper": 512, "small": 128}
-# Decision Transformer's target returns, over the RTG scale as the paper takes them for the Transformer (App.).
+# Decision Transformer's target returns, over the RTG scale as the paper takes them (App.).
 DEFAULT_RTG = {"hopper": 3600.0, "walker2d": 5000.0, "halfcheetah": 6000.0}
 
 
@@ -191,24 +180,21 @@ class Transitions(NamedTuple):
 
 
 class Futures(NamedTuple):
-    states: (
-        torch.Tensor
-    )  # (batch, H + 1, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+H}, dataset units
+    states: torch.Tensor  # (batch, H + 1, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+H}
     rewards: torch.Tensor  # (batch, H): r_hat_t, ..., r_hat_{t+H-1}, dataset units
     terminals: torch.Tensor  # (batch, H) bool: the episode has terminated at or before step t+h
 
 
 class TransformerWorldModel(nn.Module):
-    """p(r_t, d_t, s_{t+1}, r_{t+1}, ... | s_t, a_t, g): a causal Transformer over Decision Transformer's tokens.
+    """p(r_t, d_t, s_{t+1}, r_{t+1}, ... | s_t, a_t, g): a causal Transformer over DT's tokens.
 
-    Step h of a window gives four tokens, (R_{t+h}, s_{t+h}, a_{t+h}, (r_{t+h}, d_{t+h})): the RTG, the state,
-    the action, which is a_t at h = 0 and zero after (paper App.: "all the actions except for the first one are
-    masked out as zeros"), and the reward with the terminal flag d of the DWM. Each has its own linear embedding
-    plus a learned embedding of h, then a LayerNorm (DT and ODT). As ODT predicts the next state from the action's
-    token, the output at a_{t+h} gives a Gaussian over (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and
-    the logit of d_{t+h} (decision, docs/decisions.md: the paper's Transformer predicts states and rewards; PQL
-    needs the spread of several samples, so it is a Gaussian, and Diff-MVE needs the terminal flag the DWM
-    models).
+    Step h of a window gives four tokens, (R_{t+h}, s_{t+h}, a_{t+h}, (r_{t+h}, d_{t+h})): the RTG,
+    the state, the action, which is a_t at h = 0 and zero after (paper App.: "all the actions except
+    for the first one are masked out as zeros"), and the reward with the DWM's terminal flag d. Each
+    has its own linear embedding plus a learned embedding of h, then a LayerNorm (DT and ODT). As
+    ODT predicts the next state from the action's token, the output at a_{t+h} gives a Gaussian over
+    (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and the logit of d_{t+h} (decision: PQL
+    needs the spread of several samples, Diff-MVE the terminal flag that the DWM models).
     """
 
     def __init__(self, config: dict):
@@ -220,18 +206,12 @@ class TransformerWorldModel(nn.Module):
         self.embed_action, self.embed_reward = nn.Linear(act_dim, dim), nn.Linear(2, dim)
         self.embed_step = nn.Embedding(self.horizon, dim)
         self.embed_norm = nn.LayerNorm(dim)
-        layer = nn.TransformerEncoderLayer(
-            dim,
-            config["heads"],
-            4 * dim,
-            config["dropout"],
-            activation="relu",
-            batch_first=True,
-            norm_first=True,
-        )  # GPT-2's pre-LayerNorm block, ReLU as in ODT
-        self.transformer = nn.TransformerEncoder(
-            layer, config["layers"], nn.LayerNorm(dim), enable_nested_tensor=False
-        )
+        # GPT-2's pre-LayerNorm block, with ODT's ReLU
+        layer = nn.TransformerEncoderLayer(dim, config["heads"], 4 * dim, config["dropout"],
+                                           activation="relu", batch_first=True,
+                                           norm_first=True)  # fmt: skip
+        self.transformer = nn.TransformerEncoder(layer, config["layers"], nn.LayerNorm(dim),
+                                                 enable_nested_tensor=False)  # fmt: skip
         self.head = nn.Linear(dim, 2 * (obs_dim + 1) + 1)
         self.register_buffer("state_mean", torch.zeros(obs_dim))
         self.register_buffer("state_std", torch.ones(obs_dim))
@@ -251,62 +231,48 @@ class TransformerWorldModel(nn.Module):
         return rewards * self.reward_std + self.reward_mean
 
     def forward(self, rtg, states, first_action, rewards, terminated):
-        """Predictions at every step's action token, each from the tokens up to it alone (a causal mask).
+        """Predictions at every step's action token, each from the tokens up to it (a causal mask).
 
-        rtg (batch, L) over the RTG scale; states (batch, L, obs_dim) standardized; first_action (batch, act_dim)
-        is a_t, the only action shown; rewards (batch, L) standardized and terminated (batch, L) as 0 or 1 (the
-        last step's are not read by its own prediction). Returns the mean and log-std of (s_{t+h+1} - s_{t+h},
-        r_{t+h}), each (batch, L, obs_dim + 1), and the logit of d_{t+h}, (batch, L).
+        rtg (batch, L) over the RTG scale; states (batch, L, obs_dim) standardized; first_action
+        (batch, act_dim) is a_t, the only action shown; rewards (batch, L) standardized and
+        terminated (batch, L) as 0 or 1 (the last step's are not read by its own prediction).
+        Returns the mean and log-std of (s_{t+h+1} - s_{t+h}, r_{t+h}), each (batch, L, obs_dim + 1),
+        and the logit of d_{t+h}, (batch, L).
         """
         batch, length = rtg.shape
         actions = first_action.new_zeros(batch, length, self.act_dim)
         actions[:, 0] = first_action  # a_t, then zeros: the same input in training and in rollouts
-        embedded = [
-            self.embed_rtg(rtg[..., None]),
-            self.embed_state(states),
-            self.embed_action(actions),
-            self.embed_reward(torch.stack([rewards, terminated], dim=-1)),
-        ]
+        flags = torch.stack([rewards, terminated], dim=-1)
+        embedded = [self.embed_rtg(rtg[..., None]), self.embed_state(states),
+                    self.embed_action(actions), self.embed_reward(flags)]  # fmt: skip
         step = self.embed_step(torch.arange(length, device=rtg.device))[None, :, None]
         tokens = torch.stack(embedded, dim=2) + step  # (batch, L, 4, dim)
-        tokens = self.embed_norm(
-            tokens.reshape(batch, 4 * length, -1)
-        )  # R, s, a, r of step 0, then of step 1, ...
+        tokens = self.embed_norm(tokens.reshape(batch, 4 * length, -1))  # R, s, a, r of step 0, ...
         mask = nn.Transformer.generate_square_subsequent_mask(4 * length, device=rtg.device)
         hidden = self.transformer(tokens, mask=mask, is_causal=True).reshape(batch, length, 4, -1)
-        mean, log_std, logit = self.head(hidden[:, :, 2]).split(
-            [self.obs_dim + 1, self.obs_dim + 1, 1], dim=-1
-        )
+        sizes = [self.obs_dim + 1, self.obs_dim + 1, 1]
+        mean, log_std, logit = self.head(hidden[:, :, 2]).split(sizes, dim=-1)
         return mean, log_std.clamp(-10, 2), logit.squeeze(-1)
 
 
 def world_model_loss(model: TransformerWorldModel, window: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Gaussian NLL of (s_{t+h+1} - s_{t+h}, r_{t+h}) and BCE of d_{t+h} at every step, teacher-forced (paper App.:
-    "state and reward prediction loss", not DT's action loss).
+    """Gaussian NLL of (s_{t+h+1} - s_{t+h}, r_{t+h}) and BCE of d_{t+h} at every step, teacher
+    forced (paper App.: "state and reward prediction loss", not DT's action loss).
 
-    window: "rtg" (batch, T), "states" (batch, T, obs_dim), "actions" (batch, T, act_dim), "rewards" (batch, T),
-    "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the window's last step has
-    no next state, so it trains the reward and the flag alone.
+    window: "rtg" (batch, T), "states" (batch, T, obs_dim), "actions" (batch, T, act_dim), "rewards"
+    (batch, T), "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the
+    window's last step has no next state, so it trains the reward and the flag alone.
     """
-    states, rewards = (
-        model.normalize_states(window["states"]),
-        model.normalize_rewards(window["rewards"]),
-    )
+    states = model.normalize_states(window["states"])
+    rewards = model.normalize_rewards(window["rewards"])
     terminated = window["terminated"].float()
-    mean, log_std, logit = model(
-        window["rtg"], states, window["actions"][:, 0], rewards, terminated
-    )
-    next_states = torch.cat(
-        [states[:, 1:], states[:, -1:]], dim=1
-    )  # the last step's is unknown, masked below
-    target = torch.cat(
-        [next_states - states, rewards[..., None]], dim=-1
-    )  # (batch, T, obs_dim + 1)
+    first_action = window["actions"][:, 0]
+    mean, log_std, logit = model(window["rtg"], states, first_action, rewards, terminated)
+    next_states = torch.cat([states[:, 1:], states[:, -1:]], dim=1)  # the last is masked below
+    target = torch.cat([next_states - states, rewards[..., None]], dim=-1)  # (batch, T, obs + 1)
     known = torch.ones_like(target)
     known[:, -1, :-1] = 0
-    nll = (
-        0.5 * ((target - mean) / log_std.exp()).pow(2) + log_std
-    ) * known  # -log N, up to a constant
+    nll = (0.5 * ((target - mean) / log_std.exp()).pow(2) + log_std) * known  # -log N + constant
     return nll.sum() / known.sum() + F.binary_cross_entropy_with_logits(logit, terminated)
 
 
@@ -316,23 +282,15 @@ def next_rtg(rtg: torch.Tensor, reward: torch.Tensor, rtg_scale: float) -> torch
 
 
 @torch.no_grad()
-def sample_futures(
-    model: TransformerWorldModel,
-    states: torch.Tensor,
-    actions: torch.Tensor,
-    rtg: torch.Tensor,
-    horizon: int,
-) -> Futures:
-    """Roll the Transformer out H steps from (s_t, a_t) and a target RTG, one step per call (paper App.).
+def sample_futures(model: TransformerWorldModel, states, actions, rtg, horizon: int) -> Futures:
+    """Roll the Transformer out H steps from (s_t, a_t) and a target RTG, one step per call (App.).
 
-    At step h it reads every token up to a_{t+h} (zero for h > 0) and samples r_hat_{t+h}, d_{t+h} and
-    s_hat_{t+h+1}, which become the inputs of step h + 1 with R_{t+h+1} = R_{t+h} - r_hat_{t+h}: its own
-    predictions feed the next ones, which is where an autoregressive model compounds its errors. states
-    (batch, obs_dim) and actions (batch, act_dim) in dataset units, rtg (batch,) over the RTG scale.
+    At step h it reads every token up to a_{t+h} (zero for h > 0) and samples r_hat_{t+h}, d_{t+h}
+    and s_hat_{t+h+1}, the inputs of step h + 1 with R_{t+h+1} = R_{t+h} - r_hat_{t+h}: its own
+    predictions feed the next ones, which is where an autoregressive model compounds its errors.
+    states (batch, obs_dim) and actions (batch, act_dim) in dataset units, rtg (batch,) scaled.
     """
-    placeholder = states.new_zeros(
-        len(states)
-    )  # the reward token of the step being predicted, not read
+    placeholder = states.new_zeros(len(states))  # the step's own reward token, not read
     rtgs, future, rewards, terminated = [rtg], [model.normalize_states(states)], [], []
     for h in range(horizon):
         mean, log_std, logit = model(
@@ -343,38 +301,31 @@ def sample_futures(
         future.append(future[-1] + sample[:, :-1])
         rewards.append(sample[:, -1])
         ended = (logit[:, h] > 0).float()
-        terminated.append(
-            torch.maximum(terminated[-1], ended) if terminated else ended
-        )  # terminal stays terminal
-        rtgs.append(
-            next_rtg(rtgs[-1], model.unnormalize_rewards(sample[:, -1]), model.config["rtg_scale"])
-        )
-    return Futures(
-        torch.cat([states[:, None], model.unnormalize_states(torch.stack(future[1:], 1))], 1),
-        model.unnormalize_rewards(torch.stack(rewards, 1)),
-        torch.stack(terminated, 1).bool(),
-    )
+        terminated.append(torch.maximum(terminated[-1], ended) if terminated else ended)  # stays
+        reward = model.unnormalize_rewards(sample[:, -1])
+        rtgs.append(next_rtg(rtgs[-1], reward, model.config["rtg_scale"]))
+    future_states = model.unnormalize_states(torch.stack(future[1:], 1))
+    return Futures(torch.cat([states[:, None], future_states], 1),
+                   model.unnormalize_rewards(torch.stack(rewards, 1)),
+                   torch.stack(terminated, 1).bool())  # fmt: skip
 
 
-def window_batch(
-    windows: Windows, starts: np.ndarray, length: int, device: torch.device
-) -> dict[str, torch.Tensor]:
-    """The windows that begin at rows `starts` of the step table, as tensors (the input of `world_model_loss`)."""
+def window_batch(windows: Windows, starts: np.ndarray, length: int, device) -> dict:
+    """The windows that begin at rows `starts` of the step table, as `world_model_loss` reads."""
     rows = starts[:, None] + np.arange(length)  # (batch, T)
-    columns = {"rtg": windows.rtg, "states": windows.states, "actions": windows.actions}
-    columns |= {"rewards": windows.rewards, "terminated": windows.terminated}
+    columns = {"rtg": windows.rtg, "states": windows.states, "actions": windows.actions,
+               "rewards": windows.rewards, "terminated": windows.terminated}  # fmt: skip
     return {name: torch.as_tensor(column[rows], device=device) for name, column in columns.items()}
 
 
-def train_world_model(
-    dataset: Dataset, windows: Windows, train: np.ndarray, heldout: np.ndarray, args: Args, device
-):
-    """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its LAMB;
-    docs/decisions.md)."""
+def train_world_model(dataset: Dataset, windows: Windows, train, heldout, args: Args, device):
+    """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its
+    LAMB, decision)."""
     config = {
-        "dataset": dataset.name, "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
-        "sequence_length": args.sequence_length, "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4,
-        "dropout": args.dropout, "rtg_scale": TASKS[dataset.task]["rtg_scale"], "heldout_episodes": heldout.tolist(),
+        "dataset": dataset.name, "obs_dim": dataset.observations.shape[1],
+        "act_dim": dataset.actions.shape[1], "sequence_length": args.sequence_length,
+        "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4, "dropout": args.dropout,
+        "rtg_scale": TASKS[dataset.task]["rtg_scale"], "heldout_episodes": heldout.tolist(),
     }  # fmt: skip
     model = TransformerWorldModel(config).to(device)
     states, rewards = windows.states[windows.real], windows.rewards[windows.real]
@@ -382,79 +333,63 @@ def train_world_model(
     model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
     model.reward_mean.fill_(float(rewards.mean()))
     model.reward_std.fill_(float(rewards.std()) + 1e-3)
-    optimizer = torch.optim.AdamW(
-        model.parameters(), lr=args.model_learning_rate, weight_decay=args.weight_decay
-    )
-    schedule = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0)
-    )
+    optimizer = torch.optim.AdamW(model.parameters(), lr=args.model_learning_rate,
+                                  weight_decay=args.weight_decay)  # fmt: skip
+
+    def warmup(step: int) -> float:  # the linear warmup of the learning rate
+        return min((step + 1) / args.warmup_steps, 1.0)
+
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, warmup)
     rng = np.random.default_rng(args.seed)
-    print(f"training the Transformer ({sum(p.numel() for p in model.parameters()) / 1e6:.2f}M parameters) on "
-          f"{len(train)} windows of T = {args.sequence_length} ({len(heldout)} held-out episodes)")  # fmt: skip
+    size = sum(p.numel() for p in model.parameters()) / 1e6
+    print(f"training the Transformer ({size:.2f}M parameters) on {len(train)} windows of "
+          f"T = {args.sequence_length} ({len(heldout)} held-out episodes)")  # fmt: skip
     start, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
     for iteration in range(1, args.model_iterations + 1):
-        batch = window_batch(
-            windows, rng.choice(train, args.model_batch_size), args.sequence_length, device
-        )
-        loss = world_model_loss(model, batch)
+        starts = rng.choice(train, args.model_batch_size)
+        loss = world_model_loss(model, window_batch(windows, starts, args.sequence_length, device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
         optimizer.step()
         schedule.step()
-        loss_sum += loss.detach()
-        loss_count += 1
+        loss_sum, loss_count = loss_sum + loss.detach(), loss_count + 1
         if iteration % args.log_every == 0 or iteration == args.model_iterations:
             mean_loss = loss_sum.item() / loss_count
-            if not math.isfinite(mean_loss):
-                sys.exit(
-                    f"error: Transformer loss is {mean_loss} at iteration {iteration}; lower --model-learning-rate"
-                )
+            nan = f"Transformer loss is {mean_loss} at iteration {iteration}"
+            require(math.isfinite(mean_loss), f"{nan}; lower --model-learning-rate")
             speed = iteration / (time.time() - start)
             eta = (args.model_iterations - iteration) / speed / 60
-            print(f"Transformer iteration {iteration}/{args.model_iterations} | {speed:.1f} it/s | loss "
-                  f"{mean_loss:.3f} | eta {eta:.0f} min")  # fmt: skip
-            loss_sum.zero_()
-            loss_count = 0
+            print(f"Transformer iteration {iteration}/{args.model_iterations} | {speed:.1f} it/s | "
+                  f"loss {mean_loss:.3f} | eta {eta:.0f} min")  # fmt: skip
+            loss_sum, loss_count = torch.zeros((), device=device), 0
     return model.eval().requires_grad_(False)
 
 
 def load_world_model(path: Path, dataset: Dataset, device: torch.device) -> TransformerWorldModel:
-    """Load a Transformer written by this script, refusing one of another dataset or other dimensions."""
+    """A Transformer written by this script; one of other data or other sizes is refused."""
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)
         config = checkpoint["config"]
     except Exception as error:  # noqa: BLE001 - a corrupt file can fail in any unpickling step
-        sys.exit(
-            f"error: {path} is not a Transformer checkpoint ({type(error).__name__}); delete it to retrain"
-        )
-    if "embed_dim" not in config:
-        sys.exit(
-            f"error: {path} is another model's checkpoint, not a Transformer of this script; delete it to retrain"
-        )
-    if config["dataset"] != dataset.name:
-        sys.exit(
-            f"error: {path} was trained on {config['dataset']!r}, not {dataset.name!r}; pass --model-checkpoint"
-        )
-    dims = (dataset.observations.shape[1], dataset.actions.shape[1])
-    if (config["obs_dim"], config["act_dim"]) != dims:
-        sys.exit(
-            f"error: {path} has (obs, act) sizes {(config['obs_dim'], config['act_dim'])}, the data {dims}"
-        )
+        sys.exit(f"error: {path} is not a Transformer checkpoint ({type(error).__name__}); delete "
+                 "it to retrain")  # fmt: skip
+    ours = "embed_dim" in config
+    require(ours, f"{path} is another model's checkpoint, not a Transformer; delete it to retrain")
+    trained_on, name = config["dataset"], dataset.name
+    require(trained_on == name, f"{path} was trained on {trained_on!r}, not {name!r}; retrain it")
+    dims = (config["obs_dim"], config["act_dim"])
+    data_dims = (dataset.observations.shape[1], dataset.actions.shape[1])
+    require(dims == data_dims, f"{path} has (obs, act) sizes {dims}, the data {data_dims}")
     model = TransformerWorldModel(config).to(device)
     model.load_state_dict(checkpoint["model"])
     return model.eval().requires_grad_(False)
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers, 256 ReLU units (the original TD3+BC and IQL networks, paper App. D)."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, hidden),
-        nn.ReLU(),
-        nn.Linear(hidden, out_dim),
-    )
+    """Three linear layers of 256 ReLU units (the original TD3+BC and IQL networks, App. D)."""
+    layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
 class DeterministicActor(nn.Module):
@@ -469,7 +404,7 @@ class DeterministicActor(nn.Module):
 
 
 class TanhNormalActor(nn.Module):
-    """IQL's Tanh-Normal policy: a = tanh(u), u ~ N(mu(s), diag(exp(log_std))^2), a state-independent std."""
+    """IQL's Tanh-Normal policy a = tanh(u), u ~ N(mu(s), exp(log_std)^2), a state-free std."""
 
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
@@ -479,8 +414,8 @@ class TanhNormalActor(nn.Module):
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables.
 
-        Actions are first pulled inside |a| <= 0.999: data of SAC policies lies on the bound, where atanh is
-        infinite, and at 1 - 1e-6 (atanh 7.25) a few such actions would dominate the AWR loss (docs/decisions.md).
+        Actions are first pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where
+        atanh is infinite, and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss.
         """
         action = action.clamp(-0.999, 0.999)
         normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
@@ -503,14 +438,12 @@ class Critic(nn.Module):
         return self.q1(x).squeeze(-1), self.q2(x).squeeze(-1)
 
 
-def diffusion_mve_target(
-    rewards: torch.Tensor, continues: torch.Tensor, bootstrap: torch.Tensor, gamma: float
-) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (paper Definition 4.1, Alg. 2).
+def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
+    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (Def. 4.1, Alg. 2).
 
-    rewards and continues are (batch, H); continues[:, h] = 0 when step t+h ends the episode in a true
-    terminal. Past a terminal nothing more is added, neither reward nor bootstrap (docs/decisions.md).
-    bootstrap (batch,) is the value at s_{t+H}.
+    rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the episode in a
+    true terminal: past it nothing more is added, neither reward nor bootstrap. bootstrap (batch,)
+    is the value at s_{t+H}.
     """
     target = bootstrap
     for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
@@ -518,13 +451,11 @@ def diffusion_mve_target(
     return target
 
 
-def lambda_return(
-    rewards: torch.Tensor, continues: torch.Tensor, values: torch.Tensor, gamma: float, lam: float
-) -> torch.Tensor:
-    """lambda-return of Diff-MVE, T-IQL's target as DWM-IQL's (paper App. E, Eq. E.1, read as docs/decisions.md does).
-
-    rewards, continues: (batch, H); values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} =
-    V(s_hat_{t+H}) back to h = 0: Q_{t+h} = r_{t+h} + gamma * c_{t+h} * ((1 - lam) * V(s_hat_{t+h+1}) + lam * Q_{t+h+1}).
+def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch.Tensor:
+    """Diff-MVE's lambda-return, T-IQL's target as DWM-IQL's (paper App. E, Eq. E.1, as
+    docs/decisions.md reads it). rewards, continues: (batch, H); values: (batch, H), values[:, h] =
+    V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
+    Q_{t+h} = r_{t+h} + gamma c_{t+h} ((1 - lam) V(s_hat_{t+h+1}) + lam Q_{t+h+1}).
     """
     target = values[:, -1]
     for h in reversed(range(rewards.shape[1])):
@@ -532,18 +463,16 @@ def lambda_return(
     return target
 
 
-def penalized_rewards(
-    rewards: torch.Tensor, next_states: torch.Tensor, terminals: torch.Tensor, kappa: float
-):
-    """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2) (paper Eq. C.7).
+def penalized_rewards(rewards, next_states, terminals, kappa: float) -> torch.Tensor:
+    """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2)
+    (paper Eq. C.7).
 
-    rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals (batch, m, H) of m futures, the
-    states in the learner's normalized units; returns (batch, H). As in DWM-PQL, the mean and the max at step h
-    run over the futures still running there (not terminated before h).
+    rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals (batch, m, H) of m
+    futures, the states in the learner's normalized units; returns (batch, H). As in DWM-PQL, the
+    mean and the max at step h run over the futures still running there (not terminated before h).
     """
-    running = torch.cat(
-        [torch.ones_like(terminals[:, :, :1]), ~terminals[:, :, :-1]], 2
-    ).float()  # (batch, m, H)
+    first = torch.ones_like(terminals[:, :, :1])
+    running = torch.cat([first, ~terminals[:, :, :-1]], 2).float()  # (batch, m, H)
     mean = (rewards * running).sum(1) / running.sum(1).clamp(min=1)
     reward_gaps = (rewards[:, :, None] - rewards[:, None]).pow(2)  # (batch, m, m, H)
     state_gaps = (next_states[:, :, None] - next_states[:, None]).pow(2).sum(-1)  # (batch, m, m, H)
@@ -551,39 +480,26 @@ def penalized_rewards(
     return mean - kappa * ((reward_gaps + state_gaps) * both_running).amax(dim=(1, 2))
 
 
-def imagined_rollout(
-    model: TransformerWorldModel,
-    batch: Transitions,
-    rtg: float,
-    args: Args,
-    normalize,
-    reward_scale: float,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Transformer futures from the dataset's (s_t, a_t): rewards r_t..r_{t+H-1} (scaled as the learner sees them,
-    penalized for T-PQL), continues and s_hat_{t+1..t+H} (normalized), (batch, H), (batch, H), (batch, H, obs_dim).
+def imagined_rollout(model, batch: Transitions, rtg: float, args: Args, normalize, reward_scale):
+    """Transformer futures of the dataset's (s_t, a_t): rewards r_t..r_{t+H-1} (scaled as the
+    learner sees them, penalized for T-PQL), continues and s_hat_{t+1..t+H} (normalized), of shapes
+    (batch, H), (batch, H), (batch, H, obs_dim).
 
-    T-PQL samples m futures per pair and keeps the first one's states and terminals (as DWM-PQL); once a future
-    has terminated its continues are 0, so the target never bootstraps through a terminal.
+    T-PQL samples m futures per pair and keeps the first one's states and terminals (as DWM-PQL);
+    once a future has terminated its continues are 0: the target never bootstraps through it.
     """
     size, m = len(batch.actions), args.num_samples if args.algo == "pql" else 1
-    futures = sample_futures(
-        model, batch.observations.repeat_interleave(m, 0), batch.actions.repeat_interleave(m, 0),
-        torch.full((size * m,), rtg, device=batch.actions.device), args.horizon,
-    )  # fmt: skip
-    states = normalize(futures.states[:, 1:]).reshape(
-        size, m, args.horizon, -1
-    )  # (batch, m, H, obs_dim)
-    rewards, terminals = (
-        (futures.rewards * reward_scale).reshape(size, m, -1),
-        futures.terminals.reshape(size, m, -1),
-    )
-    rewards = (
-        penalized_rewards(rewards, states, terminals, args.kappa)
-        if args.algo == "pql"
-        else rewards[:, 0]
-    )
-    continues = 1.0 - terminals[:, 0].float()
-    return rewards, continues, states[:, 0]
+    g_eval = torch.full((size * m,), rtg, device=batch.actions.device)
+    states, actions = (column.repeat_interleave(m, 0) for column in batch[:2])  # m copies of each
+    futures = sample_futures(model, states, actions, g_eval, args.horizon)
+    states = normalize(futures.states[:, 1:]).reshape(size, m, args.horizon, -1)  # (b, m, H, obs)
+    rewards = (futures.rewards * reward_scale).reshape(size, m, -1)
+    terminals = futures.terminals.reshape(size, m, -1)
+    if args.algo == "pql":
+        rewards = penalized_rewards(rewards, states, terminals, args.kappa)
+    else:
+        rewards = rewards[:, 0]
+    return rewards, 1.0 - terminals[:, 0].float(), states[:, 0]
 
 
 def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
@@ -592,7 +508,7 @@ def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
 
 
 def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward normalization for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    """IQL's reward scale for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
@@ -975,69 +891,46 @@ if __name__ == "__main__":
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
 
-    # the Transformer world model: loaded from disk when it exists, else trained once per dataset and saved
-    model_path = Path(
-        args.model_checkpoint or Path(args.output_dir) / "transformer" / f"{dataset.name}.pt"
-    )
-    if model_path.is_dir():
-        sys.exit(
-            f"error: --model-checkpoint {model_path} is a folder; name the .pt file to read or write"
-        )
+    # The Transformer: loaded from disk when it exists, else trained once per dataset and saved.
+    default_path = Path(args.output_dir) / "transformer" / f"{dataset.name}.pt"
+    model_path = Path(args.model_checkpoint or default_path)
+    folder = model_path.is_dir()
+    require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
     world_model = load_world_model(model_path, dataset, device) if model_path.exists() else None
-    sequence_length = world_model.horizon if world_model else args.sequence_length
-    if not args.model_only and args.horizon >= sequence_length:  # before any training
-        sys.exit(
-            f"error: --horizon {args.horizon} must be in [1, T) with the Transformer's T = {sequence_length}"
-        )
-    # Decision Transformer's undiscounted return-to-go (gamma = 1): the paper conditions the Transformer on DT's
-    # target returns, over the same RTG scale as the DWM's.
-    windows = build_windows(dataset, sequence_length, gamma=1.0)
+    T = world_model.horizon if world_model else args.sequence_length
+    short = not args.model_only and args.horizon >= T  # checked before any training
+    require(not short, f"--horizon {args.horizon} must be in [1, T) with the Transformer's T = {T}")
+    # Decision Transformer's undiscounted return-to-go (gamma = 1): the paper conditions the
+    # Transformer on DT's target returns, over the same RTG scale as the DWM's.
+    windows = build_windows(dataset, T, gamma=1.0)
     if world_model:
         print(f"loaded the Transformer {model_path}")
     else:
         heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
         train = np.flatnonzero(~np.isin(windows.episodes, heldout))
-        if len(train) == 0:
-            sys.exit(
-                f"error: {dataset.name} has no window of {sequence_length} steps to train on ({len(heldout)} of "
-                f"{len(dataset.episode_ends)} episodes held out, and one cut by a timeout must be at least T long); "
-                "lower --sequence-length or --holdout-fraction"
-            )
-        world_model = train_world_model(
-            dataset, windows, windows.starts[train], heldout, args, device
-        )
-        save_atomically(
-            {"config": world_model.config, "model": world_model.state_dict()}, model_path
-        )
+        held_out = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
+        require(len(train) > 0, f"{dataset.name} has no window of {T} steps to train on "
+                f"({held_out}, and one cut by a timeout must be at least T long); lower "
+                "--sequence-length or --holdout-fraction")  # fmt: skip
+        world_model = train_world_model(dataset, windows, windows.starts[train], heldout, args,
+                                        device)  # fmt: skip
+        save_atomically({"config": world_model.config, "model": world_model.state_dict()},
+                        model_path)  # fmt: skip
         print(f"wrote {model_path}")
     if args.model_only:
         sys.exit(0)
 
-    rtg = (
-        args.rtg
-        if args.rtg is not None
-        else DEFAULT_RTG[dataset.task] / TASKS[dataset.task]["rtg_scale"]
-    )
-    data = Transitions(
-        torch.as_tensor(dataset.observations, device=device),
-        torch.as_tensor(dataset.actions, device=device),
-        torch.as_tensor(dataset.rewards, device=device),
-        torch.as_tensor(dataset.next_observations, device=device),
-        1.0 - torch.as_tensor(dataset.terminals, device=device).float(),
-    )
-    obs_mean, obs_std = (
-        data.observations.mean(0),
-        data.observations.std(0) + 1e-3,
-    )  # observation normalization
+    default_rtg = DEFAULT_RTG[dataset.task] / TASKS[dataset.task]["rtg_scale"]
+    rtg = args.rtg if args.rtg is not None else default_rtg
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
     reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
-    watch = TargetWatch(
-        data.rewards * reward_scale,
-        dataset.episode_ends,
-        args.gamma,
-        bound=args.target_bound == "data",
-    )
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
@@ -1055,14 +948,15 @@ if __name__ == "__main__":
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
 
     algorithm = {"td3bc": "T-TD3BC", "iql": "T-IQL", "pql": "T-PQL"}[args.algo]
-    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), Transformer {model_path}, "
-          f"H = {args.horizon}, g_eval = {rtg:.2f}, device {device}")  # fmt: skip
+    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), Transformer "
+          f"{model_path}, H = {args.horizon}, g_eval = {rtg:.2f}, device {device}")  # fmt: skip
     start_time, cache = time.time(), None
     if args.futures_per_pair > 0:
-        cache = cache_futures(
-            lambda batch: imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale), data,
-            args.futures_per_pair, args.cache_batch_size,
-        )  # fmt: skip
+
+        def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
+            return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
+
+        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
     cache_build_s = time.time() - start_time
 
     run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
@@ -1070,42 +964,36 @@ if __name__ == "__main__":
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
-        )
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = [], 0.0, time.time()
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
     for iteration in range(1, args.num_iterations + 1):
-        # ALGO LOGIC (paper Alg. 2 with the Transformer): "Sample state-action pair (s_t, a_t) from D_offline"
+        # ALGO LOGIC (paper Alg. 2, the Transformer's futures): "Sample (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
         obs = normalize(batch.observations)
 
         with torch.no_grad():
-            # "Sample r_t, s_{t+1}, ..., s_{t+H}" from the Transformer, step by step (T-PQL: m of them, penalized)
+            # "Sample r_t, s_{t+1}, ..., s_{t+H}" from the Transformer, step by step (T-PQL: m)
             if cache:  # one of the M cached futures of each pair
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
                 rewards, continues, future_obs = (x[index, choice] for x in cache)
             else:
-                rewards, continues, future_obs = imagined_rollout(
-                    world_model, batch, rtg, args, normalize, reward_scale
-                )
+                rollout = imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
+                rewards, continues, future_obs = rollout
             last_obs = future_obs[:, -1]
-            # the DWM scripts' targets, bounded (docs/decisions.md): TD3+BC's and PQL's H-step Diff-MVE, IQL's
+            # the DWM scripts' targets, bounded: TD3+BC's and PQL's H-step Diff-MVE, IQL's
             # lambda-return
             if args.algo == "td3bc":  # target policy smoothing (TD3)
-                noise = (torch.randn_like(batch.actions) * args.policy_noise).clamp(
-                    -args.noise_clip, args.noise_clip
-                )
-                bootstrap = torch.min(
-                    *critic_target(last_obs, (actor_target(last_obs) + noise).clamp(-1, 1))
-                )
+                noise = torch.randn_like(batch.actions) * args.policy_noise
+                noise = noise.clamp(-args.noise_clip, args.noise_clip)
+                last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
+                bootstrap = torch.min(*critic_target(last_obs, last_action))
                 target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
             elif args.algo == "iql":
                 future_values = value(future_obs).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
@@ -1118,15 +1006,12 @@ if __name__ == "__main__":
             if args.algo != "td3bc":
                 target_q = torch.min(*critic_target(obs, batch.actions))
 
-        if (
-            args.algo != "td3bc"
-        ):  # V: expectile regression (IQL, Eq. C.4) or MSE (PQL) on min of the target Qs
+        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
             v = value(obs).squeeze(-1)
-            value_loss = (
-                expectile_loss(target_q - v, args.expectile)
-                if args.algo == "iql"
-                else F.mse_loss(v, target_q)
-            )
+            if args.algo == "iql":
+                value_loss = expectile_loss(target_q - v, args.expectile)
+            else:
+                value_loss = F.mse_loss(v, target_q)
             value_optimizer.zero_grad(set_to_none=True)
             value_loss.backward()
             value_optimizer.step()
@@ -1138,22 +1023,17 @@ if __name__ == "__main__":
         critic_loss.backward()
         critic_optimizer.step()
 
-        if (
-            args.algo == "td3bc" and iteration % args.policy_frequency == 0
-        ):  # TD3+BC's delayed actor and targets
+        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
             policy_action = actor(obs)
             q = critic(obs, policy_action)[0]
-            actor_loss = -args.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(
-                policy_action, batch.actions
-            )
+            bc_weight = args.alpha / q.abs().mean().detach()
+            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
             actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_optimizer.step()
             soft_update(actor, actor_target, args.tau)
             soft_update(critic, critic_target, args.tau)
-        elif (
-            args.algo != "td3bc"
-        ):  # IQL's advantage-weighted regression (Eq. C.5), targets every iteration
+        elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
             with torch.no_grad():
                 weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
             actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
@@ -1163,83 +1043,57 @@ if __name__ == "__main__":
             soft_update(critic, critic_target, args.tau)
 
         if iteration % args.log_every == 0:
-            losses = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item()}
-            losses |= {"losses/value": value_loss.item()}
-            losses |= {
-                "values/bootstrap": bootstrap.mean().item(),
-                "values/q_data": q1.mean().item(),
-            }
-            for name, number in losses.items():
-                if not math.isfinite(number):
-                    sys.exit(
-                        f"error: {name} is {number} at iteration {iteration}; lower --learning-rate or check the data"
-                    )
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = losses | {
-                "values/mean_raw_target": mean_target,
-                "values/target_outside_fraction": outside,
-            }
-            scalars |= {
-                "charts/alarm": watch.level(),
-                "charts/iterations_per_second": speed,
-            }  # alarm: 0, 1 warned, 2
+            scalars = {
+                "losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                "losses/value": value_loss.item(), "values/bootstrap": bootstrap.mean().item(),
+                "values/q_data": q1.mean().item(),
+                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
+            }  # fmt: skip
             for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
                 writer.add_scalar(name, number, iteration)
-            score = (
-                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
-                if evaluations
-                else ""
-            )
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic {losses['losses/critic']:.3f} "
-                  f"| actor {losses['losses/actor']:.3f} | mean raw target {mean_target:.1f}{score} "
-                  f"| eta {(args.num_iterations - iteration) / speed / 60:.0f} min{watch.alarm()}")  # fmt: skip
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(
-                actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean, obs_std
-            )
+            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
                 "mean_raw_target": mean_target, "target_outside_fraction": outside,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # the policy and results.json after every evaluation, so that an interrupted run keeps them
-            policy = {  # README, "Loading a trained policy"
-                "actor": actor.state_dict(),
-                "act_dim": act_dim,
-                "obs_mean": obs_mean,
-                "obs_std": obs_std,
-                "eval_env": dataset.eval_env,
-            }
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "eval_env": dataset.eval_env}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {
-                "algorithm": algorithm,
-                "dataset": dataset.name,
-                "eval_env": dataset.eval_env,
+                "algorithm": algorithm, "dataset": dataset.name,
                 "config": vars(args) | {"rtg": rtg},
-                "model_checkpoint": str(model_path),
-                "dwm_checkpoint": None,
-                "iterations_done": iteration,
-                "evaluations": evaluations,
-                "final_normalized_mean": evaluations[-1]["normalized_mean"],
-                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
-                "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time,
+                "model_checkpoint": str(model_path), "dwm_checkpoint": None,
                 "cache_build_s": cache_build_s,
-                **watch.report(),
-            }
+                "iterations_done": iteration, "evaluations": evaluations,
+                "iterations_per_second": iteration / train_time,
+                "wall_time_s": time.time() - start_time, **watch.report(),
+            }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()
-    print(
-        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
-    )
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
