@@ -236,7 +236,7 @@ class TransformerWorldModel(nn.Module):
         rtg (batch, L) over the RTG scale; states (batch, L, obs_dim) standardized; first_action
         (batch, act_dim) is a_t, the only action shown; rewards (batch, L) standardized and
         terminated (batch, L) as 0 or 1 (the last step's are not read by its own prediction).
-        Returns the mean and log-std of (s_{t+h+1} - s_{t+h}, r_{t+h}), each (batch, L, obs_dim + 1),
+        Returns the mean and log-std of (s_{t+h+1} - s_{t+h}, r_{t+h}) (batch, L, obs_dim + 1),
         and the logit of d_{t+h}, (batch, L).
         """
         batch, length = rtg.shape
