@@ -1,19 +1,23 @@
-"""Decision Diffuser (DD), the paper's diffusion-planning baseline: plan a state sequence, act by inverse dynamics.
+"""Decision Diffuser (DD), the paper's diffusion-planning baseline: plan states, act by their
+inverse dynamics.
 
-A return-conditioned diffusion model over T = 32 future states s_t, ..., s_{t+T-1} given s_t, and an inverse
-dynamics model a_t = f(s_t, s_hat_{t+1}); at every environment step DD samples a whole plan and takes its first
-action (Ajay et al. 2023, as the paper configures it in App. D, "MF algorithms"; compared in Sec. 5, the table of
-DWM-TD3BC against DD). It needs the diffusion model at inference time, which is the cost the paper measures.
+A return-conditioned diffusion model of T = 32 future states s_t, ..., s_{t+T-1} given s_t, and an
+inverse dynamics model a_t = f(s_t, s_hat_{t+1}); at every environment step DD samples a whole plan
+and takes its first action (Ajay et al. 2023, as the paper configures it in App. D, "MF
+algorithms"; compared in Sec. 5 with DWM-TD3BC). It needs the diffusion model at inference time,
+which is the cost the paper measures.
 
     python decision_diffuser.py --env walker2d-medium-v2
-    python decision_diffuser.py --dataset-path data/walker2d-medium-local.hdf5 --eval-env Walker2d-v4 --preset small
+    python decision_diffuser.py --dataset-path data/walker2d-medium-local.hdf5 --preset small
 
-Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited below as "paper").
-Reading map: the `# --- copied block` sections (data loading, the DWM's U-Net and sampler, run utilities, the
-training windows, the evaluation; identical in every script) can be skipped on a first read. DD starts at
-`# ALGO LOGIC: Decision Diffuser`: `DecisionDiffuser` puts the DWM's `TemporalUnet` over state sequences and is
-sampled by the DWM's own `denoise`; `Planner` replans at every step; the training loop is in `__main__`.
+Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
+Reading map: DD starts at `# ALGO LOGIC`: `DecisionDiffuser` puts the DWM's `TemporalUnet` over
+state sequences and is sampled by the DWM's own `denoise`; `Planner` replans at every step. The
+`# --- copied block` sections (data, the DWM's U-Net and sampler, utilities, the training windows,
+evaluation; the same in every script) can be skipped on a first read; the loop is in `__main__`.
 """
+
+from __future__ import annotations
 
 import copy
 import importlib.util
@@ -25,7 +29,6 @@ import random
 import sys
 import tempfile
 import time
-import urllib.error
 import urllib.request
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -57,27 +60,24 @@ class Args:
     """the wandb project name"""
     output_dir: str = "runs"
     """root folder of run directories"""
-
     # --- data ---
     env: str = "hopper-medium-v2"
-    """D4RL dataset name, e.g. hopper-medium-v2; selects the file, evaluation env and RTG scale"""
+    """D4RL dataset name, e.g. hopper-medium-v2: the file, the evaluation env and the RTG scale"""
     dataset_path: str | None = None
-    """any D4RL-format HDF5 file to use instead of the D4RL download; the dataset is named after the file"""
+    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
-    """gymnasium environment of the data (None: from --env, i.e. Hopper-v4, Walker2d-v4 or HalfCheetah-v4)"""
-
+    """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     # --- the diffusion model (paper App. D, "MF algorithms"; the rest as train_dwm.py, App. A) ---
     sequence_length: int = 32
     """T, length of the planned state sequence (the paper's DD value)"""
     diffusion_steps: int = 5
     """K, diffusion steps of training (the paper's DD value)"""
     preset: Literal["paper", "small"] = "paper"
-    """the U-Net, prediction target and state normalizer of train_dwm.py's preset of that name: `paper` (dim 128,
-    multipliers 1,4,8, noise prediction, CDF states), `small` (dim 32, multipliers 1,2,4, x0, standardized states)"""
+    """train_dwm.py's preset of that name: the U-Net, its prediction target, the state normalizer"""
     p_uncond: float = 0.25
-    """probability of the null return condition in training, for classifier-free guidance (as the DWM)"""
+    """probability of the null return condition in training, for classifier-free guidance"""
     gamma: float = 0.99
     """discount of the return-to-go (as the DWM)"""
     batch_size: int = 64
@@ -85,25 +85,22 @@ class Args:
     learning_rate: float = 1e-4
     """Adam learning rate of the U-Net and the inverse dynamics model (as the DWM)"""
     num_iterations: int = 2_000_000
-    """training iterations of the diffusion model and the inverse dynamics model, together (the paper's value)"""
+    """training iterations of the diffusion and the inverse dynamics models, together (paper)"""
     ema_every: int = 10
     """update the EMA weights every this many iterations (as the DWM)"""
     ema_decay: float = 0.995
     """EMA decay (as the DWM)"""
     ema_start: int = 2_000
     """the EMA copies the weights until this iteration (Decision Diffuser's step_start_ema)"""
-
     # --- acting: a plan at every step (paper App. D) ---
     rtg: float | None = None
-    """g_eval, the return the plans are conditioned on (None: the DWM scripts' default, the middle of the paper's
-    searched range, which the paper searches for DD too)"""
+    """g_eval, the return of the plans (None: the DWM scripts' default; the paper searches it)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2)"""
     sampling_steps: int = 3
     """N, stride-sampling steps of each plan (the paper's value for DD, as for the DWM)"""
     temperature: float = 0.5
     """noise temperature alpha of sampling (as the DWM)"""
-
     # --- evaluation and logging ---
     eval_every: int = 200_000
     """evaluate the planner every this many iterations"""
@@ -115,12 +112,176 @@ class Args:
 
 # The range of every numeric flag, checked before any work (`check_args`).
 ARG_INTERVALS = {
-    "sequence_length": "[2, inf)", "diffusion_steps": "[1, inf)", "p_uncond": "[0, 1]", "gamma": "[0, 1]",
-    "batch_size": "[1, inf)", "learning_rate": "(0, inf)", "num_iterations": "[1, inf)", "ema_every": "[1, inf)",
-    "ema_decay": "[0, 1]", "ema_start": "[0, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)",
-    "sampling_steps": "[1, inf)", "temperature": "[0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
-    "log_every": "[1, inf)",
+    "sequence_length": "[2, inf)", "diffusion_steps": "[1, inf)", "p_uncond": "[0, 1]",
+    "gamma": "[0, 1]", "batch_size": "[1, inf)", "learning_rate": "(0, inf)",
+    "num_iterations": "[1, inf)", "ema_every": "[1, inf)", "ema_decay": "[0, 1]",
+    "ema_start": "[0, inf)", "rtg": "(-inf, inf)", "guidance": "[0, inf)",
+    "sampling_steps": "[1, inf)", "temperature": "[0, inf)", "eval_every": "[1, inf)",
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
 }  # fmt: skip
+
+
+# ALGO LOGIC: Decision Diffuser (paper App. D, "MF algorithms"); the copied blocks after it are the
+# infrastructure.
+
+# U-Net dim and multipliers, prediction target and state normalizer: train_dwm.py's presets, so
+# that DD and the DWM it is compared with have the same network (the paper gives DD no other).
+PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
+# g_eval by default, as the DWM scripts take it: the middle of the paper's searched range (App. D),
+# per task (others, medium-expert).
+DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
+INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT = 1024, 0.1  # paper App. D: 3 layers, ReLU
+
+
+class DecisionDiffuser(nn.Module):
+    """p(s_{t+1}, ..., s_{t+T-1} | s_t, g): the DWM's U-Net over states alone; the inverse dynamics.
+
+    A plan x is (batch, T, obs_dim) in the model's space (states CDF-normalized to [-1, 1] or
+    standardized, as the DWM's); s_t is inpainted at every denoising step (Decision Diffuser's
+    conditioning). The U-Net's action input gets a constant zero: DD conditions on s_t and the
+    return only. `unet`, `alpha_bar`, `inpaint` and `estimate_x0` are what the DWM's sampler
+    (`denoise`) uses, so the same code samples both models.
+    """
+
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
+        self.unet = TemporalUnet(obs_dim, 1, config["dim"], tuple(config["dim_mults"]))
+        self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
+        known = torch.zeros(horizon, obs_dim, dtype=torch.bool)
+        known[0] = True  # s_t, the only given entry
+        self.register_buffer("known", known)
+        levels = torch.linspace(-1, 1, config["num_quantiles"]).expand(obs_dim, -1).contiguous()
+        self.register_buffer("state_quantiles", torch.zeros_like(levels))
+        self.register_buffer("quantile_levels", levels)
+        self.register_buffer("state_mean", torch.zeros(obs_dim))
+        self.register_buffer("state_std", torch.ones(obs_dim))
+        self.register_buffer("x0_low", -torch.ones(obs_dim))  # x0 estimates are clipped to these
+        self.register_buffer("x0_high", torch.ones(obs_dim))
+        hidden, dropout = INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT
+        self.inverse_dynamics = nn.Sequential(  # a_t = f(s_t, s_{t+1}), both in the model's space
+            nn.Linear(2 * obs_dim, hidden), nn.ReLU(), nn.Dropout(dropout),
+            nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, act_dim),
+        )  # fmt: skip
+
+    # The DWM's state normalizer, inpainting and x0 estimate, on buffers of the same names.
+    def normalize_states(self, states: torch.Tensor) -> torch.Tensor:
+        return DiffusionWorldModel.normalize_states(self, states)
+
+    def inpaint(self, x: torch.Tensor, known_values: torch.Tensor) -> torch.Tensor:
+        return DiffusionWorldModel.inpaint(self, x, known_values)
+
+    def estimate_x0(self, x_k, output, alpha_bar) -> torch.Tensor:
+        return DiffusionWorldModel.estimate_x0(self, x_k, output, alpha_bar)
+
+    def known_values(self, normalized_states: torch.Tensor) -> torch.Tensor:
+        """(batch, T, obs_dim): s_t at step 0, zeros elsewhere (`known` keeps only step 0)."""
+        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.obs_dim)
+        values[:, 0] = normalized_states
+        return values
+
+    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        return noise if self.prediction == "epsilon" else x0
+
+    def null_action(self, batch: int) -> torch.Tensor:
+        """The U-Net's action input: one constant zero per plan (DD is not action-conditioned)."""
+        return self.alpha_bar.new_zeros(batch, 1)
+
+    def act(self, states, rtg: float, guidance: float, sampling_steps: int, temperature: float):
+        """Plan s_t..s_{t+T-1} from s_t (dataset units, (batch, obs_dim)); a_t = f(s_t, s_{t+1})."""
+        normalized = self.normalize_states(states)
+        rtg_batch = torch.full((len(states),), rtg, device=states.device)
+        known, null_action = self.known_values(normalized), self.null_action(len(states))
+        plan = denoise(self, known, null_action, rtg_batch, guidance, sampling_steps, temperature)
+        return self.inverse_dynamics(torch.cat([normalized, plan[:, 1]], dim=-1)).clamp(-1, 1)
+
+
+def fit_normalizers(model: DecisionDiffuser, windows: Windows) -> torch.Tensor:
+    """Quantiles and mean / std of the data's real states (not the absorbing padding), and the
+    training states' range in the model's space; returns the state table there, (rows, obs_dim)."""
+    states = windows.states[windows.real]
+    levels = np.linspace(0, 1, model.state_quantiles.shape[1])
+    model.state_quantiles.copy_(torch.as_tensor(np.quantile(states, levels, axis=0).T))
+    model.state_mean.copy_(torch.as_tensor(states.mean(0)))
+    model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
+    rows = model.normalize_states(torch.as_tensor(windows.states, device=model.state_mean.device))
+    model.x0_low.copy_(rows.min(0).values)
+    model.x0_high.copy_(rows.max(0).values)
+    return rows
+
+
+def diffusion_loss(model: DecisionDiffuser, x0, rtg, p_uncond: float) -> torch.Tensor:
+    """Denoising loss on state sequences with classifier-free guidance, s_t inpainted as sampling
+    does (App. A)."""
+    batch = len(x0)
+    k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
+    alpha_bar = model.alpha_bar[k][:, None, None]
+    noise = torch.randn_like(x0)
+    x_k = alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise
+    x_k = model.inpaint(x_k, model.known_values(x0[:, 0]))
+    use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p)
+    output = model.unet(x_k, k, rtg[:, None], model.null_action(batch), use_rtg)
+    return ((output - model.regression_target(x0, noise)) ** 2)[:, ~model.known].mean()
+
+
+def inverse_dynamics_loss(model: DecisionDiffuser, states, actions) -> torch.Tensor:
+    """MSE of a_t = f(s_t, s_{t+1}) on the first pair of each window, the pair DD asks it about.
+
+    states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at
+    a real step, so its first pair is a transition of the data (after a terminal s_{t+1} is the
+    terminal state itself). Decision Diffuser fits every pair of the window; one pair costs about a
+    tenth of the time on a CPU (decision).
+    """
+    predicted = model.inverse_dynamics(torch.cat([states[:, 0], states[:, 1]], dim=-1))
+    return F.mse_loss(predicted, actions[:, 0])
+
+
+class Planner(nn.Module):
+    """The acting policy for `evaluate`: a fresh plan at every environment step (paper Sec. 5), its
+    time recorded. `evaluate` gives it observations in dataset units; DD normalizes them itself."""
+
+    def __init__(self, model: DecisionDiffuser, rtg: float, args: Args):
+        super().__init__()
+        self.model, self.rtg, self.args = model, rtg, args
+        self.seconds: list[float] = []  # one per action (one plan for the batch of observations)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        start, args = time.perf_counter(), self.args
+        actions = self.model.act(
+            obs, self.rtg, args.guidance, args.sampling_steps, args.temperature
+        )
+        if actions.is_cuda:
+            torch.cuda.synchronize()
+        self.seconds.append(time.perf_counter() - start)
+        return actions
+
+
+def load_policy(path: Path, device: torch.device) -> tuple[DecisionDiffuser, dict]:
+    """The EMA model and the run's settings from a policy.pt that this script wrote."""
+    policy = torch.load(path, map_location=device, weights_only=True)
+    model = DecisionDiffuser(policy["config"]).to(device)
+    model.load_state_dict(policy["model"])
+    return model.eval().requires_grad_(False), policy
+
+
+def evaluate_planner(planner: Planner, eval_env: str, episodes: int, seed: int):
+    """Returns, inference seconds per episode and per action, one episode at a time (as an agent).
+
+    Episode i is `evaluate`'s episode i (reset with seed + i); alone, each plan is one sample, as in
+    the paper's inference-time measurement, not one batched over the evaluation's episodes.
+    """
+    device, obs_dim = planner.model.alpha_bar.device, planner.model.obs_dim
+    zero, one = torch.zeros(obs_dim, device=device), torch.ones(obs_dim, device=device)
+    returns, per_episode, per_action = [], [], []
+    for episode in range(episodes):
+        planner.seconds = []
+        returns.append(evaluate(planner, eval_env, 1, seed + episode, zero, one)[0])
+        per_episode.append(sum(planner.seconds))
+        per_action += planner.seconds
+    return np.array(returns), per_episode, per_action
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -608,184 +769,6 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 # --- end copied block ---
 
 
-# ALGO LOGIC: Decision Diffuser (paper App. D, "MF algorithms") starts here; the copied blocks are infrastructure.
-
-# U-Net dim and multipliers, prediction target and state normalizer: train_dwm.py's presets, so that DD and the
-# DWM it is compared with have the same network (the paper gives DD no other).
-PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
-# The evaluation RTG by default, as the DWM scripts take it: the middle of the paper's searched range (App. D).
-DEFAULT_RTG = {
-    "hopper": (0.7, 0.8),
-    "walker2d": (0.7, 0.9),
-    "halfcheetah": (0.5, 0.7),
-}  # (others, medium-expert)
-INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT = (
-    1024,
-    0.1,
-)  # paper App. D: 3-layer MLP, 1024 ReLU units, 0.1
-
-
-class DecisionDiffuser(nn.Module):
-    """p(s_{t+1}, ..., s_{t+T-1} | s_t, g) with the DWM's U-Net over states alone, and the inverse dynamics model.
-
-    A plan x is (batch, T, obs_dim) in the model's space (states CDF-normalized to [-1, 1] or standardized, as the
-    DWM's); s_t is inpainted at every denoising step (Decision Diffuser's conditioning). The U-Net's action input
-    gets a constant zero: DD conditions on s_t and the return only. The attributes `unet`, `alpha_bar`, `inpaint`
-    and `estimate_x0` are what the DWM's sampler (`denoise`) uses, so the same code samples both models.
-    """
-
-    def __init__(self, config: dict):
-        super().__init__()
-        self.config = config
-        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
-        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
-        self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
-        self.unet = TemporalUnet(obs_dim, 1, config["dim"], tuple(config["dim_mults"]))
-        self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
-        known = torch.zeros(horizon, obs_dim, dtype=torch.bool)
-        known[0] = True  # s_t, the only given entry
-        self.register_buffer("known", known)
-        num_quantiles = config["num_quantiles"]
-        self.register_buffer("state_quantiles", torch.zeros(obs_dim, num_quantiles))
-        self.register_buffer(
-            "quantile_levels", torch.linspace(-1, 1, num_quantiles).expand(obs_dim, -1).contiguous()
-        )
-        self.register_buffer("state_mean", torch.zeros(obs_dim))
-        self.register_buffer("state_std", torch.ones(obs_dim))
-        self.register_buffer(
-            "x0_low", -torch.ones(obs_dim)
-        )  # x0 estimates are clipped to the data's range
-        self.register_buffer("x0_high", torch.ones(obs_dim))
-        hidden = INVERSE_DYNAMICS_UNITS
-        self.inverse_dynamics = nn.Sequential(  # a_t = f(s_t, s_{t+1}), both in the model's space
-            nn.Linear(2 * obs_dim, hidden), nn.ReLU(), nn.Dropout(INVERSE_DYNAMICS_DROPOUT),
-            nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(INVERSE_DYNAMICS_DROPOUT), nn.Linear(hidden, act_dim),
-        )  # fmt: skip
-
-    # the DWM's state normalizer and inpainting, on buffers of the same names
-    normalize_states = DiffusionWorldModel.normalize_states
-    inpaint = DiffusionWorldModel.inpaint
-
-    def known_values(self, normalized_states: torch.Tensor) -> torch.Tensor:
-        """(batch, T, obs_dim): s_t at step 0, zeros elsewhere (the mask `known` keeps only step 0)."""
-        values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.obs_dim)
-        values[:, 0] = normalized_states
-        return values
-
-    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        return noise if self.prediction == "epsilon" else x0
-
-    def estimate_x0(
-        self, x_k: torch.Tensor, output: torch.Tensor, alpha_bar: torch.Tensor
-    ) -> torch.Tensor:
-        """x0 from the U-Net's output, clipped to the training states' range (Decision Diffuser's clip_denoised)."""
-        x0 = (
-            (x_k - (1 - alpha_bar).sqrt() * output) / alpha_bar.sqrt()
-            if self.prediction == "epsilon"
-            else output
-        )
-        return x0.clamp(self.x0_low, self.x0_high)
-
-    def null_action(self, batch: int) -> torch.Tensor:
-        """The U-Net's action input: one constant zero per plan (DD is not conditioned on an action)."""
-        return self.alpha_bar.new_zeros(batch, 1)
-
-    def act(
-        self,
-        states: torch.Tensor,
-        rtg: float,
-        guidance: float,
-        sampling_steps: int,
-        temperature: float,
-    ):
-        """Plan s_t..s_{t+T-1} from s_t (dataset units, (batch, obs_dim)) and return a_t = f(s_t, s_hat_{t+1})."""
-        normalized = self.normalize_states(states)
-        rtg_batch = torch.full((len(states),), rtg, device=states.device)
-        plan = denoise(
-            self, self.known_values(normalized), self.null_action(len(states)), rtg_batch, guidance, sampling_steps,
-            temperature,
-        )  # fmt: skip  # (batch, T, obs_dim)
-        return self.inverse_dynamics(torch.cat([normalized, plan[:, 1]], dim=-1)).clamp(-1, 1)
-
-
-def fit_normalizers(model: DecisionDiffuser, windows: Windows) -> torch.Tensor:
-    """Quantiles and mean / std of the data's real states (not the absorbing padding), and the range of the
-    training states in the model's space; returns the whole state table in that space, (rows, obs_dim)."""
-    states = windows.states[windows.real]
-    levels = np.linspace(0, 1, model.state_quantiles.shape[1])
-    model.state_quantiles.copy_(torch.as_tensor(np.quantile(states, levels, axis=0).T))
-    model.state_mean.copy_(torch.as_tensor(states.mean(0)))
-    model.state_std.copy_(torch.as_tensor(states.std(0) + 1e-3))
-    rows = model.normalize_states(torch.as_tensor(windows.states, device=model.state_mean.device))
-    model.x0_low.copy_(rows.min(0).values)
-    model.x0_high.copy_(rows.max(0).values)
-    return rows
-
-
-def diffusion_loss(
-    model: DecisionDiffuser, x0: torch.Tensor, rtg: torch.Tensor, p_uncond: float
-) -> torch.Tensor:
-    """Denoising loss on state sequences with classifier-free guidance, s_t inpainted as sampling does (App. A)."""
-    batch = len(x0)
-    k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
-    alpha_bar = model.alpha_bar[k][:, None, None]
-    noise = torch.randn_like(x0)
-    x_k = model.inpaint(
-        alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, model.known_values(x0[:, 0])
-    )
-    use_rtg = (
-        torch.rand(batch, 1, device=x0.device) >= p_uncond
-    ).float()  # b ~ Bernoulli(p_uncond)
-    output = model.unet(x_k, k, rtg[:, None], model.null_action(batch), use_rtg)
-    return ((output - model.regression_target(x0, noise)) ** 2)[:, ~model.known].mean()
-
-
-def inverse_dynamics_loss(
-    model: DecisionDiffuser, states: torch.Tensor, actions: torch.Tensor
-) -> torch.Tensor:
-    """MSE of a_t = f(s_t, s_{t+1}) on the first pair of each window, the pair DD asks it about when acting.
-
-    states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at a real step,
-    so its first pair is a transition of the data (after a terminal s_{t+1} is the terminal state itself).
-    Decision Diffuser fits every pair of the window; one pair costs about a tenth of the time on a CPU
-    (docs/decisions.md).
-    """
-    predicted = model.inverse_dynamics(torch.cat([states[:, 0], states[:, 1]], dim=-1))
-    return F.mse_loss(predicted, actions[:, 0])
-
-
-class Planner(nn.Module):
-    """The acting policy for `evaluate`: a fresh plan at every environment step (paper Sec. 5), its time recorded.
-
-    `evaluate` gives it observations normalized by (0, 1), i.e. in dataset units; DD normalizes them itself.
-    """
-
-    def __init__(self, model: DecisionDiffuser, rtg: float, args: Args):
-        super().__init__()
-        self.model, self.rtg, self.args = model, rtg, args
-        self.seconds: list[
-            float
-        ] = []  # one entry per action (one plan for the whole batch of observations)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        start = time.perf_counter()
-        actions = self.model.act(
-            obs, self.rtg, self.args.guidance, self.args.sampling_steps, self.args.temperature
-        )
-        if actions.is_cuda:
-            torch.cuda.synchronize()
-        self.seconds.append(time.perf_counter() - start)
-        return actions
-
-
-def load_policy(path: Path, device: torch.device) -> tuple[DecisionDiffuser, dict]:
-    """The EMA model and the run's settings from a policy.pt that this script wrote."""
-    policy = torch.load(path, map_location=device, weights_only=True)
-    model = DecisionDiffuser(policy["config"]).to(device)
-    model.load_state_dict(policy["model"])
-    return model.eval().requires_grad_(False), policy
-
-
 # --- copied block: evaluation (keep identical in every script) ---
 def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
     """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
@@ -810,70 +793,39 @@ def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) 
 # --- end copied block ---
 
 
-def evaluate_planner(
-    planner: Planner, eval_env: str, episodes: int, seed: int
-) -> tuple[np.ndarray, list, list]:
-    """Returns, inference seconds per episode and per action, one episode at a time (as an agent acts).
-
-    Episode i is `evaluate`'s episode i (reset with seed + i); alone, each plan is one sample, as in the paper's
-    inference-time measurement, rather than one batched over the evaluation's episodes.
-    """
-    device = planner.model.alpha_bar.device
-    zero, one = (
-        torch.zeros(planner.model.obs_dim, device=device),
-        torch.ones(planner.model.obs_dim, device=device),
-    )
-    returns, per_episode, per_action = [], [], []
-    for episode in range(episodes):
-        planner.seconds = []
-        returns.append(evaluate(planner, eval_env, 1, seed + episode, zero, one)[0])
-        per_episode.append(sum(planner.seconds))
-        per_action += planner.seconds
-    return np.array(returns), per_episode, per_action
-
-
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args, ARG_INTERVALS)
-    resolutions = 2 ** (
-        len(PRESETS[args.preset][1]) - 1
-    )  # the U-Net halves the window this often, then doubles it
-    if args.sequence_length % resolutions:
-        sys.exit(
-            f"error: --sequence-length must be a multiple of {resolutions} for the {args.preset} U-Net"
-        )
-    if args.sampling_steps > args.diffusion_steps:
-        sys.exit(f"error: --sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
+    halvings = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often
+    multiple = args.sequence_length % halvings == 0
+    unet = f"the {args.preset} U-Net"
+    require(multiple, f"--sequence-length must be a multiple of {halvings} for {unet}")
+    steps = args.sampling_steps <= args.diffusion_steps
+    require(steps, f"--sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
     device = resolve_device(args.device)
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    rtg = (
-        args.rtg
-        if args.rtg is not None
-        else DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
-    )
+    default_rtg = DEFAULT_RTG[dataset.task][int("medium-expert" in dataset.name)]
+    rtg = args.rtg if args.rtg is not None else default_rtg
     windows = build_windows(dataset, args.sequence_length, args.gamma)
-    if len(windows.starts) == 0:
-        sys.exit(
-            f"error: {dataset.name} has no window of {args.sequence_length} steps to train on (an episode cut by a "
-            "timeout must be at least T long); lower --sequence-length"
-        )
+    require(len(windows.starts) > 0, f"{dataset.name} has no window of {args.sequence_length} "
+            "steps to train on (an episode cut by a timeout must be at least T long); lower "
+            "--sequence-length")  # fmt: skip
     dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
     config = {
         "dataset": dataset.name, "task": dataset.task, "eval_env": dataset.eval_env,
         "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
-        "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps, "dim": dim,
-        "dim_mults": list(dim_mults), "prediction": prediction, "state_normalizer": state_normalizer,
-        "num_quantiles": 1001, "gamma": args.gamma, "rtg_scale": TASKS[dataset.task]["rtg_scale"],
+        "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps,
+        "dim": dim, "dim_mults": list(dim_mults), "prediction": prediction,
+        "state_normalizer": state_normalizer, "num_quantiles": 1001, "gamma": args.gamma,
+        "rtg_scale": TASKS[dataset.task]["rtg_scale"],
     }  # fmt: skip
     model = DecisionDiffuser(config).to(device)
     state_rows = fit_normalizers(model, windows)
-    ema = (
-        copy.deepcopy(model).requires_grad_(False).eval()
-    )  # eval: no dropout in the plans of evaluations
+    ema = copy.deepcopy(model).requires_grad_(False).eval()  # eval: plans without dropout
     optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
     action_rows = torch.as_tensor(windows.actions, device=device)
     rtg_rows = torch.as_tensor(windows.rtg, device=device)
@@ -886,27 +838,24 @@ if __name__ == "__main__":
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(
-            project=args.wandb_project_name, sync_tensorboard=True, config=vars(args), name=run_name
-        )
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    writer.add_text(
-        "hyperparameters",
-        "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()),
-    )
+    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     num_parameters = sum(p.numel() for p in model.unet.parameters()) / 1e6
-    print(f"DD on {dataset.name}: {len(starts)} windows of T = {args.sequence_length}, {num_parameters:.2f}M U-Net "
-          f"parameters ({args.preset} preset), g_eval = {rtg}, device {device}")  # fmt: skip
+    print(f"DD on {dataset.name}: {len(starts)} windows of T = {args.sequence_length}, "
+          f"{num_parameters:.2f}M U-Net parameters ({args.preset} preset), g_eval = {rtg}, "
+          f"device {device}")  # fmt: skip
 
     start_time, train_time, tick, evaluations = time.time(), 0.0, time.time(), []
     loss_sums, loss_count = torch.zeros(2, device=device), 0
     for iteration in range(1, args.num_iterations + 1):
         # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
-        rows = (
-            starts[torch.randint(len(starts), (args.batch_size,), device=device)][:, None] + offsets
-        )
+        batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
+        rows = batch[:, None] + offsets
         states = state_rows[rows]  # (batch, T, obs_dim)
-        # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (classifier-free guidance)
+        # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (with CFG)
         state_loss = diffusion_loss(model, states, rtg_rows[rows[:, 0]], args.p_uncond)
         # "inverse dynamics loss on (s_t, s_{t+1}) -> a_t", trained with it in the same step
         action_loss = inverse_dynamics_loss(model, states, action_rows[rows])
@@ -925,34 +874,30 @@ if __name__ == "__main__":
         if iteration % args.log_every == 0 or iteration == args.num_iterations:
             diffusion, inverse = (loss_sums / loss_count).tolist()
             for name, number in (("diffusion", diffusion), ("inverse dynamics", inverse)):
-                if not math.isfinite(number):
-                    sys.exit(
-                        f"error: the {name} loss is {number} at iteration {iteration}; lower --learning-rate"
-                    )
+                nan = f"the {name} loss is {number} at iteration {iteration}"
+                require(math.isfinite(number), f"{nan}; lower --learning-rate")
             speed = iteration / (train_time + time.time() - tick)
             writer.add_scalar("losses/diffusion", diffusion, iteration)
             writer.add_scalar("losses/inverse_dynamics", inverse, iteration)
             writer.add_scalar("charts/iterations_per_second", speed, iteration)
-            score = (
-                f" | last normalized score {evaluations[-1]['normalized_mean']:.1f}"
-                if evaluations
-                else ""
-            )
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | diffusion {diffusion:.4f} "
-                  f"| inverse dynamics {inverse:.4f}{score} | eta {(args.num_iterations - iteration) / speed / 60:.0f} min")  # fmt: skip
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | diffusion "
+                  f"{diffusion:.4f} | inverse dynamics {inverse:.4f}{score} | eta {eta:.0f} "
+                  "min")  # fmt: skip
             loss_sums.zero_()
             loss_count = 0
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            # ALGO LOGIC: act by replanning at every step: a_t = f(s_t, s_hat_{t+1}) of a fresh plan from s_t
-            returns, per_episode, per_action = evaluate_planner(
-                planner, dataset.eval_env, args.eval_episodes, args.seed
-            )
+            # ALGO LOGIC: act by replanning at every step, a_t = f(s_t, s_hat_{t+1}) of a fresh plan
+            evaluation = evaluate_planner(planner, dataset.eval_env, args.eval_episodes, args.seed)
+            returns, per_episode, per_action = evaluation
             scores = np.array([normalized_score(dataset.task, r) for r in returns])
             evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                "normalized_mean": float(scores.mean()), "normalized_std": float(scores.std()),
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
                 "inference_s_per_episode_mean": float(np.mean(per_episode)),
                 "inference_s_per_episode_std": float(np.std(per_episode)),
                 "inference_s_per_action_mean": float(np.mean(per_action)),
@@ -961,10 +906,11 @@ if __name__ == "__main__":
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             writer.add_scalar("charts/inference_s_per_action", np.mean(per_action), iteration)
-            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, normalized score "
-                  f"{scores.mean():.1f} (D4RL 0-100); inference {np.mean(per_episode):.2f} s per episode, "
-                  f"{1000 * np.mean(per_action):.1f} ms per action")  # fmt: skip
-            # the model and results.json after every evaluation, so that an interrupted run keeps them
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100); inference "
+                  f"{np.mean(per_episode):.2f} s per episode, {1000 * np.mean(per_action):.1f} ms "
+                  "per action")  # fmt: skip
+            # The model and results.json after every evaluation: an interrupted run keeps them.
             policy = {
                 "config": config,
                 "model": ema.state_dict(),
@@ -972,27 +918,16 @@ if __name__ == "__main__":
                 "iteration": iteration,
             }
             save_atomically(policy, run_dir / "policy.pt")
+            inference = {k: v for k, v in evaluations[-1].items() if k.startswith("inference_")}
             results = {
-                "algorithm": "DD",
-                "dataset": dataset.name,
-                "eval_env": dataset.eval_env,
-                "config": vars(args) | {"rtg": rtg},
-                "iterations_done": iteration,
-                "evaluations": evaluations,
-                "final_normalized_mean": evaluations[-1]["normalized_mean"],
-                "best_normalized_mean": max(e["normalized_mean"] for e in evaluations),
+                "algorithm": "DD", "dataset": dataset.name, "config": vars(args) | {"rtg": rtg},
+                "iterations_done": iteration, "evaluations": evaluations,
                 "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time,
-                **{
-                    key: value
-                    for key, value in evaluations[-1].items()
-                    if key.startswith("inference_")
-                },
-            }
+                "wall_time_s": time.time() - start_time, **inference,
+            }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             tick = time.time()
 
     writer.close()
-    print(
-        f"final normalized score {results['final_normalized_mean']:.1f}; wrote {run_dir / 'results.json'}"
-    )
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
