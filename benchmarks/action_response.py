@@ -56,7 +56,9 @@ class Args:
     """where the table is written as JSON"""
 
 
-def simulate_step(env, qpos: np.ndarray, qvel: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def simulate_step(
+    env, qpos: np.ndarray, qvel: np.ndarray, actions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Next observation and reward of one step from each recorded simulator state."""
     next_obs, rewards = [], []
     for position, velocity, action in zip(qpos, qvel, actions):
@@ -67,7 +69,9 @@ def simulate_step(env, qpos: np.ndarray, qvel: np.ndarray, actions: np.ndarray) 
     return np.array(next_obs, np.float32), np.array(rewards, np.float32)
 
 
-def mean_next_step(model, states: np.ndarray, actions: np.ndarray, rtg: float, futures: int, seed: int):
+def mean_next_step(
+    model, states: np.ndarray, actions: np.ndarray, rtg: float, futures: int, seed: int
+):
     """Mean s_hat_{t+1} and r_hat_t over M futures per pair; the same seed for any action (common noise)."""
     torch.manual_seed(seed)
     sampled = train_dwm.sample_futures(
@@ -90,18 +94,24 @@ if __name__ == "__main__":
     dataset = train_dwm.load_dataset("x", args.dataset_path, "unused", args.eval_env)
     with h5py.File(args.dataset_path, "r") as file:
         if "infos/qpos" not in file or "infos/qvel" not in file:
-            sys.exit(f"error: {args.dataset_path} has no infos/qpos and infos/qvel; the benchmark replays them")
+            sys.exit(
+                f"error: {args.dataset_path} has no infos/qpos and infos/qvel; the benchmark replays them"
+            )
         qpos, qvel = file["infos/qpos"][:], file["infos/qvel"][:]
     rng = np.random.default_rng(args.seed)
     pairs = rng.choice(len(dataset.rewards), args.pairs, replace=False)
     actions = dataset.actions[pairs]
-    perturbed = np.clip(actions + rng.normal(0, args.action_noise, actions.shape), -1, 1).astype(np.float32)
+    perturbed = np.clip(actions + rng.normal(0, args.action_noise, actions.shape), -1, 1).astype(
+        np.float32
+    )
 
     env = gym.make(args.eval_env).unwrapped
     env.reset(seed=args.seed)
     true_next, true_rewards = simulate_step(env, qpos[pairs], qvel[pairs], actions)
     perturbed_next, perturbed_rewards = simulate_step(env, qpos[pairs], qvel[pairs], perturbed)
-    std = dataset.observations.std(0) + 1e-3  # the RL scripts' normalization (the mean cancels in changes)
+    std = (
+        dataset.observations.std(0) + 1e-3
+    )  # the RL scripts' normalization (the mean cancels in changes)
     replay_error = float(np.abs((true_next - dataset.next_observations[pairs]) / std).max())
     if replay_error > 1e-2:
         sys.exit(f"error: replaying infos/qpos and infos/qvel in {args.eval_env} misses the file's next observations "
@@ -112,11 +122,15 @@ if __name__ == "__main__":
     for checkpoint in args.checkpoints:
         model = train_dwm.load_dwm_checkpoint(Path(checkpoint), dataset, torch.device("cpu"))
         states = dataset.observations[pairs]
-        model_next, model_rewards = mean_next_step(model, states, actions, args.rtg, args.futures, args.seed)
+        model_next, model_rewards = mean_next_step(
+            model, states, actions, args.rtg, args.futures, args.seed
+        )
         model_perturbed_next, model_perturbed_rewards = mean_next_step(
             model, states, perturbed, args.rtg, args.futures, args.seed
         )
-        state_slope, state_correlation = slope_and_correlation(true_change, (model_perturbed_next - model_next) / std)
+        state_slope, state_correlation = slope_and_correlation(
+            true_change, (model_perturbed_next - model_next) / std
+        )
         reward_slope, reward_correlation = slope_and_correlation(
             perturbed_rewards - true_rewards, model_perturbed_rewards - model_rewards
         )
@@ -132,7 +146,12 @@ if __name__ == "__main__":
               f"{state_correlation:.2f} | r_t slope {reward_slope:.2f}, correlation {reward_correlation:.2f} | "
               f"s_t+1 error {row['next_state_rms_error']:.3f} std", flush=True)  # fmt: skip
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs"
-    report = {"command": " ".join(sys.argv), "machine": machine, "replay_error_std": replay_error, "rows": rows}
+    report = {
+        "command": " ".join(sys.argv),
+        "machine": machine,
+        "replay_error_std": replay_error,
+        "rows": rows,
+    }
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output).write_text(json.dumps(report, indent=2))
     print(f"wrote {args.output}")

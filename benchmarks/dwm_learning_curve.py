@@ -56,25 +56,38 @@ def run(command: list[str], log: Path) -> None:
     with log.open("a") as out:
         out.write(" ".join(command) + "\n")
         out.flush()
-        result = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, check=False)
+        result = subprocess.run(
+            command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, check=False
+        )
     if result.returncode != 0:
         sys.exit(f"error: {' '.join(command)} failed; see {log}")
 
 
 def learning_curve(name: str, args: Args) -> list[dict]:
     """Train one variant up to each checkpoint in turn and measure its prediction error there."""
-    folder = Path(args.output_dir) / name.replace(" ", "").replace(",", "_").replace("(", "").replace(")", "")
+    folder = Path(args.output_dir) / name.replace(" ", "").replace(",", "_").replace(
+        "(", ""
+    ).replace(")", "")
     folder.mkdir(parents=True, exist_ok=True)
     common = [sys.executable, str(ROOT / "train_dwm.py"), "--dataset-path", args.dataset_path]
     common += ["--eval-env", args.eval_env, "--output-dir", str(folder)]
     points, train_s = [], 0.0
     for i, iterations in enumerate(args.checkpoints):
-        training = ["--preset", "small", *VARIANTS[name], "--holdout-fraction", str(args.holdout_fraction)]
+        training = [
+            "--preset",
+            "small",
+            *VARIANTS[name],
+            "--holdout-fraction",
+            str(args.holdout_fraction),
+        ]
         training += ["--num-iterations", str(iterations), "--checkpoint-every", str(iterations)]
         start = time.time()
         run(common + training + (["--resume"] if i else []), folder / "log.txt")
         train_s += time.time() - start
-        run(common + ["--prediction-error", "--prediction-windows", str(args.prediction_windows)], folder / "log.txt")
+        run(
+            common + ["--prediction-error", "--prediction-windows", str(args.prediction_windows)],
+            folder / "log.txt",
+        )
         (report_path,) = (folder / "dwm").glob("*.prediction_error.json")
         report = json.loads(report_path.read_text())
         points.append({
@@ -97,7 +110,9 @@ def plot(curves: dict[str, list[dict]], path: Path) -> None:
     figure, axes = plt.subplots(1, 2, figsize=(10, 4))
     for name, points in curves.items():
         iterations = [p["iterations"] for p in points]
-        axes[0].plot(iterations, [p["observation_mse_steps_2_8"] for p in points], marker="o", label=name)
+        axes[0].plot(
+            iterations, [p["observation_mse_steps_2_8"] for p in points], marker="o", label=name
+        )
         axes[1].plot(iterations, [p["reward_mse"] for p in points], marker="o", label=name)
     for axis, title in zip(axes, ("observation MSE, steps 2-8", "reward MSE, steps 1-8")):
         axis.set(xlabel="DWM training iterations", yscale="log", title=title)
@@ -112,21 +127,36 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
-        sys.exit(f"error: unknown variant {unknown[0]!r}; choose from {', '.join(map(repr, VARIANTS))}")
-    os.environ["OMP_NUM_THREADS"] = "1"  # the children inherit it: --jobs runs side by side without contention
+        sys.exit(
+            f"error: unknown variant {unknown[0]!r}; choose from {', '.join(map(repr, VARIANTS))}"
+        )
+    os.environ["OMP_NUM_THREADS"] = (
+        "1"  # the children inherit it: --jobs runs side by side without contention
+    )
     with ThreadPoolExecutor(args.jobs) as pool:
-        curves = dict(zip(args.variants, pool.map(lambda name: learning_curve(name, args), args.variants)))
+        curves = dict(
+            zip(args.variants, pool.map(lambda name: learning_curve(name, args), args.variants))
+        )
 
     output = Path(args.output_dir)
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs, {args.jobs} runs side by side, one torch thread each"
-    report = {"dataset": args.dataset_path, "machine": machine, "command": " ".join(sys.argv), "curves": curves}
+    report = {
+        "dataset": args.dataset_path,
+        "machine": machine,
+        "command": " ".join(sys.argv),
+        "curves": curves,
+    }
     (output / "learning_curve.json").write_text(json.dumps(report, indent=2))
     plot(curves, output / "learning_curve.png")
-    print(f"\nheld-out prediction error ({args.prediction_windows} windows, dataset units), {machine}")
+    print(
+        f"\nheld-out prediction error ({args.prediction_windows} windows, dataset units), {machine}"
+    )
     print(f"{'variant':<22}" + "".join(f"{f'obs / reward @ {i}':>26}" for i in args.checkpoints))
     for name, points in curves.items():
         print(
             f"{name:<22}"
-            + "".join(f"{p['observation_mse_steps_2_8']:>14.3f} / {p['reward_mse']:<9.4f}" for p in points)
+            + "".join(
+                f"{p['observation_mse_steps_2_8']:>14.3f} / {p['reward_mse']:<9.4f}" for p in points
+            )
         )
     print(f"wrote {output / 'learning_curve.json'} and {output / 'learning_curve.png'}")

@@ -58,7 +58,9 @@ class Kind:
 
     def hours(self) -> float:
         """One task's hours."""
-        return (self.iterations / self.speed + self.fixed_s + self.evaluations * self.evaluation_s) / 3600
+        return (
+            self.iterations / self.speed + self.fixed_s + self.evaluations * self.evaluation_s
+        ) / 3600
 
 
 def probe(command: list[str], log: Path) -> str:
@@ -67,7 +69,9 @@ def probe(command: list[str], log: Path) -> str:
     result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, check=False)
     log.write_text(result.stdout + result.stderr)
     if result.returncode != 0:
-        sys.exit(f"error: probe failed: {' '.join(command)}\n{result.stderr.strip().splitlines()[-1]}")
+        sys.exit(
+            f"error: probe failed: {' '.join(command)}\n{result.stderr.strip().splitlines()[-1]}"
+        )
     return result.stdout
 
 
@@ -87,7 +91,15 @@ def rl_kind(name: str, count: int, iterations: int, folder: Path, eval_every: in
     cache_s = results.get("cache_build_s", 0.0)
     evaluation_s = max(results["wall_time_s"] - train_s - cache_s, 0.0)
     evaluations = -(-iterations // eval_every)
-    return Kind(name, count, iterations, results["iterations_per_second"], cache_s, evaluations, evaluation_s)
+    return Kind(
+        name,
+        count,
+        iterations,
+        results["iterations_per_second"],
+        cache_s,
+        evaluations,
+        evaluation_s,
+    )
 
 
 def grid_cost(grid: Grid, args: Args) -> list[Kind]:
@@ -95,66 +107,193 @@ def grid_cost(grid: Grid, args: Args) -> list[Kind]:
     data = [*dataset_flags(args.dataset), "--device", args.device]
     datasets, seeds = len(grid.datasets), len(grid.seeds)
     eval_every = flag_value(grid.rl_flags, "--eval-every", 5_000)
-    rl_flags = [*grid.rl_flags, "--num-iterations", str(args.rl_iterations), "--eval-every", str(args.rl_iterations)]
+    rl_flags = [
+        *grid.rl_flags,
+        "--num-iterations",
+        str(args.rl_iterations),
+        "--eval-every",
+        str(args.rl_iterations),
+    ]
     kinds = []
 
     dwm = out / "dwm.pt"
     dwm_flags = list(grid.dwm_flags)
     dwm_flags[dwm_flags.index("--num-iterations") + 1] = str(args.model_iterations)
-    command = [python, str(ROOT / "train_dwm.py"), *data, *dwm_flags, "--sequence-length", str(grid.sequence_length)]
-    command += ["--checkpoint", str(dwm), "--output-dir", str(out), "--log-every", str(args.model_iterations)]
+    command = [
+        python,
+        str(ROOT / "train_dwm.py"),
+        *data,
+        *dwm_flags,
+        "--sequence-length",
+        str(grid.sequence_length),
+    ]
+    command += [
+        "--checkpoint",
+        str(dwm),
+        "--output-dir",
+        str(out),
+        "--log-every",
+        str(args.model_iterations),
+    ]
     speed = model_speed(probe(command, out / "dwm.log"))
     kinds.append(Kind("DWM", datasets, flag_value(grid.dwm_flags, "--num-iterations", 0), speed))
     for algorithm in grid.dwm_algorithms:
         folder = out / f"DWM-{algorithm}"
-        command = [python, str(ROOT / f"dwm_{algorithm}.py"), *data, "--checkpoint", str(dwm), *rl_flags]
-        command += ["--horizon", str(max(grid.dwm_horizons)), "--futures-per-pair", str(grid.futures_per_pair)]
+        command = [
+            python,
+            str(ROOT / f"dwm_{algorithm}.py"),
+            *data,
+            "--checkpoint",
+            str(dwm),
+            *rl_flags,
+        ]
+        command += [
+            "--horizon",
+            str(max(grid.dwm_horizons)),
+            "--futures-per-pair",
+            str(grid.futures_per_pair),
+        ]
         probe([*command, "--output-dir", str(folder)], folder / "log.txt")
-        count = sum(len(grid.rtgs.get(d, (None,))) for d in grid.datasets) * len(grid.dwm_horizons) * seeds
-        kinds.append(rl_kind(f"DWM-{algorithm.upper()}", count, grid.dwm_rl_iterations, folder, eval_every))
+        count = (
+            sum(len(grid.rtgs.get(d, (None,))) for d in grid.datasets)
+            * len(grid.dwm_horizons)
+            * seeds
+        )
+        kinds.append(
+            rl_kind(f"DWM-{algorithm.upper()}", count, grid.dwm_rl_iterations, folder, eval_every)
+        )
 
     if grid.onestep_algorithms:
         onestep = out / "onestep.pt"
-        command = [python, str(ROOT / "onestep_mve.py"), *data, "--model-only", "--model-checkpoint", str(onestep)]
-        command += ["--model-iterations", str(args.model_iterations), "--log-every", str(args.model_iterations)]
+        command = [
+            python,
+            str(ROOT / "onestep_mve.py"),
+            *data,
+            "--model-only",
+            "--model-checkpoint",
+            str(onestep),
+        ]
+        command += [
+            "--model-iterations",
+            str(args.model_iterations),
+            "--log-every",
+            str(args.model_iterations),
+        ]
         speed = model_speed(probe(command, out / "onestep.log"))
         kinds.append(Kind("one-step model", datasets, grid.onestep_model_iterations, speed))
     for algorithm in grid.onestep_algorithms:
         folder = out / f"OneStep-{algorithm}"
-        command = [python, str(ROOT / "onestep_mve.py"), *data, "--algo", algorithm, "--model-checkpoint", str(onestep)]
-        command += ["--horizon", str(max(grid.onestep_horizons)), *rl_flags, "--output-dir", str(folder)]
+        command = [
+            python,
+            str(ROOT / "onestep_mve.py"),
+            *data,
+            "--algo",
+            algorithm,
+            "--model-checkpoint",
+            str(onestep),
+        ]
+        command += [
+            "--horizon",
+            str(max(grid.onestep_horizons)),
+            *rl_flags,
+            "--output-dir",
+            str(folder),
+        ]
         probe(command, folder / "log.txt")
         count = datasets * len(grid.onestep_horizons) * seeds
-        kinds.append(rl_kind(f"OneStep-{algorithm.upper()}", count, grid.onestep_rl_iterations, folder, eval_every))
+        kinds.append(
+            rl_kind(
+                f"OneStep-{algorithm.upper()}",
+                count,
+                grid.onestep_rl_iterations,
+                folder,
+                eval_every,
+            )
+        )
 
     if grid.transformer_algorithms:
         transformer = out / "transformer.pt"
-        command = [python, str(ROOT / "transformer_mve.py"), *data, "--model-only", *grid.transformer_flags]
-        command += ["--sequence-length", str(grid.sequence_length), "--model-checkpoint", str(transformer)]
-        command += ["--model-iterations", str(args.model_iterations), "--log-every", str(args.model_iterations)]
+        command = [
+            python,
+            str(ROOT / "transformer_mve.py"),
+            *data,
+            "--model-only",
+            *grid.transformer_flags,
+        ]
+        command += [
+            "--sequence-length",
+            str(grid.sequence_length),
+            "--model-checkpoint",
+            str(transformer),
+        ]
+        command += [
+            "--model-iterations",
+            str(args.model_iterations),
+            "--log-every",
+            str(args.model_iterations),
+        ]
         iterations = flag_value(grid.transformer_flags, "--model-iterations", 100_000)
-        kinds.append(Kind("Transformer", datasets, iterations, model_speed(probe(command, out / "transformer.log"))))
+        kinds.append(
+            Kind(
+                "Transformer",
+                datasets,
+                iterations,
+                model_speed(probe(command, out / "transformer.log")),
+            )
+        )
     for algorithm in grid.transformer_algorithms:
         folder = out / f"T-{algorithm}"
         command = [python, str(ROOT / "transformer_mve.py"), *data, "--algo", algorithm]
-        command += ["--model-checkpoint", str(transformer), "--horizon", str(max(grid.transformer_horizons))]
-        command += ["--futures-per-pair", str(grid.futures_per_pair), *rl_flags, "--output-dir", str(folder)]
+        command += [
+            "--model-checkpoint",
+            str(transformer),
+            "--horizon",
+            str(max(grid.transformer_horizons)),
+        ]
+        command += [
+            "--futures-per-pair",
+            str(grid.futures_per_pair),
+            *rl_flags,
+            "--output-dir",
+            str(folder),
+        ]
         probe(command, folder / "log.txt")
         count = datasets * len(grid.transformer_horizons) * seeds
-        kinds.append(rl_kind(f"T-{algorithm.upper()}", count, grid.transformer_rl_iterations, folder, eval_every))
+        kinds.append(
+            rl_kind(
+                f"T-{algorithm.upper()}", count, grid.transformer_rl_iterations, folder, eval_every
+            )
+        )
 
     if grid.decision_diffuser:
         folder = out / "DD"
-        command = [python, str(ROOT / "decision_diffuser.py"), *data, *grid.decision_diffuser_flags, *rl_flags]
+        command = [
+            python,
+            str(ROOT / "decision_diffuser.py"),
+            *data,
+            *grid.decision_diffuser_flags,
+            *rl_flags,
+        ]
         probe([*command, "--output-dir", str(folder)], folder / "log.txt")
         count = sum(len(grid.rtgs.get(d, (None,))) for d in grid.datasets) * seeds
         iterations = flag_value(grid.decision_diffuser_flags, "--num-iterations", 2_000_000)
         kinds.append(rl_kind("DD", count, iterations, folder, eval_every))
     for algorithm in grid.model_free:
         folder = out / f"model-free-{algorithm}"
-        command = [python, str(ROOT / f"dwm_{algorithm}.py"), *data, "--world-model", "none", *rl_flags]
+        command = [
+            python,
+            str(ROOT / f"dwm_{algorithm}.py"),
+            *data,
+            "--world-model",
+            "none",
+            *rl_flags,
+        ]
         probe([*command, "--output-dir", str(folder)], folder / "log.txt")
-        kinds.append(rl_kind(algorithm.upper(), datasets * seeds, grid.model_free_iterations, folder, eval_every))
+        kinds.append(
+            rl_kind(
+                algorithm.upper(), datasets * seeds, grid.model_free_iterations, folder, eval_every
+            )
+        )
     return kinds
 
 
@@ -165,12 +304,18 @@ if __name__ == "__main__":
     start = time.time()
     kinds = grid_cost(GRIDS[args.grid], args)
     total = sum(kind.count * kind.hours() for kind in kinds)
-    print(f"\ngrid {args.grid} on {args.device} ({platform.machine()}, {platform.node()}), probes on {args.dataset}")
-    print(f"{'task':<16} {'count':>6} {'iterations':>11} {'it/s':>9} {'hours each':>11} {'hours':>10}")
+    print(
+        f"\ngrid {args.grid} on {args.device} ({platform.machine()}, {platform.node()}), probes on {args.dataset}"
+    )
+    print(
+        f"{'task':<16} {'count':>6} {'iterations':>11} {'it/s':>9} {'hours each':>11} {'hours':>10}"
+    )
     for kind in kinds:
         print(f"{kind.name:<16} {kind.count:>6} {kind.iterations:>11} {kind.speed:>9.2f} {kind.hours():>11.3g} "
               f"{kind.count * kind.hours():>10.3g}")  # fmt: skip
-    print(f"{'total':<16} {sum(k.count for k in kinds):>6} {'':>11} {'':>9} {'':>11} {total:>10.3g}")
+    print(
+        f"{'total':<16} {sum(k.count for k in kinds):>6} {'':>11} {'':>9} {'':>11} {total:>10.3g}"
+    )
     report = {
         "grid": args.grid, "device": args.device, "machine": platform.machine(), "dataset": args.dataset,
         "kinds": [vars(kind) | {"hours_each": kind.hours()} for kind in kinds], "total_hours": total,

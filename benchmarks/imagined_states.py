@@ -48,7 +48,9 @@ class Args:
     """where the table is written as JSON"""
 
 
-def nearest_distance(states: torch.Tensor, episodes: np.ndarray, data: torch.Tensor, data_episodes: np.ndarray):
+def nearest_distance(
+    states: torch.Tensor, episodes: np.ndarray, data: torch.Tensor, data_episodes: np.ndarray
+):
     """Distance of each state to the nearest dataset state that belongs to another episode."""
     distances = torch.cdist(states, data)  # (pairs, N)
     distances[torch.as_tensor(episodes[:, None] == data_episodes[None])] = float("inf")
@@ -60,7 +62,9 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     dataset = train_dwm.load_dataset("x", args.dataset_path, "unused", args.eval_env)
     n = len(dataset.rewards)
-    episode_of = np.repeat(np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0))
+    episode_of = np.repeat(
+        np.arange(len(dataset.episode_ends)), np.diff(dataset.episode_ends, prepend=0)
+    )
     end_of = dataset.episode_ends[episode_of]  # one past the last step of each step's episode
     observations = torch.as_tensor(dataset.observations)
     mean, std = observations.mean(0), observations.std(0) + 1e-3  # the RL scripts' normalization
@@ -72,15 +76,26 @@ if __name__ == "__main__":
         model = train_dwm.load_dwm_checkpoint(Path(checkpoint), dataset, torch.device("cpu"))
         for rtg in args.rtgs:
             futures = train_dwm.sample_futures(
-                model, observations[pairs], torch.as_tensor(dataset.actions[pairs]), torch.full((len(pairs),), rtg), 1.2
+                model,
+                observations[pairs],
+                torch.as_tensor(dataset.actions[pairs]),
+                torch.full((len(pairs),), rtg),
+                1.2,
             )
             for horizon in args.horizons:
                 imagined = (futures.states[:, horizon] - mean) / std
-                lasts = pairs + horizon < end_of[pairs]  # the episode still runs at t+H: s_{t+H} is in the data
+                lasts = (
+                    pairs + horizon < end_of[pairs]
+                )  # the episode still runs at t+H: s_{t+H} is in the data
                 true_next = normalized[pairs[lasts] + horizon]
                 # a true terminal within t .. t+H-1 (the last step of an episode flagged terminal)
-                ends_within = (end_of[pairs] - pairs <= horizon) & dataset.terminals[end_of[pairs] - 1]
-                true_rewards = [dataset.rewards[p : min(p + horizon, e)].mean() for p, e in zip(pairs, end_of[pairs])]
+                ends_within = (end_of[pairs] - pairs <= horizon) & dataset.terminals[
+                    end_of[pairs] - 1
+                ]
+                true_rewards = [
+                    dataset.rewards[p : min(p + horizon, e)].mean()
+                    for p, e in zip(pairs, end_of[pairs])
+                ]
                 row = {
                     "checkpoint": checkpoint, "iterations": torch.load(checkpoint, weights_only=True)["iteration"],
                     "prediction": model.prediction, "rtg": rtg, "horizon": horizon,

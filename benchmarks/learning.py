@@ -65,27 +65,58 @@ def completed_run(folder: Path) -> Path | None:
     one written before `iterations_done` existed was written at the end)."""
     for path in sorted(folder.glob("*/results.json")):
         results = json.loads(path.read_text())
-        if results.get("iterations_done", results["config"]["num_iterations"]) == results["config"]["num_iterations"]:
+        if (
+            results.get("iterations_done", results["config"]["num_iterations"])
+            == results["config"]["num_iterations"]
+        ):
             return path
     return None
 
 
-def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, world_model: str, seed: int, args: Args):
+def run(
+    name: str,
+    path: str,
+    eval_env: str,
+    checkpoint: str,
+    algorithm: str,
+    world_model: str,
+    seed: int,
+    args: Args,
+):
     folder = Path(args.output_dir) / name / f"{algorithm}-{world_model}-{seed}"
     done = completed_run(folder)
     if not done:
-        command = [sys.executable, str(ROOT / ALGORITHMS[algorithm]), "--dataset-path", path, "--eval-env", eval_env]
+        command = [
+            sys.executable,
+            str(ROOT / ALGORITHMS[algorithm]),
+            "--dataset-path",
+            path,
+            "--eval-env",
+            eval_env,
+        ]
         command += ["--world-model", world_model, "--seed", str(seed), "--output-dir", str(folder)]
-        command += ["--num-iterations", str(args.num_iterations), "--eval-every", str(args.eval_every)]
+        command += [
+            "--num-iterations",
+            str(args.num_iterations),
+            "--eval-every",
+            str(args.eval_every),
+        ]
         command += ["--eval-episodes", str(args.eval_episodes), "--target-bound", args.target_bound]
         if world_model == "dwm":
-            command += ["--checkpoint", checkpoint, "--futures-per-pair", str(args.futures_per_pair)]
+            command += [
+                "--checkpoint",
+                checkpoint,
+                "--futures-per-pair",
+                str(args.futures_per_pair),
+            ]
             command += ["--horizon", str(args.horizon), *args.dwm_flags.split()]
         folder.mkdir(parents=True, exist_ok=True)
         with (folder / "log.txt").open("w") as log:
             log.write(" ".join(command) + "\n")
             log.flush()
-            result = subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, check=False)
+            result = subprocess.run(
+                command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT, check=False
+            )
         done = completed_run(folder)
         if result.returncode != 0 or not done:
             print(f"FAILED {folder}: see {folder / 'log.txt'}", flush=True)
@@ -94,7 +125,10 @@ def run(name: str, path: str, eval_env: str, checkpoint: str, algorithm: str, wo
     events = EventAccumulator(str(done.parent), size_guidance={"scalars": 0}).Reload()
     last = {tag: events.Scalars(tag)[-1].value for tag in events.Tags()["scalars"]}
     scores = [e["normalized_mean"] for e in results["evaluations"]]
-    window = {f"window_{tag}": [event.value for event in events.Scalars(f"values/{tag}")] for tag in WINDOW_TAGS}
+    window = {
+        f"window_{tag}": [event.value for event in events.Scalars(f"values/{tag}")]
+        for tag in WINDOW_TAGS
+    }
     row = {
         "dataset": name, "algorithm": results["algorithm"], "seed": seed, "final": scores[-1],
         "last_three": float(np.mean(scores[-3:])), "evaluations": scores,
@@ -129,7 +163,12 @@ if __name__ == "__main__":
     with ThreadPoolExecutor(args.jobs) as pool:
         rows = [row for row in pool.map(lambda job: run(*job, args), grid) if row]
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs, {args.jobs} runs side by side, one torch thread each"
-    report = {"command": " ".join(sys.argv), "machine": machine, "wall_time_s": time.time() - start, "runs": rows}
+    report = {
+        "command": " ".join(sys.argv),
+        "machine": machine,
+        "wall_time_s": time.time() - start,
+        "runs": rows,
+    }
     output = Path(args.output_dir) / "learning.json"
     output.write_text(json.dumps(report, indent=2))
 

@@ -68,7 +68,13 @@ class Args:
 
 
 # The least value of every numeric flag, checked before any work (`check_args`).
-LOWER_BOUNDS = {"prediction_windows": 1, "sampling_steps": 1, "guidance": 0, "temperature": 0, "seed": 0}
+LOWER_BOUNDS = {
+    "prediction_windows": 1,
+    "sampling_steps": 1,
+    "guidance": 0,
+    "temperature": 0,
+    "seed": 0,
+}
 
 
 def check_args(args: Args) -> None:
@@ -78,22 +84,35 @@ def check_args(args: Args) -> None:
         if not (math.isfinite(value) and value >= low):
             sys.exit(f"error: --{name.replace('_', '-')} must be in [{low}, inf), got {value}")
     if args.onestep_checkpoint is None and args.transformer_checkpoint is None:
-        sys.exit("error: name a model to compare with the DWM: --onestep-checkpoint, --transformer-checkpoint or both")
+        sys.exit(
+            "error: name a model to compare with the DWM: --onestep-checkpoint, --transformer-checkpoint or both"
+        )
     for flag in ("dwm_checkpoint", "onestep_checkpoint", "transformer_checkpoint"):
         path = getattr(args, flag)
         if path is not None and not Path(path).is_file():
-            sys.exit(f"error: --{flag.replace('_', '-')} {path} is not a file; name the checkpoint the script wrote")
+            sys.exit(
+                f"error: --{flag.replace('_', '-')} {path} is not a file; name the checkpoint the script wrote"
+            )
 
 
-def choose_windows(windows: train_dwm.Windows, heldout_episodes: list[int], count: int, seed: int) -> np.ndarray:
+def choose_windows(
+    windows: train_dwm.Windows, heldout_episodes: list[int], count: int, seed: int
+) -> np.ndarray:
     """`count` windows lying inside held-out episodes, drawn as `train_dwm.py --prediction-error` draws them."""
     heldout = np.flatnonzero(np.isin(windows.episodes, heldout_episodes) & windows.inside)
     if len(heldout) == 0:
-        sys.exit("error: no window lies wholly inside a held-out episode; train with a larger --holdout-fraction")
+        sys.exit(
+            "error: no window lies wholly inside a held-out episode; train with a larger --holdout-fraction"
+        )
     return np.random.default_rng(seed).choice(heldout, min(count, len(heldout)), replace=False)
 
 
-def mse_curves(states: torch.Tensor, rewards: torch.Tensor, true_states: torch.Tensor, true_rewards: torch.Tensor):
+def mse_curves(
+    states: torch.Tensor,
+    rewards: torch.Tensor,
+    true_states: torch.Tensor,
+    true_rewards: torch.Tensor,
+):
     """Per-step mean and std over windows of the observation and reward MSE; states (windows, T, obs_dim)."""
     observation_mse = ((states - true_states) ** 2).mean(-1)  # (windows, T)
     reward_mse = (rewards - true_rewards) ** 2
@@ -107,7 +126,9 @@ def onestep_against_dwm(dynamics, dwm, windows: train_dwm.Windows, args: Args) -
     """Both models on the same windows: the DWM samples the window in one call from s_t, the true a_t and the
     window's RTG; the one-step model steps from its own predictions with the data's true actions. Step 1 is s_t
     (error 0) and r_t."""
-    chosen = choose_windows(windows, dwm.config["heldout_episodes"], args.prediction_windows, args.seed)
+    chosen = choose_windows(
+        windows, dwm.config["heldout_episodes"], args.prediction_windows, args.seed
+    )
     rows = windows.starts[chosen][:, None] + np.arange(dwm.horizon)  # (windows, T)
     device = dwm.alpha_bar.device
     true_states = torch.as_tensor(windows.states[rows], device=device)
@@ -122,23 +143,33 @@ def onestep_against_dwm(dynamics, dwm, windows: train_dwm.Windows, args: Args) -
         states, rewards, _ = dynamics.sample(states, true_actions[:, h])
         predicted_rewards.append(rewards)
         predicted_states.append(states)
-    one_step_states = torch.stack(predicted_states[:-1], 1)  # (windows, T, obs_dim): s_t, s_hat_{t+1}, ...
+    one_step_states = torch.stack(
+        predicted_states[:-1], 1
+    )  # (windows, T, obs_dim): s_t, s_hat_{t+1}, ...
     report = {"dataset": dwm.config["dataset"], "windows": len(chosen), "units": "dataset units"}
     report["window_starts"] = windows.starts[chosen].tolist()
     report["steps"] = list(range(1, dwm.horizon + 1))
-    report["one_step"] = mse_curves(one_step_states, torch.stack(predicted_rewards, 1), true_states, true_rewards)
+    report["one_step"] = mse_curves(
+        one_step_states, torch.stack(predicted_rewards, 1), true_states, true_rewards
+    )
     report["dwm"] = mse_curves(futures.states, futures.rewards, true_states, true_rewards)
     return report
 
 
 def transformer_rollouts(model, windows: train_dwm.Windows, args: Args) -> dict:
     """The Transformer rolled out T steps from each window's s_t, true a_t and RTG. Step 1 is s_t (error 0)."""
-    chosen = choose_windows(windows, model.config["heldout_episodes"], args.prediction_windows, args.seed)
-    truth = transformer_mve.window_batch(windows, windows.starts[chosen], model.horizon, model.state_mean.device)
+    chosen = choose_windows(
+        windows, model.config["heldout_episodes"], args.prediction_windows, args.seed
+    )
+    truth = transformer_mve.window_batch(
+        windows, windows.starts[chosen], model.horizon, model.state_mean.device
+    )
     futures = transformer_mve.sample_futures(
         model, truth["states"][:, 0], truth["actions"][:, 0], truth["rtg"][:, 0], model.horizon
     )
-    states = futures.states[:, : model.horizon]  # s_t, s_hat_{t+1}, ..., s_hat_{t+T-1}: the last lies past the window
+    states = futures.states[
+        :, : model.horizon
+    ]  # s_t, s_hat_{t+1}, ..., s_hat_{t+T-1}: the last lies past the window
     return {
         "dataset": model.config["dataset"],
         "windows": len(chosen),
@@ -157,7 +188,9 @@ def plot_onestep_against_dwm(report: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     figure, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for axis, key, title in zip(axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")):
+    for axis, key, title in zip(
+        axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")
+    ):
         for name, label in (("one_step", "one-step model"), ("dwm", "DWM")):
             axis.plot(report["steps"], report[name][key], marker="o", label=label)
         axis.set(xlabel="prediction step", ylabel=title, title=f"{title}, {report['dataset']}")
@@ -189,7 +222,9 @@ if __name__ == "__main__":
     dwm_path = Path(args.dwm_checkpoint)
     dwm = train_dwm.load_dwm_checkpoint(dwm_path, dataset, device)
     if not dwm.config["heldout_episodes"]:
-        sys.exit(f"error: {dwm_path} holds out no episode to study; train it with --holdout-fraction above 0")
+        sys.exit(
+            f"error: {dwm_path} holds out no episode to study; train it with --holdout-fraction above 0"
+        )
     if args.sampling_steps > len(dwm.alpha_bar) - 1:
         sys.exit(f"error: --sampling-steps must be at most the DWM's K = {len(dwm.alpha_bar) - 1}")
 
@@ -197,14 +232,20 @@ if __name__ == "__main__":
         model_path = Path(args.onestep_checkpoint)
         dynamics = onestep_mve.load_dynamics(model_path, dataset, device)
         refuse_other_episodes("one-step model", dynamics, dwm, dwm_path)
-        windows = train_dwm.build_windows(dataset, dwm.horizon, dwm.config["gamma"])  # the DWM's RTG
+        windows = train_dwm.build_windows(
+            dataset, dwm.horizon, dwm.config["gamma"]
+        )  # the DWM's RTG
         report = onestep_against_dwm(dynamics, dwm, windows, args)
         report |= {"dwm_checkpoint": str(dwm_path), "model_checkpoint": str(model_path)}
         study_path = model_path.with_suffix(".study.json")
         train_dwm.save_atomically(report, study_path)
         plot_onestep_against_dwm(report, study_path.with_suffix(".png"))
-        print(f"per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
-        print(f"{'step':>4} {'one-step obs':>13} {'DWM obs':>10} {'one-step reward':>16} {'DWM reward':>11}")
+        print(
+            f"per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)"
+        )
+        print(
+            f"{'step':>4} {'one-step obs':>13} {'DWM obs':>10} {'one-step reward':>16} {'DWM reward':>11}"
+        )
         one_step, diffusion = report["one_step"], report["dwm"]
         for i, step in enumerate(report["steps"]):
             print(f"{step:>4} {one_step['observation_mse'][i]:>13.4f} {diffusion['observation_mse'][i]:>10.4f} "
@@ -221,12 +262,18 @@ if __name__ == "__main__":
                      "it with the DWM's --sequence-length")  # fmt: skip
         # Decision Transformer's undiscounted return-to-go (gamma = 1), the RTG the Transformer was trained on
         windows = train_dwm.build_windows(dataset, world_model.horizon, gamma=1.0)
-        report = transformer_rollouts(world_model, windows, args) | {"model_checkpoint": str(model_path)}
+        report = transformer_rollouts(world_model, windows, args) | {
+            "model_checkpoint": str(model_path)
+        }
         study_path = model_path.with_suffix(".study.json")
         train_dwm.save_atomically(report, study_path)
-        print(f"Transformer per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)")
+        print(
+            f"Transformer per-step MSE on {report['windows']} held-out windows of {dataset.name} (dataset units)"
+        )
         print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
         curves = report["transformer"]
-        for step, obs_mse, reward_mse in zip(report["steps"], curves["observation_mse"], curves["reward_mse"]):
+        for step, obs_mse, reward_mse in zip(
+            report["steps"], curves["observation_mse"], curves["reward_mse"]
+        ):
             print(f"{step:>4} {obs_mse:>16.4f} {reward_mse:>12.6f}")
         print(f"wrote {study_path}")

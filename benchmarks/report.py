@@ -32,7 +32,9 @@ import matplotlib.pyplot as plt
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from dwm_td3bc import DEFAULT_RTG  # the g_eval every DWM script takes by default
-from transformer_mve import DEFAULT_RTG as TRANSFORMER_RETURN  # DT's target return, the Transformer's default
+from transformer_mve import (
+    DEFAULT_RTG as TRANSFORMER_RETURN,  # DT's target return, the Transformer's default
+)
 from transformer_mve import TASKS
 
 ONESTEP = ("OneStep-TD3BC", "OneStep-IQL", "OneStep-PQL")
@@ -51,10 +53,34 @@ PAPER_SCORES = {
     "halfcheetah-medium-v2": (0.44, 0.44, 0.45, 0.46, 0.44, 0.44, 0.47, 0.46, 0.42, 0.43, 0.49),
     "hopper-medium-replay-v2": (0.26, 0.25, 0.32, 0.53, 0.61, 0.39, 0.53, 0.25, 0.25, 0.26, 0.66),
     "walker2d-medium-replay-v2": (0.23, 0.24, 0.62, 0.46, 0.35, 0.35, 0.75, 0.48, 0.13, 0.23, 0.44),
-    "halfcheetah-medium-replay-v2": (0.43, 0.42, 0.42, 0.43, 0.41, 0.43, 0.43, 0.44, 0.40, 0.39, 0.38),
+    "halfcheetah-medium-replay-v2": (
+        0.43,
+        0.42,
+        0.42,
+        0.43,
+        0.41,
+        0.43,
+        0.43,
+        0.44,
+        0.40,
+        0.39,
+        0.38,
+    ),
     "hopper-medium-expert-v2": (0.31, 0.39, 0.43, 1.03, 0.90, 0.80, 0.90, 0.86, 0.66, 0.62, 1.06),
     "walker2d-medium-expert-v2": (0.60, 0.57, 0.61, 1.10, 1.04, 1.10, 1.08, 1.09, 0.58, 1.03, 0.99),
-    "halfcheetah-medium-expert-v2": (0.27, 0.61, 0.61, 0.75, 0.71, 0.69, 0.73, 0.60, 0.36, 0.44, 0.91),
+    "halfcheetah-medium-expert-v2": (
+        0.27,
+        0.61,
+        0.61,
+        0.75,
+        0.71,
+        0.69,
+        0.73,
+        0.60,
+        0.36,
+        0.44,
+        0.91,
+    ),
 }
 # The models of the prediction-error studies, as their JSON files name them.
 STUDY_MODELS = {"dwm": "DWM", "one_step": "one-step model", "transformer": "Transformer"}
@@ -76,8 +102,12 @@ class Setting:
 
     final: list[float]
     last_three: list[float]
-    mean_target: list[float | None]  # the raw mean TD target; None for Decision Diffuser, which has no critic
-    clipped: list[float | None]  # the share of targets outside the feasible range, which the bound clipped
+    mean_target: list[
+        float | None
+    ]  # the raw mean TD target; None for Decision Diffuser, which has no critic
+    clipped: list[
+        float | None
+    ]  # the share of targets outside the feasible range, which the bound clipped
     warned: list[bool]
     diverged: list[bool]
 
@@ -106,7 +136,9 @@ def load_runs(folder: Path) -> dict[tuple, Setting]:
         horizon = config["horizon"] if algorithm in SEQUENCE_MODELS else None
         rtg = config["rtg"] if algorithm in RTG_CONDITIONED else None
         scores = [e["normalized_mean"] for e in results["evaluations"]]
-        setting = settings.setdefault((results["dataset"], algorithm, horizon, rtg), Setting([], [], [], [], [], []))
+        setting = settings.setdefault(
+            (results["dataset"], algorithm, horizon, rtg), Setting([], [], [], [], [], [])
+        )
         setting.final.append(scores[-1])
         setting.last_three.append(float(np.mean(scores[-3:])))
         setting.mean_target.append(results.get("mean_raw_target"))
@@ -129,17 +161,25 @@ def paper_choice(settings: dict[tuple, Setting], dataset: str, algorithm: str) -
     return max(keys, key=lambda key: np.mean(settings[key].final), default=None)
 
 
-def strict_choice(settings: dict[tuple, Setting], dataset: str, algorithm: str, args: Args) -> tuple | None:
+def strict_choice(
+    settings: dict[tuple, Setting], dataset: str, algorithm: str, args: Args
+) -> tuple | None:
     """The strict protocol: one fixed H and the default g_eval for every dataset."""
     horizon = (
-        args.onestep_horizon if algorithm in ONESTEP else args.dwm_horizon if algorithm in SEQUENCE_MODELS else None
+        args.onestep_horizon
+        if algorithm in ONESTEP
+        else args.dwm_horizon
+        if algorithm in SEQUENCE_MODELS
+        else None
     )
     rtg = default_rtg(dataset, algorithm) if algorithm in RTG_CONDITIONED else None
     key = (dataset, algorithm, horizon, rtg)
     return key if key in settings else None
 
 
-def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple[str, ...], args: Args) -> str:
+def table(
+    settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple[str, ...], args: Args
+) -> str:
     """Markdown: a row per dataset and the average row; per algorithm, both protocols and the mean targets."""
     header = ["dataset"]
     for algorithm in algorithms:
@@ -156,7 +196,9 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
             )
             if paper_key:
                 chosen = settings[paper_key]
-                row.append(chosen.cell(chosen.final) + (f" (H {paper_key[2]})" if paper_key[2] else ""))
+                row.append(
+                    chosen.cell(chosen.final) + (f" (H {paper_key[2]})" if paper_key[2] else "")
+                )
                 columns[algorithm, "paper"].append(np.mean(chosen.final))
             else:
                 row.append("")
@@ -178,7 +220,9 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
         paper_mean = complete.get("paper", [])
         average.append(f"{np.mean(paper_mean):.1f}" if len(paper_mean) == len(datasets) else "")
         strict, last = complete.get("strict", []), complete.get("strict last three", [])
-        average.append(f"{np.mean(strict):.1f} / {np.mean(last):.1f}" if len(strict) == len(datasets) else "")
+        average.append(
+            f"{np.mean(strict):.1f} / {np.mean(last):.1f}" if len(strict) == len(datasets) else ""
+        )
         average.append("")
         if any(d in PAPER_SCORES for d in datasets):
             known = [
@@ -191,14 +235,18 @@ def table(settings: dict[tuple, Setting], datasets: list[str], algorithms: tuple
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows + [average]])
 
 
-def plot_against(settings: dict[tuple, Setting], datasets: list[str], index: int, label: str, path: Path) -> bool:
+def plot_against(
+    settings: dict[tuple, Setting], datasets: list[str], index: int, label: str, path: Path
+) -> bool:
     """Mean final score against H (index 2, log axis) or g_eval (index 3), a line per dataset and algorithm."""
     figure, axis = plt.subplots(figsize=(7, 4))
     drawn = False
     for dataset in datasets:
         for algorithm in SEQUENCE_MODELS:
             points = sorted(
-                (key[index], np.mean(s.final)) for key, s in settings.items() if key[:2] == (dataset, algorithm)
+                (key[index], np.mean(s.final))
+                for key, s in settings.items()
+                if key[:2] == (dataset, algorithm)
             )
             if len({x for x, _ in points}) > 1:
                 axis.plot(*zip(*points), marker="o", label=f"{algorithm}, {dataset}")
@@ -219,10 +267,17 @@ def load_studies(folder: Path) -> dict[str, list[dict]]:
     curves: dict[str, list[dict]] = defaultdict(list)
     for path in sorted([*folder.rglob("*.study.json"), *folder.rglob("*.prediction_error.json")]):
         study = json.loads(path.read_text())
-        found = {"dwm": study} if "observation_mse" in study else study  # train_dwm.py's file is the DWM's alone
+        found = (
+            {"dwm": study} if "observation_mse" in study else study
+        )  # train_dwm.py's file is the DWM's alone
         for model, name in STUDY_MODELS.items():
             if model in found:
-                curve = {"model": name, "steps": study["steps"], "windows": study.get("window_starts"), "file": path}
+                curve = {
+                    "model": name,
+                    "steps": study["steps"],
+                    "windows": study.get("window_starts"),
+                    "file": path,
+                }
                 curves[study["dataset"]].append(
                     curve | {key: found[model][key] for key in ("observation_mse", "reward_mse")}
                 )
@@ -238,12 +293,19 @@ def curve_label(curve: dict, curves: list[dict]) -> str:
 def prediction_error_section(dataset: str, curves: list[dict], path: Path) -> list[str]:
     """The dataset's curves as a PNG (log axis) and a Markdown table, saying whether they share their windows."""
     figure, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for axis, key, title in zip(axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")):
+    for axis, key, title in zip(
+        axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")
+    ):
         for curve in curves:
             axis.plot(
                 curve["steps"][1:], curve[key][1:], marker="o", label=curve_label(curve, curves)
             )  # step 1 is given
-        axis.set(xlabel="prediction step", ylabel=f"{title} (dataset units)", title=f"{title}, {dataset}", yscale="log")
+        axis.set(
+            xlabel="prediction step",
+            ylabel=f"{title} (dataset units)",
+            title=f"{title}, {dataset}",
+            yscale="log",
+        )
         axis.legend(fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
@@ -259,7 +321,10 @@ def prediction_error_section(dataset: str, curves: list[dict], path: Path) -> li
     lines = [f"### Per-step prediction error, {dataset}\n", f"Observation MSE per step, {note}.\n"]
     lines += ["| model | " + " | ".join(map(str, steps)) + " |", "|" + " --- |" * (len(steps) + 1)]
     lines += [
-        f"| {curve_label(c, curves)} | " + " | ".join(f"{x:.3g}" for x in c["observation_mse"]) + " |" for c in curves
+        f"| {curve_label(c, curves)} | "
+        + " | ".join(f"{x:.3g}" for x in c["observation_mse"])
+        + " |"
+        for c in curves
     ]
     return lines + ["", f"![per-step prediction error, {dataset}]({path.name})\n"]
 
@@ -269,7 +334,9 @@ if __name__ == "__main__":
     folder = Path(args.folder)
     settings, studies = load_runs(folder), load_studies(folder)
     if not settings and not studies:
-        sys.exit(f"error: no complete results.json or study under {folder}; run benchmarks/sweep.py first")
+        sys.exit(
+            f"error: no complete results.json or study under {folder}; run benchmarks/sweep.py first"
+        )
     datasets = sorted({key[0] for key in settings})
     runs = sum(len(s.final) for s in settings.values())
     present = {key[1] for key in settings}
@@ -283,17 +350,32 @@ if __name__ == "__main__":
     ]
     onestep_vs_dwm = tuple(a for a in ONESTEP + DWM if a in present)
     if onestep_vs_dwm:
-        parts += ["## One-step models against DWM\n", table(settings, datasets, onestep_vs_dwm, args), ""]
+        parts += [
+            "## One-step models against DWM\n",
+            table(settings, datasets, onestep_vs_dwm, args),
+            "",
+        ]
     pairs = tuple(a for dwm in MODEL_FREE_TWIN for a in (MODEL_FREE_TWIN[dwm], dwm) if a in present)
     if pairs:
-        parts += ["## DWM against its model-free counterparts\n", table(settings, datasets, pairs, args), ""]
+        parts += [
+            "## DWM against its model-free counterparts\n",
+            table(settings, datasets, pairs, args),
+            "",
+        ]
     transformer_vs_dwm = tuple(a for a in TRANSFORMER + DWM if a in present)
     if any(a in present for a in TRANSFORMER):
-        parts += ["## DWM against the Transformer world model\n", table(settings, datasets, transformer_vs_dwm, args)]
+        parts += [
+            "## DWM against the Transformer world model\n",
+            table(settings, datasets, transformer_vs_dwm, args),
+        ]
         parts += [""]
     if "DD" in present:
         planners = tuple(a for a in ("DD", "DWM-TD3BC") if a in present)
-        parts += ["## DWM-TD3BC against Decision Diffuser\n", table(settings, datasets, planners, args), ""]
+        parts += [
+            "## DWM-TD3BC against Decision Diffuser\n",
+            table(settings, datasets, planners, args),
+            "",
+        ]
     for index, label, name in (
         (2, "simulation horizon H", "return_vs_horizon.png"),
         (3, "g_eval", "return_vs_rtg.png"),
@@ -303,7 +385,9 @@ if __name__ == "__main__":
     if studies:
         parts += ["## The world models' prediction error\n"]
     for dataset, curves in sorted(studies.items()):
-        parts += prediction_error_section(dataset, curves, folder / f"prediction_error_{dataset}.png")
+        parts += prediction_error_section(
+            dataset, curves, folder / f"prediction_error_{dataset}.png"
+        )
     report = folder / "report.md"
     report.write_text("\n".join(parts))
     print(f"wrote {report} ({runs} runs)")

@@ -26,7 +26,11 @@ sys.path.insert(0, str(ROOT))
 import train_dwm  # the benchmark times the sampler of the scripts themselves
 
 SCRIPTS = ("dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py")
-MODES = {"on the fly": ["--world-model", "dwm"], "cache": ["--world-model", "dwm"], "none": ["--world-model", "none"]}
+MODES = {
+    "on the fly": ["--world-model", "dwm"],
+    "cache": ["--world-model", "dwm"],
+    "none": ["--world-model", "none"],
+}
 
 
 @dataclass
@@ -72,7 +76,9 @@ def run(script: str, args: Args, mode: str) -> dict:
         return json.loads(results_path.read_text())
 
 
-def sampling_seconds(args: Args, compiled: bool, batch: int = 128, repeats: int = 10) -> tuple[float, float]:
+def sampling_seconds(
+    args: Args, compiled: bool, batch: int = 128, repeats: int = 10
+) -> tuple[float, float]:
     """Seconds per call of sample_futures for `batch` futures at N = 3 (the paper's 0.031 s on an A6000).
 
     With `compiled`, the U-Net runs under torch.compile (mode reduce-overhead, CUDA graphs, on a GPU). Returns
@@ -91,7 +97,9 @@ def sampling_seconds(args: Args, compiled: bool, batch: int = 128, repeats: int 
 
     eager = sample()
     if compiled:
-        model.unet.compile(mode="reduce-overhead" if device.type == "cuda" else "default", dynamic=False)
+        model.unet.compile(
+            mode="reduce-overhead" if device.type == "cuda" else "default", dynamic=False
+        )
     difference = (sample() - eager).abs().max().item()  # also the warm-up (and the compilation)
     if device.type == "cuda":
         torch.cuda.synchronize()
@@ -116,8 +124,14 @@ if __name__ == "__main__":
             "cache_build_s": results["cache"]["cache_build_s"],
         })  # fmt: skip
     sampling, _ = sampling_seconds(args, compiled=False)
-    compiled_sampling, compiled_difference = sampling_seconds(args, compiled=True) if args.compile else (None, None)
-    accelerator = torch.cuda.get_device_name() if torch.cuda.is_available() and args.device != "cpu" else "no GPU"
+    compiled_sampling, compiled_difference = (
+        sampling_seconds(args, compiled=True) if args.compile else (None, None)
+    )
+    accelerator = (
+        torch.cuda.get_device_name()
+        if torch.cuda.is_available() and args.device != "cpu"
+        else "no GPU"
+    )
     machine = f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads, {accelerator}"
     report = {
         "machine": machine, "dataset_path": args.dataset_path, "checkpoint": args.checkpoint,
@@ -130,7 +144,9 @@ if __name__ == "__main__":
     Path(args.output).write_text(json.dumps(report, indent=2))
     print(f"RL iterations/s on {machine}: {args.num_iterations} iterations on the fly, {args.fast_iterations} with "
           f"the cache (M = {args.futures_per_pair}) and without a model")  # fmt: skip
-    print("| script | on the fly | cache | none | cache / none | on the fly / none | cache build (s) |")
+    print(
+        "| script | on the fly | cache | none | cache / none | on the fly / none | cache build (s) |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for row in rows:
         print(f"| {row['script']} | {row['on_the_fly_it_s']:.1f} | {row['cache_it_s']:.1f} | {row['none_it_s']:.1f} "

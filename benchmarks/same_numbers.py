@@ -25,7 +25,14 @@ import tyro
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parents[1]
-HOPPER = ["--dataset-path", "data/hopper-medium-local.hdf5", "--eval-env", "Hopper-v4", "--seed", "1"]
+HOPPER = [
+    "--dataset-path",
+    "data/hopper-medium-local.hdf5",
+    "--eval-env",
+    "Hopper-v4",
+    "--seed",
+    "1",
+]
 WALKER = ["--dataset-path", "data/walker2d-medium-local.hdf5", "--eval-env", "Walker2d-v4"]
 RL = ["--eval-every", "100", "--eval-episodes", "2", "--log-every", "50", "--batch-size", "64"]
 
@@ -70,20 +77,38 @@ def measure(args: Args, folder: Path) -> dict:
         "dwm_losses": [event.value for event in events.Scalars("losses/diffusion")],
         "dwm_weight_sum": sum(value.double().sum().item() for value in weights.values()),
     }
-    shipped = folder / "walker2d-medium-local.dwm.pt"  # a copy: the report is written beside the checkpoint
+    shipped = (
+        folder / "walker2d-medium-local.dwm.pt"
+    )  # a copy: the report is written beside the checkpoint
     shipped.write_bytes((ROOT / "data" / "walker2d-medium-local.dwm.pt").read_bytes())
     for name, flags in (("hopper", [*HOPPER, "--checkpoint", str(dwm)]),
                         ("walker2d_shipped", [*WALKER, "--checkpoint", str(shipped)])):  # fmt: skip
-        run("train_dwm.py", *flags, "--prediction-error", "--prediction-windows", "20", "--output-dir", str(folder))
+        run(
+            "train_dwm.py",
+            *flags,
+            "--prediction-error",
+            "--prediction-windows",
+            "20",
+            "--output-dir",
+            str(folder),
+        )
         report = json.loads(Path(flags[-1]).with_suffix(".prediction_error.json").read_text())
-        numbers[f"prediction_error_{name}"] = {key: report[key] for key in ("observation_mse", "reward_mse")}
+        numbers[f"prediction_error_{name}"] = {
+            key: report[key] for key in ("observation_mse", "reward_mse")
+        }
     iterations = ["--num-iterations", str(args.rl_iterations)]
     for script in ("dwm_td3bc.py", "dwm_iql.py"):
         numbers[f"{script} --world-model none"] = rl_numbers(
             script, folder / f"{script}-none", *iterations, "--world-model", "none"
         )
         numbers[f"{script} with the DWM on the fly"] = rl_numbers(
-            script, folder / f"{script}-dwm", *iterations, "--checkpoint", str(dwm), "--futures-per-pair", "0"
+            script,
+            folder / f"{script}-dwm",
+            *iterations,
+            "--checkpoint",
+            str(dwm),
+            "--futures-per-pair",
+            "0",
         )
     return numbers
 
@@ -92,9 +117,17 @@ def differences(recorded, measured, where: str = "") -> list[str]:
     """Every leaf where the two differ, exactly (a float that moved in its last digit counts)."""
     if isinstance(recorded, dict) and isinstance(measured, dict):
         keys = dict.fromkeys([*recorded, *measured])
-        return [line for key in keys for line in differences(recorded.get(key), measured.get(key), f"{where}/{key}")]
+        return [
+            line
+            for key in keys
+            for line in differences(recorded.get(key), measured.get(key), f"{where}/{key}")
+        ]
     if isinstance(recorded, list) and isinstance(measured, list) and len(recorded) == len(measured):
-        return [line for i, pair in enumerate(zip(recorded, measured)) for line in differences(*pair, f"{where}[{i}]")]
+        return [
+            line
+            for i, pair in enumerate(zip(recorded, measured))
+            for line in differences(*pair, f"{where}[{i}]")
+        ]
     return [] if recorded == measured else [f"{where}: recorded {recorded!r}, now {measured!r}"]
 
 
@@ -105,7 +138,9 @@ if __name__ == "__main__":
     os.environ["OMP_NUM_THREADS"] = "1"  # one thread: the same floating-point sums in every run
     with tempfile.TemporaryDirectory() as folder:
         numbers = measure(args, Path(folder))
-    numbers = {"config": {"dwm_iterations": args.dwm_iterations, "rl_iterations": args.rl_iterations}} | numbers
+    numbers = {
+        "config": {"dwm_iterations": args.dwm_iterations, "rl_iterations": args.rl_iterations}
+    } | numbers
     if args.record:
         Path(args.record).write_text(json.dumps(numbers, indent=2) + "\n")
         print(f"wrote {args.record}")

@@ -99,7 +99,9 @@ def make_dwm(dataset: train_dwm.Dataset, preset: str, sequence_length: int, devi
 
 
 @torch.no_grad()
-def autoregressive_rollout(model, policy, states, actions, rtg, horizon: int, guidance: float, sampling_steps: int):
+def autoregressive_rollout(
+    model, policy, states, actions, rtg, horizon: int, guidance: float, sampling_steps: int
+):
     """AD's H-step rollout: one sampler call per step, from the last imagined state and the policy's action.
 
     Returns r_t..r_{t+H-1}, continues and s_hat_{t+H} as the DWM scripts' `imagined_rollout` does, so the same
@@ -150,7 +152,9 @@ class TimedActor(nn.Module):
         return actions
 
 
-def td3bc_episodes(args: Args, dataset, device: torch.device) -> tuple[np.ndarray, list, list, list]:
+def td3bc_episodes(
+    args: Args, dataset, device: torch.device
+) -> tuple[np.ndarray, list, list, list]:
     """Returns, inference seconds per episode and per action, and each episode's wall time (the environment's
     steps included) of DWM-TD3BC's policy, one episode at a time."""
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
@@ -166,7 +170,14 @@ def td3bc_episodes(args: Args, dataset, device: torch.device) -> tuple[np.ndarra
     for episode in range(args.episodes):
         timed.seconds, start = [], time.perf_counter()
         returns.append(
-            dwm_td3bc.evaluate(timed, args.eval_env, 1, args.seed + episode, obs_mean.to(device), obs_std.to(device))
+            dwm_td3bc.evaluate(
+                timed,
+                args.eval_env,
+                1,
+                args.seed + episode,
+                obs_mean.to(device),
+                obs_std.to(device),
+            )
         )
         wall.append(time.perf_counter() - start)
         per_episode.append(sum(timed.seconds))
@@ -205,8 +216,13 @@ def mean_std(values) -> dict:
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    if any(not 1 <= h < 8 for h in args.horizons) or min(args.batch_size, args.repeats, args.episodes) < 1:
-        sys.exit("error: every --horizons must be in [1, 8), and --batch-size, --repeats, --episodes at least 1")
+    if (
+        any(not 1 <= h < 8 for h in args.horizons)
+        or min(args.batch_size, args.repeats, args.episodes) < 1
+    ):
+        sys.exit(
+            "error: every --horizons must be in [1, 8), and --batch-size, --repeats, --episodes at least 1"
+        )
     if args.ad_sequence_length not in (4, 8):
         sys.exit("error: --ad-sequence-length must be 4 or 8 (a window the U-Net can halve twice)")
     torch.manual_seed(args.seed)
@@ -216,10 +232,13 @@ if __name__ == "__main__":
         make_dwm(dataset, args.preset, 8, device),
         make_dwm(dataset, args.preset, args.ad_sequence_length, device),
     )
-    actor = dwm_td3bc.Actor(dataset.observations.shape[1], dataset.actions.shape[1]).to(device).eval()
+    actor = (
+        dwm_td3bc.Actor(dataset.observations.shape[1], dataset.actions.shape[1]).to(device).eval()
+    )
     obs_mean, obs_std = dwm.state_mean, dwm.state_std
     rows = torch.as_tensor(
-        np.random.default_rng(args.seed).choice(len(dataset.rewards), args.batch_size), device=device
+        np.random.default_rng(args.seed).choice(len(dataset.rewards), args.batch_size),
+        device=device,
     )
     states = torch.as_tensor(dataset.observations, device=device)[rows]
     actions = torch.as_tensor(dataset.actions, device=device)[rows]
@@ -228,7 +247,9 @@ if __name__ == "__main__":
     assert parameters == sum(p.numel() for p in ad_model.unet.parameters())  # the same network size
 
     def ad_policy(ad_states: torch.Tensor) -> torch.Tensor:
-        return actor((ad_states - obs_mean) / obs_std)  # AD's policy sees normalized states, as TD3+BC's does
+        return actor(
+            (ad_states - obs_mean) / obs_std
+        )  # AD's policy sees normalized states, as TD3+BC's does
 
     sampling = {}
     for horizon in args.horizons:
@@ -247,7 +268,9 @@ if __name__ == "__main__":
         print(f"H = {horizon}: DWM {np.mean(dwm_s):.4f} s, AD {np.mean(ad_s):.4f} s", flush=True)
 
     dd_returns, dd_episode_s, dd_action_s, dd_wall = dd_episodes(args, dataset, device)
-    td3bc_returns, td3bc_episode_s, td3bc_action_s, td3bc_wall = td3bc_episodes(args, dataset, device)
+    td3bc_returns, td3bc_episode_s, td3bc_action_s, td3bc_wall = td3bc_episodes(
+        args, dataset, device
+    )
     acting = {
         name: {"action_s": mean_std(action_s), "episode_s": mean_std(episode_s), "episode_wall_s": mean_std(wall),
                "episode_steps": len(action_s) / args.episodes, "returns": returns.tolist()}
@@ -276,12 +299,24 @@ if __name__ == "__main__":
     print("| method | " + " | ".join(f"H = {h}" for h in args.horizons) + " |")
     print("| --- |" + " --- |" * len(args.horizons))
     lines = {
-        "DWM (T = 8), paper (A6000)": [f"{PAPER_DWM_S[h]:.3f}" if h in PAPER_DWM_S else "-" for h in args.horizons],
-        "AD, paper (A6000)": [f"{PAPER_AD_S[h]:.3f}" if h in PAPER_AD_S else "-" for h in args.horizons],
-        "AD / DWM, paper": [f"{PAPER_AD_S[h] / PAPER_DWM_S[h]:.2f}" if h in PAPER_AD_S else "-" for h in args.horizons],
+        "DWM (T = 8), paper (A6000)": [
+            f"{PAPER_DWM_S[h]:.3f}" if h in PAPER_DWM_S else "-" for h in args.horizons
+        ],
+        "AD, paper (A6000)": [
+            f"{PAPER_AD_S[h]:.3f}" if h in PAPER_AD_S else "-" for h in args.horizons
+        ],
+        "AD / DWM, paper": [
+            f"{PAPER_AD_S[h] / PAPER_DWM_S[h]:.2f}" if h in PAPER_AD_S else "-"
+            for h in args.horizons
+        ],
         "DWM (T = 8), ours": [f"{sampling[h]['dwm_s']['mean']:.4f}" for h in args.horizons],
-        f"AD (T = {args.ad_sequence_length}), ours": [f"{sampling[h]['ad_s']['mean']:.4f}" for h in args.horizons],
-        "AD / DWM, ours": [f"{sampling[h]['ad_s']['mean'] / sampling[h]['dwm_s']['mean']:.2f}" for h in args.horizons],
+        f"AD (T = {args.ad_sequence_length}), ours": [
+            f"{sampling[h]['ad_s']['mean']:.4f}" for h in args.horizons
+        ],
+        "AD / DWM, ours": [
+            f"{sampling[h]['ad_s']['mean'] / sampling[h]['dwm_s']['mean']:.2f}"
+            for h in args.horizons
+        ],
     }
     for name, cells in lines.items():
         print(f"| {name} | " + " | ".join(cells) + " |")
@@ -296,7 +331,10 @@ if __name__ == "__main__":
     print(f"| inference ms per action, ours | {1000 * dd['action_s']['mean']:.2f} +- {1000 * dd['action_s']['std']:.2f} "
           f"| {1000 * td3bc['action_s']['mean']:.3f} +- {1000 * td3bc['action_s']['std']:.3f} "
           f"| {dd['action_s']['mean'] / td3bc['action_s']['mean']:.0f} |")  # fmt: skip
-    for label, key in (("inference s per episode", "episode_s"), ("episode s, env steps included", "episode_wall_s")):
+    for label, key in (
+        ("inference s per episode", "episode_s"),
+        ("episode s, env steps included", "episode_wall_s"),
+    ):
         print(f"| {label}, ours | {dd[key]['mean']:.2f} +- {dd[key]['std']:.2f} ({dd['episode_steps']:.0f} steps) "
               f"| {td3bc[key]['mean']:.3f} +- {td3bc[key]['std']:.3f} ({td3bc['episode_steps']:.0f} steps) "
               f"| {dd[key]['mean'] / td3bc[key]['mean']:.1f} |")  # fmt: skip

@@ -61,11 +61,17 @@ class Grid:
     rtgs: dict[str, tuple[float | None, ...]]  # per dataset; None takes the script's default
     onestep_algorithms: tuple[str, ...]  # OneStep-* with MVE
     onestep_horizons: tuple[int, ...]
-    transformer_algorithms: tuple[str, ...]  # T-* with Diffusion-MVE from the Transformer (the paper's ablation)
+    transformer_algorithms: tuple[
+        str, ...
+    ]  # T-* with Diffusion-MVE from the Transformer (the paper's ablation)
     transformer_horizons: tuple[int, ...]
     model_free: tuple[str, ...]  # of td3bc, iql: the scripts with --world-model none
-    decision_diffuser: bool  # Decision Diffuser over the grid's RTGs (it trains and acts in one run)
-    decision_diffuser_flags: tuple[str, ...]  # decision_diffuser.py: its budget, preset and evaluation
+    decision_diffuser: (
+        bool  # Decision Diffuser over the grid's RTGs (it trains and acts in one run)
+    )
+    decision_diffuser_flags: tuple[
+        str, ...
+    ]  # decision_diffuser.py: its budget, preset and evaluation
     seeds: tuple[int, ...]
     sequence_length: int  # T of the DWM
     dwm_flags: tuple[str, ...]  # train_dwm.py: its budget and preset
@@ -140,7 +146,14 @@ GRIDS = {
         transformer_horizons=(2,),
         model_free=("iql",),
         decision_diffuser=True,
-        decision_diffuser_flags=("--preset", "small", "--sequence-length", "8", "--num-iterations", "5"),
+        decision_diffuser_flags=(
+            "--preset",
+            "small",
+            "--sequence-length",
+            "8",
+            "--num-iterations",
+            "5",
+        ),
         seeds=(1,),
         sequence_length=4,
         dwm_flags=("--preset", "small", "--num-iterations", "20", "--log-every", "10"),
@@ -197,16 +210,24 @@ def completed(folder: Path) -> bool:
 def dwm_done(checkpoint: Path, iterations: int) -> bool:
     return (
         checkpoint.exists()
-        and torch.load(checkpoint, map_location="cpu", weights_only=False)["iteration"] >= iterations
+        and torch.load(checkpoint, map_location="cpu", weights_only=False)["iteration"]
+        >= iterations
     )
 
 
 @ray.remote
-def run_task(name: str, command: list[str], log: str, done: bool, threads: int, *models: dict) -> dict:
+def run_task(
+    name: str, command: list[str], log: str, done: bool, threads: int, *models: dict
+) -> dict:
     """Run one command line, its output into `log`, unless it is already complete; after the model tasks it needs."""
     failed = [model["name"] for model in models if model["status"] == "failed"]
     if failed:
-        return {"name": name, "status": "failed", "seconds": 0.0, "log": f"its model {failed[0]} failed"}
+        return {
+            "name": name,
+            "status": "failed",
+            "seconds": 0.0,
+            "log": f"its model {failed[0]} failed",
+        }
     if done:
         return {"name": name, "status": "skipped", "seconds": 0.0, "log": ""}
     log_path, start = Path(log), time.time()
@@ -215,7 +236,9 @@ def run_task(name: str, command: list[str], log: str, done: bool, threads: int, 
         out.write(" ".join(command) + "\n")
         out.flush()
         env = os.environ | {"OMP_NUM_THREADS": str(threads)}
-        result = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env, check=False)
+        result = subprocess.run(
+            command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env, check=False
+        )
     status = "done" if result.returncode == 0 else "failed"
     tail = "\n".join(log_path.read_text().splitlines()[-5:]) if status == "failed" else ""
     return {"name": name, "status": status, "seconds": time.time() - start, "log": tail}
@@ -230,23 +253,45 @@ def submit(grid: Grid, args: Args) -> list:
         data = dataset_flags(dataset)
         models = out / dataset / "models"
         dwm = models / f"dwm-T{grid.sequence_length}.pt"
-        dwm_command = [python, str(ROOT / "train_dwm.py"), *data, "--sequence-length", str(grid.sequence_length)]
+        dwm_command = [
+            python,
+            str(ROOT / "train_dwm.py"),
+            *data,
+            "--sequence-length",
+            str(grid.sequence_length),
+        ]
         dwm_command += [*grid.dwm_flags, "--checkpoint", str(dwm), "--output-dir", str(models)]
         dwm_command += ["--resume"] if dwm.with_suffix(".resume.pt").exists() else []
         iterations = flag_value(grid.dwm_flags, "--num-iterations", 2_000_000)
         dwm_ref = task.remote(
-            f"{dataset} DWM", dwm_command, str(dwm.with_suffix(".log")), dwm_done(dwm, iterations), threads
+            f"{dataset} DWM",
+            dwm_command,
+            str(dwm.with_suffix(".log")),
+            dwm_done(dwm, iterations),
+            threads,
         )
         onestep = models / "onestep.pt"
-        onestep_command = [python, str(ROOT / "onestep_mve.py"), *data, "--model-only", "--model-checkpoint"]
+        onestep_command = [
+            python,
+            str(ROOT / "onestep_mve.py"),
+            *data,
+            "--model-only",
+            "--model-checkpoint",
+        ]
         onestep_command += [str(onestep), "--model-iterations", str(grid.onestep_model_iterations)]
         onestep_ref = None
         if grid.onestep_algorithms:
             log = str(onestep.with_suffix(".log"))
-            onestep_ref = task.remote(f"{dataset} one-step model", onestep_command, log, onestep.exists(), threads)
+            onestep_ref = task.remote(
+                f"{dataset} one-step model", onestep_command, log, onestep.exists(), threads
+            )
         transformer = models / f"transformer-T{grid.sequence_length}.pt"
         transformer_command = [python, str(ROOT / "transformer_mve.py"), *data, "--model-only"]
-        transformer_command += ["--sequence-length", str(grid.sequence_length), *grid.transformer_flags]
+        transformer_command += [
+            "--sequence-length",
+            str(grid.sequence_length),
+            *grid.transformer_flags,
+        ]
         transformer_command += ["--model-checkpoint", str(transformer)]
         transformer_ref = None
         if grid.transformer_algorithms:
@@ -265,39 +310,101 @@ def submit(grid: Grid, args: Args) -> list:
                     flags += ["--rtg", str(rtg)] if rtg is not None else []
                     setting = f"H{horizon}" + (f"-rtg{rtg}" if rtg is not None else "")
                     command = [python, str(ROOT / f"dwm_{algorithm}.py"), *flags]
-                    runs.append((f"DWM-{algorithm.upper()}", setting, command, grid.dwm_rl_iterations, dwm_ref))
+                    runs.append(
+                        (
+                            f"DWM-{algorithm.upper()}",
+                            setting,
+                            command,
+                            grid.dwm_rl_iterations,
+                            dwm_ref,
+                        )
+                    )
         for algorithm in grid.onestep_algorithms:
             for horizon in grid.onestep_horizons:
-                command = [python, str(ROOT / "onestep_mve.py"), "--algo", algorithm, "--horizon", str(horizon)]
+                command = [
+                    python,
+                    str(ROOT / "onestep_mve.py"),
+                    "--algo",
+                    algorithm,
+                    "--horizon",
+                    str(horizon),
+                ]
                 command += ["--model-checkpoint", str(onestep)]
                 runs.append(
-                    (f"OneStep-{algorithm.upper()}", f"H{horizon}", command, grid.onestep_rl_iterations, onestep_ref)
+                    (
+                        f"OneStep-{algorithm.upper()}",
+                        f"H{horizon}",
+                        command,
+                        grid.onestep_rl_iterations,
+                        onestep_ref,
+                    )
                 )
         for algorithm in grid.transformer_algorithms:
             for horizon in grid.transformer_horizons:
-                command = [python, str(ROOT / "transformer_mve.py"), "--algo", algorithm, "--horizon", str(horizon)]
-                command += ["--model-checkpoint", str(transformer), "--futures-per-pair", str(grid.futures_per_pair)]
+                command = [
+                    python,
+                    str(ROOT / "transformer_mve.py"),
+                    "--algo",
+                    algorithm,
+                    "--horizon",
+                    str(horizon),
+                ]
+                command += [
+                    "--model-checkpoint",
+                    str(transformer),
+                    "--futures-per-pair",
+                    str(grid.futures_per_pair),
+                ]
                 runs.append(
-                    (f"T-{algorithm.upper()}", f"H{horizon}", command, grid.transformer_rl_iterations, transformer_ref)
+                    (
+                        f"T-{algorithm.upper()}",
+                        f"H{horizon}",
+                        command,
+                        grid.transformer_rl_iterations,
+                        transformer_ref,
+                    )
                 )
         for algorithm in grid.model_free:
             command = [python, str(ROOT / f"dwm_{algorithm}.py"), "--world-model", "none"]
-            runs.append((algorithm.upper(), "model-free", command, grid.model_free_iterations, None))
+            runs.append(
+                (algorithm.upper(), "model-free", command, grid.model_free_iterations, None)
+            )
         if grid.decision_diffuser:
             for rtg in grid.rtgs.get(dataset, (None,)):
-                command = [python, str(ROOT / "decision_diffuser.py"), *grid.decision_diffuser_flags]
+                command = [
+                    python,
+                    str(ROOT / "decision_diffuser.py"),
+                    *grid.decision_diffuser_flags,
+                ]
                 command += ["--rtg", str(rtg)] if rtg is not None else []
                 iterations = flag_value(grid.decision_diffuser_flags, "--num-iterations", 2_000_000)
-                runs.append(("DD", f"rtg{rtg}" if rtg is not None else "default-rtg", command, iterations, None))
+                runs.append(
+                    (
+                        "DD",
+                        f"rtg{rtg}" if rtg is not None else "default-rtg",
+                        command,
+                        iterations,
+                        None,
+                    )
+                )
         for method, setting, command, iterations, model_ref in runs:
             for seed in grid.seeds:
                 folder = out / dataset / method / setting / f"seed{seed}"
-                command_line = [*command, *data, "--seed", str(seed), "--num-iterations", str(iterations)]
+                command_line = [
+                    *command,
+                    *data,
+                    "--seed",
+                    str(seed),
+                    "--num-iterations",
+                    str(iterations),
+                ]
                 command_line += [*grid.rl_flags, "--output-dir", str(folder)]
                 name = f"{dataset} {method} {setting} seed {seed}"
                 models = [model_ref] if model_ref else []
                 log = str(folder / "log.txt")
-                refs.append(task.remote(name, command_line, log, completed(folder), threads, *models))
+                refs.append(
+                    task.remote(name, command_line, log, completed(folder), threads, *models)
+                )
     return refs
 
 
@@ -307,11 +414,18 @@ if __name__ == "__main__":
         sys.exit(f"error: --grid {args.grid!r} is not one of {', '.join(GRIDS)}")
     if args.cpus_per_run <= 0 or args.gpus_per_run < 0:
         sys.exit("error: --cpus-per-run must be positive and --gpus-per-run at least 0")
-    ray.init(address=args.address, num_cpus=args.num_cpus if args.address is None else None, include_dashboard=False)
+    ray.init(
+        address=args.address,
+        num_cpus=args.num_cpus if args.address is None else None,
+        include_dashboard=False,
+    )
     start = time.time()
     pending = submit(GRIDS[args.grid], args)
     total, finished = len(pending), []
-    print(f"{total} tasks of grid {args.grid} on Ray ({ray.cluster_resources().get('CPU', 0):.0f} CPUs)", flush=True)
+    print(
+        f"{total} tasks of grid {args.grid} on Ray ({ray.cluster_resources().get('CPU', 0):.0f} CPUs)",
+        flush=True,
+    )
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
         result = ray.get(ready[0])
@@ -319,13 +433,18 @@ if __name__ == "__main__":
         ran = [r["seconds"] for r in finished if r["status"] == "done"]
         slots = max(1, int(ray.cluster_resources().get("CPU", 1) / args.cpus_per_run))
         eta = f"{sum(ran) / len(ran) * len(pending) / slots / 60:.0f} min" if ran else "-"
-        counts = {status: sum(r["status"] == status for r in finished) for status in ("done", "skipped", "failed")}
+        counts = {
+            status: sum(r["status"] == status for r in finished)
+            for status in ("done", "skipped", "failed")
+        }
         print(f"[{len(finished)}/{total}] {result['status']}: {result['name']} ({result['seconds']:.0f} s) | "
               f"done {counts['done']}, skipped {counts['skipped']}, failed {counts['failed']}, "
               f"queued or running {len(pending)} | eta {eta}", flush=True)  # fmt: skip
         if result["status"] == "failed":
             print("    " + result["log"].replace("\n", "\n    "), flush=True)
     failed = [r["name"] for r in finished if r["status"] == "failed"]
-    print(f"sweep {args.grid}: {total - len(failed)} of {total} tasks complete in {(time.time() - start) / 60:.1f} min")
+    print(
+        f"sweep {args.grid}: {total - len(failed)} of {total} tasks complete in {(time.time() - start) / 60:.1f} min"
+    )
     if failed:
         sys.exit(f"error: {len(failed)} tasks failed, first {failed[0]}; rerun to retry only those")

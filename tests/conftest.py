@@ -14,7 +14,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def write_d4rl_file(path: Path, env_id: str, num_steps: int, max_episode_steps: int, seed: int) -> dict:
+def write_d4rl_file(
+    path: Path, env_id: str, num_steps: int, max_episode_steps: int, seed: int
+) -> dict:
     """Roll out Hopper-style envs and write the keys, dtypes and terminal/timeout semantics of D4RL v2.
 
     Episodes alternate between uniform random actions (hopper falls: a true terminal) and small actions
@@ -23,7 +25,17 @@ def write_d4rl_file(path: Path, env_id: str, num_steps: int, max_episode_steps: 
     """
     env = gym.make(env_id, max_episode_steps=max_episode_steps)
     rng = np.random.default_rng(seed)
-    columns = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+    columns = {
+        k: []
+        for k in (
+            "observations",
+            "actions",
+            "rewards",
+            "next_observations",
+            "terminals",
+            "timeouts",
+        )
+    }
     qpos, qvel = [], []  # D4RL's infos: the simulator state before each step
     obs, _ = env.reset(seed=seed)
     episode = 0
@@ -33,7 +45,9 @@ def write_d4rl_file(path: Path, env_id: str, num_steps: int, max_episode_steps: 
         qpos.append(env.unwrapped.data.qpos.copy())
         qvel.append(env.unwrapped.data.qvel.copy())
         next_obs, reward, terminated, truncated, _ = env.step(action)
-        for key, value in zip(columns, (obs, action, reward, next_obs, terminated, truncated and not terminated)):
+        for key, value in zip(
+            columns, (obs, action, reward, next_obs, terminated, truncated and not terminated)
+        ):
             columns[key].append(value)
         obs = next_obs
         if terminated or truncated:
@@ -90,8 +104,20 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
     (results_path,) = output_dir.glob("*/results.json")
     results = json.loads(results_path.read_text())
     assert (results_path.parent / "policy.pt").exists()
-    assert {"config", "evaluations", "iterations_per_second", "wall_time_s", "dwm_checkpoint"} <= results.keys()
-    watch = {"mean_raw_target", "target_outside_fraction", "feasible_target_range", "data_return_max", "warned"}
+    assert {
+        "config",
+        "evaluations",
+        "iterations_per_second",
+        "wall_time_s",
+        "dwm_checkpoint",
+    } <= results.keys()
+    watch = {
+        "mean_raw_target",
+        "target_outside_fraction",
+        "feasible_target_range",
+        "data_return_max",
+        "warned",
+    }
     assert watch | {"warned_at", "diverged", "diverged_at", "target_bound"} <= set(results)
     for evaluation in results["evaluations"]:
         assert set(evaluation) == {
@@ -101,7 +127,11 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
         assert all(math.isfinite(value) for value in evaluation.values())
     assert results["iterations_per_second"] > 0 and results["wall_time_s"] > 0
     assert results["iterations_done"] == results["config"]["num_iterations"]
-    assert "normalized score" in result.stdout and "it/s" in result.stdout and "| eta " in result.stdout
+    assert (
+        "normalized score" in result.stdout
+        and "it/s" in result.stdout
+        and "| eta " in result.stdout
+    )
     assert "nan" not in result.stdout  # no score is printed before the first evaluation
     return results
 

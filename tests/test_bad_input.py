@@ -62,12 +62,21 @@ DWM_MVE = [  # Diffusion-MVE's flags of the DWM scripts
     (["--world-model", "gan"], TYRO),
     (["--checkpoint", "{folder}/none.pt"], "no DWM checkpoint at"),
     (["--checkpoint", "{file}"], "is not a DWM checkpoint"),
-    (["--checkpoint", "{checkpoint}", "--horizon", "8"], "--horizon 8 must be in [1, T) with T = 8"),
+    (
+        ["--checkpoint", "{checkpoint}", "--horizon", "8"],
+        "--horizon 8 must be in [1, T) with T = 8",
+    ),
     (["--rtg", "nan"], "--rtg must be in (-inf, inf), got nan"),
     (["--rtg", "inf"], "--rtg must be in (-inf, inf), got inf"),
-    (["--checkpoint", "{checkpoint}", "--sampling-steps", "6"], "--sampling-steps must be at most the checkpoint's K"),
+    (
+        ["--checkpoint", "{checkpoint}", "--sampling-steps", "6"],
+        "--sampling-steps must be at most the checkpoint's K",
+    ),
     (["--futures-per-pair=-1"], "--futures-per-pair must be in [0, inf)"),
-    (["--checkpoint", "{checkpoint}", "--futures-per-pair", "1000000000"], "the rollout cache of --futures-per-pair"),
+    (
+        ["--checkpoint", "{checkpoint}", "--futures-per-pair", "1000000000"],
+        "the rollout cache of --futures-per-pair",
+    ),
     (["--cache-batch-size", "0"], "--cache-batch-size must be in [1, inf)"),
     (["--world-model", "none", "--batch-size", "0"], "--batch-size must be in [1, inf)"),
 ]
@@ -91,9 +100,18 @@ OWN = {
         (["--holdout-fraction", "1"], "--holdout-fraction must be in [0, 1)"),
         (["--holdout-fraction=-0.1"], "--holdout-fraction must be in [0, 1)"),
         (["--sequence-length", "1"], "--sequence-length must be in [2, inf)"),
-        (["--sequence-length", "6"], "--sequence-length must be a multiple of 4 for the paper U-Net"),
-        (["--preset", "small", "--sequence-length", "10"], "--sequence-length must be a multiple of 4"),
-        (["--dataset-path", "{timeouts_only}", "--sequence-length", "64"], "has no window of 64 steps to train on"),
+        (
+            ["--sequence-length", "6"],
+            "--sequence-length must be a multiple of 4 for the paper U-Net",
+        ),
+        (
+            ["--preset", "small", "--sequence-length", "10"],
+            "--sequence-length must be a multiple of 4",
+        ),
+        (
+            ["--dataset-path", "{timeouts_only}", "--sequence-length", "64"],
+            "has no window of 64 steps to train on",
+        ),
         (["--holdout-fraction", "0.999"], "has no window of 8 steps to train on"),
         (["--diffusion-steps", "0"], "--diffusion-steps must be in [1, inf)"),
         (["--preset", "huge"], TYRO),
@@ -108,12 +126,25 @@ OWN = {
         (["--ema-decay", "1.1"], "--ema-decay must be in [0, 1]"),
         (["--ema-start=-1"], "--ema-start must be in [0, inf)"),
         (["--prediction-error"], "no DWM checkpoint at"),
-        (["--prediction-error", "--checkpoint", "{checkpoint}", "--sampling-steps", "6"], "at most the checkpoint's K"),
+        (
+            ["--prediction-error", "--checkpoint", "{checkpoint}", "--sampling-steps", "6"],
+            "at most the checkpoint's K",
+        ),
         (["--log-every", "0"], "--log-every must be in [1, inf)"),
     ],
     "dwm_td3bc.py": SAMPLER_RL + LEARNER + DWM_MVE + TD3BC,
-    "dwm_iql.py": SAMPLER_RL + LEARNER + DWM_MVE + AWR + EXPECTILE + [(["--lam", "1.5"], "--lam must be in [0, 1]")],
-    "dwm_pql.py": SAMPLER_RL + LEARNER + DWM_MVE + AWR + KAPPA + [(["--num-samples", "1"], "must be in [2, inf)")],
+    "dwm_iql.py": SAMPLER_RL
+    + LEARNER
+    + DWM_MVE
+    + AWR
+    + EXPECTILE
+    + [(["--lam", "1.5"], "--lam must be in [0, 1]")],
+    "dwm_pql.py": SAMPLER_RL
+    + LEARNER
+    + DWM_MVE
+    + AWR
+    + KAPPA
+    + [(["--num-samples", "1"], "must be in [2, inf)")],
     "onestep_mve.py": LEARNER
     + TD3BC
     + AWR
@@ -139,9 +170,18 @@ OWN = {
         (["--holdout-fraction", "0.999"], "has no window of 8 steps to train on"),
         (["--model-checkpoint", "{folder}"], "is a folder"),
         (["--model-checkpoint", "{file}"], "is not a Transformer checkpoint"),
-        (["--model-checkpoint", "{checkpoint}"], "is another model's checkpoint, not a Transformer"),
-        (["--model-checkpoint", "{transformer}", "--horizon", "8"], "--horizon 8 must be in [1, T) with the"),
-        (["--sequence-length", "4", "--horizon", "4"], "--horizon 4 must be in [1, T) with the Transformer's T = 4"),
+        (
+            ["--model-checkpoint", "{checkpoint}"],
+            "is another model's checkpoint, not a Transformer",
+        ),
+        (
+            ["--model-checkpoint", "{transformer}", "--horizon", "8"],
+            "--horizon 8 must be in [1, T) with the",
+        ),
+        (
+            ["--sequence-length", "4", "--horizon", "4"],
+            "--horizon 4 must be in [1, T) with the Transformer's T = 4",
+        ),
         (["--sequence-length", "1"], "--sequence-length must be in [2, inf)"),
         (["--preset", "huge"], TYRO),
         (["--model-iterations", "0"], "--model-iterations must be in [1, inf)"),
@@ -155,7 +195,10 @@ OWN = {
         (["--algo", "sac"], TYRO),
         (["--rtg", "nan"], "--rtg must be in (-inf, inf), got nan"),
         (["--futures-per-pair=-1"], "--futures-per-pair must be in [0, inf)"),
-        (["--model-checkpoint", "{transformer}", "--futures-per-pair", "1000000000"], "the rollout cache of"),
+        (
+            ["--model-checkpoint", "{transformer}", "--futures-per-pair", "1000000000"],
+            "the rollout cache of",
+        ),
         (["--cache-batch-size", "0"], "--cache-batch-size must be in [1, inf)"),
         (["--lam", "1.5"], "--lam must be in [0, 1]"),
         (["--num-samples", "1"], "--num-samples must be in [2, inf)"),
@@ -163,8 +206,14 @@ OWN = {
     "decision_diffuser.py": SAMPLER_RL
     + [
         (["--sequence-length", "1"], "--sequence-length must be in [2, inf)"),
-        (["--sequence-length", "30"], "--sequence-length must be a multiple of 4 for the paper U-Net"),
-        (["--dataset-path", "{timeouts_only}", "--sequence-length", "64"], "has no window of 64 steps to train on"),
+        (
+            ["--sequence-length", "30"],
+            "--sequence-length must be a multiple of 4 for the paper U-Net",
+        ),
+        (
+            ["--dataset-path", "{timeouts_only}", "--sequence-length", "64"],
+            "has no window of 64 steps to train on",
+        ),
         (["--diffusion-steps", "0"], "--diffusion-steps must be in [1, inf)"),
         (["--diffusion-steps", "2"], "--sampling-steps 3 must be at most --diffusion-steps"),
         (["--preset", "huge"], TYRO),
@@ -203,7 +252,11 @@ def bad_files(folder, good):
     for key in KEYS:
         cases += [
             (f"no-{key}", write(f"no-{key}", {}, drop=[key]), f"has no array {key!r}"),
-            (f"text-{key}", write(f"text-{key}", {key: np.array([b"x"] * n)}), f"{key} holds |S1 values"),
+            (
+                f"text-{key}",
+                write(f"text-{key}", {key: np.array([b"x"] * n)}),
+                f"{key} holds |S1 values",
+            ),
             (
                 f"short-{key}",
                 write(f"short-{key}", {key: columns[key][:-1]}),
@@ -218,7 +271,11 @@ def bad_files(folder, good):
         bad[7, 0] = np.nan
         cases += [
             (f"nan-{key}", write(f"nan-{key}", {key: bad}), f"{key} holds NaN or inf"),
-            (f"flat-{key}", write(f"flat-{key}", {key: columns[key][:, 0]}), f"{key} has shape ({n},)"),
+            (
+                f"flat-{key}",
+                write(f"flat-{key}", {key: columns[key][:, 0]}),
+                f"{key} has shape ({n},)",
+            ),
         ]
     cases += [
         ("inf-rewards", write("inf-rewards", {"rewards": np.where(np.arange(n) == 3, np.inf, columns["rewards"])}),
@@ -248,7 +305,9 @@ def places(tmp_path_factory, hopper_file, dwm_checkpoint, transformer_checkpoint
     folder = tmp_path_factory.mktemp("bad_input")
     (folder / "file.txt").write_text("not a folder\n")
     (folder / "empty").mkdir()
-    timeouts_only = folder / "timeouts-only.hdf5"  # every episode cut by a timeout, none longer than 60 steps
+    timeouts_only = (
+        folder / "timeouts-only.hdf5"
+    )  # every episode cut by a timeout, none longer than 60 steps
     with h5py.File(hopper_file) as source, h5py.File(timeouts_only, "w") as file:
         for key in KEYS:
             file.create_dataset(key, data=source[key][()])
@@ -282,7 +341,14 @@ def expect_refusal(script, flags, message, places, tmp_path, capsys):
     output, d4rl = tmp_path / "out", tmp_path / "d4rl"
     names = places | {"d4rl": d4rl}
     flags = [flag.format(**names) for flag in flags]
-    defaults = ["--dataset-path", str(places["data"]), "--output-dir", str(output), "--data-dir", str(d4rl)]
+    defaults = [
+        "--dataset-path",
+        str(places["data"]),
+        "--output-dir",
+        str(output),
+        "--data-dir",
+        str(d4rl),
+    ]
     before = files_under(tmp_path)
     code, printed = run_in_process(script, defaults + flags, capsys)
     assert files_under(tmp_path) == before, f"{script} {flags} wrote files"
@@ -290,12 +356,19 @@ def expect_refusal(script, flags, message, places, tmp_path, capsys):
     if message == TYRO:
         assert code == 2 and flags[0] in printed, printed
     else:
-        assert isinstance(code, str) and "\n" not in code and code.startswith("error: "), (code, printed)
+        assert isinstance(code, str) and "\n" not in code and code.startswith("error: "), (
+            code,
+            printed,
+        )
         assert message in code, code
 
 
-@pytest.mark.parametrize(("script", "flags", "message"), CASES, ids=[f"{s}:{' '.join(f)}" for s, f, _ in CASES])
-def test_a_bad_argument_is_refused_before_any_work(script, flags, message, places, tmp_path, capsys):
+@pytest.mark.parametrize(
+    ("script", "flags", "message"), CASES, ids=[f"{s}:{' '.join(f)}" for s, f, _ in CASES]
+)
+def test_a_bad_argument_is_refused_before_any_work(
+    script, flags, message, places, tmp_path, capsys
+):
     if flags[0] == "--track" and message == "wandb":
         try:
             import wandb  # noqa: F401
@@ -308,14 +381,23 @@ def test_a_bad_argument_is_refused_before_any_work(script, flags, message, place
 
 def test_every_argument_of_every_script_has_a_case():
     for script in SCRIPTS:
-        fields = {field.name for field in dataclasses.fields(runpy.run_path(str(ROOT / script))["Args"])}
-        flagged = {flag[2:].split("=")[0].replace("-", "_") for s, flags, _ in CASES if s == script for flag in flags}
+        fields = {
+            field.name for field in dataclasses.fields(runpy.run_path(str(ROOT / script))["Args"])
+        }
+        flagged = {
+            flag[2:].split("=")[0].replace("-", "_")
+            for s, flags, _ in CASES
+            if s == script
+            for flag in flags
+        }
         missing = fields - flagged
         assert not missing, f"{script}: no bad-input case for {sorted(missing)}"
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_a_bad_dataset_file_is_refused_before_any_work(script, places, tmp_path_factory, tmp_path, capsys):
+def test_a_bad_dataset_file_is_refused_before_any_work(
+    script, places, tmp_path_factory, tmp_path, capsys
+):
     folder = tmp_path_factory.mktemp(f"bad_files_{script[:-3]}")
     for name, path, message in bad_files(folder, places["data"]):
         expect_refusal(script, ["--dataset-path", str(path)], message, places, tmp_path, capsys)
@@ -335,5 +417,7 @@ def test_the_cache_refusal_names_the_memory(places, tmp_path, capsys):
     argv = ["--dataset-path", str(places["data"]), "--output-dir", str(tmp_path / "out")]
     argv += ["--checkpoint", str(places["checkpoint"]), "--futures-per-pair", "1000000000"]
     code, _ = run_in_process("dwm_iql.py", argv, capsys)
-    needed, free = map(float, re.search(r"needs ([\d.]+) GiB and cpu has ([\d.]+) GiB free", code).groups())
+    needed, free = map(
+        float, re.search(r"needs ([\d.]+) GiB and cpu has ([\d.]+) GiB free", code).groups()
+    )
     assert needed > free > 0

@@ -70,7 +70,13 @@ def test_splits_load_and_match_the_simulator(built, split):
     # the sizes asked for; medium-replay is the buffer up to the snapshot at SAC step 400, medium-expert the medium
     # rollouts up to their last episode end (at most 500), then the 400 expert ones
     medium_part = report.get("medium_transitions", 0)
-    sizes = {"random": 500, "medium": 500, "expert": 400, "medium-replay": 400, "medium-expert": medium_part + 400}
+    sizes = {
+        "random": 500,
+        "medium": 500,
+        "expert": 400,
+        "medium-replay": 400,
+        "medium-expert": medium_part + 400,
+    }
     assert n == sizes[split] and (split != "medium-expert" or 0 < medium_part <= 500)
     assert not np.any(data["terminals"] & data["timeouts"])
 
@@ -83,20 +89,33 @@ def test_splits_load_and_match_the_simulator(built, split):
         next_obs, reward, terminated, _, _ = env.step(data["actions"][i])
         assert np.allclose(next_obs, data["next_observations"][i], atol=1e-4), i
         assert np.isclose(reward, data["rewards"][i], atol=1e-4), i
-        assert terminated == data["terminals"][i], i  # the env's own termination, e.g. the hopper fell
+        assert terminated == data["terminals"][i], (
+            i
+        )  # the env's own termination, e.g. the hopper fell
     env.close()
 
     complete = 0
     for begin, end in episodes(data):
         # inside an episode the next observation is the following observation; each episode starts at a reset
-        assert np.array_equal(data["next_observations"][begin : end - 1], data["observations"][begin + 1 : end])
+        assert np.array_equal(
+            data["next_observations"][begin : end - 1], data["observations"][begin + 1 : end]
+        )
         assert np.abs(data["infos/qpos"][begin] - env.init_qpos).max() <= 5e-3 + 1e-9
-        length, terminal, timeout = end - begin, data["terminals"][end - 1], data["timeouts"][end - 1]
+        length, terminal, timeout = (
+            end - begin,
+            data["terminals"][end - 1],
+            data["timeouts"][end - 1],
+        )
         assert length <= TIME_LIMIT
-        assert timeout == (length == TIME_LIMIT and not terminal)  # timeouts fall on the time limit, and only there
+        assert timeout == (
+            length == TIME_LIMIT and not terminal
+        )  # timeouts fall on the time limit, and only there
         complete += bool(terminal or timeout)
     assert report["episodes"] == complete
-    assert report["terminals"] == data["terminals"].sum() and report["timeouts"] == data["timeouts"].sum()
+    assert (
+        report["terminals"] == data["terminals"].sum()
+        and report["timeouts"] == data["timeouts"].sum()
+    )
     returns = [data["rewards"][b:e].sum(dtype=np.float64) for b, e in episodes(data)[:complete]]
     assert np.isclose(report["return_mean"], np.mean(returns))
     assert np.isclose(report["normalized_score"], dwm.normalized_score("hopper", np.mean(returns)))
@@ -104,14 +123,21 @@ def test_splits_load_and_match_the_simulator(built, split):
 
 def test_medium_expert_is_medium_then_expert(built):
     medium, joined, expert = (
-        read_file(built / f"hopper-{split}-local.hdf5") for split in ("medium", "medium-expert", "expert")
+        read_file(built / f"hopper-{split}-local.hdf5")
+        for split in ("medium", "medium-expert", "expert")
     )
     report = json.loads((built / "hopper-medium-expert-local.json").read_text())
     cut = report["medium_transitions"]
-    assert joined["terminals"].any() and joined["timeouts"].any()  # both kinds of episode end are exercised
-    assert medium["terminals"][cut - 1] or medium["timeouts"][cut - 1]  # the medium part ends at an episode end
+    assert (
+        joined["terminals"].any() and joined["timeouts"].any()
+    )  # both kinds of episode end are exercised
+    assert (
+        medium["terminals"][cut - 1] or medium["timeouts"][cut - 1]
+    )  # the medium part ends at an episode end
     for key in D4RL_DTYPES:
-        assert np.array_equal(joined[key][:cut], medium[key][:cut]) and np.array_equal(joined[key][cut:], expert[key])
+        assert np.array_equal(joined[key][:cut], medium[key][:cut]) and np.array_equal(
+            joined[key][cut:], expert[key]
+        )
     replay = json.loads((built / "hopper-medium-replay-local.json").read_text())
     assert replay["transitions"] == 400  # the whole replay buffer up to the snapshot
 
@@ -129,7 +155,9 @@ def test_resume_continues_the_run(built, tmp_path):
     assert state["step"] == 1200 and state["medium"]["step"] == 400
     for key, column in state["buffer"].items():
         assert torch.equal(column[:600], interrupted["buffer"][key])
-        assert torch.equal(column, uninterrupted["buffer"][key])  # the same run as without the interruption
+        assert torch.equal(
+            column, uninterrupted["buffer"][key]
+        )  # the same run as without the interruption
     for split in ("expert", "medium"):
         assert all(
             np.array_equal(a, b)
@@ -139,11 +167,26 @@ def test_resume_continues_the_run(built, tmp_path):
 
 
 def test_unreached_target_and_bad_input_are_one_line_errors(tmp_path):
-    never = ("--sac-steps", "200", "--learning-starts", "200", "--eval-every", "200", "--medium-target", "1e9")
+    never = (
+        "--sac-steps",
+        "200",
+        "--learning-starts",
+        "200",
+        "--eval-every",
+        "200",
+        "--medium-target",
+        "1e9",
+    )
     result = run_script(SCRIPT, "--output-dir", tmp_path, *TINY, *never)
     last_line = result.stderr.strip().splitlines()[-1]
-    assert result.returncode != 0 and last_line.startswith("error: the medium target") and "--sac-steps" in last_line
-    assert (tmp_path / "hopper-expert-local.hdf5").exists() and (tmp_path / "hopper-random-local.hdf5").exists()
+    assert (
+        result.returncode != 0
+        and last_line.startswith("error: the medium target")
+        and "--sac-steps" in last_line
+    )
+    assert (tmp_path / "hopper-expert-local.hdf5").exists() and (
+        tmp_path / "hopper-random-local.hdf5"
+    ).exists()
     assert not (tmp_path / "hopper-medium-local.hdf5").exists()
     for args in (["--env", "CartPole-v1"], ["--resume", "--output-dir", tmp_path / "empty"]):
         result = run_script(SCRIPT, *args)
@@ -157,9 +200,13 @@ def test_shipped_file_matches_its_report():
     dataset = dwm.load_dataset("hopper-medium-v2", str(path), "unused", "Hopper-v4")
     data = read_file(path)
     assert len(dataset.rewards) == report["transitions"] and report["env"] == "Hopper-v4"
-    complete = [(b, e) for b, e in episodes(data) if data["terminals"][e - 1] or data["timeouts"][e - 1]]
+    complete = [
+        (b, e) for b, e in episodes(data) if data["terminals"][e - 1] or data["timeouts"][e - 1]
+    ]
     returns = [data["rewards"][b:e].sum(dtype=np.float64) for b, e in complete]
     assert len(returns) == report["episodes"]
-    assert np.isclose(np.mean(returns), report["return_mean"]) and np.isclose(np.std(returns), report["return_std"])
+    assert np.isclose(np.mean(returns), report["return_mean"]) and np.isclose(
+        np.std(returns), report["return_std"]
+    )
     assert np.isclose(dwm.normalized_score("hopper", np.mean(returns)), report["normalized_score"])
     assert path.stat().st_size < 8 * 2**20

@@ -14,7 +14,14 @@ SCRIPTS = {
     "dwm_iql.py": RL,
     "dwm_pql.py": RL,
     "onestep_mve.py": ["d4rl-data", "run-utilities", "dwm-windows", "target-watch", "evaluation"],
-    "transformer_mve.py": ["d4rl-data", "run-utilities", "dwm-windows", "target-watch", "rollout-cache", "evaluation"],
+    "transformer_mve.py": [
+        "d4rl-data",
+        "run-utilities",
+        "dwm-windows",
+        "target-watch",
+        "rollout-cache",
+        "evaluation",
+    ],
     "decision_diffuser.py": DATA_MODEL_SAMPLER + ["dwm-windows", "evaluation"],
 }
 
@@ -31,4 +38,6 @@ def test_every_copy_of_a_block_is_identical(script):
     assert list(blocks) == SCRIPTS[script]
     for name, text in blocks.items():
         source = "train_dwm.py" if name in SCRIPTS["train_dwm.py"] else "dwm_td3bc.py"
-        assert text == copied_blocks(source)[name], f"{script}: copied block {name} differs from {source}"
+        assert text == copied_blocks(source)[name], (
+            f"{script}: copied block {name} differs from {source}"
+        )

@@ -26,7 +26,9 @@ def test_inverse_dynamics_fits_a_tiny_batch_and_drops_out_only_in_training(hoppe
     torch.manual_seed(0)
     model = decision_diffuser.DecisionDiffuser(CONFIG)
     states, next_states, actions = transitions(hopper_file)
-    windows = torch.stack([states, next_states], dim=1)  # (batch, 2, obs_dim): the loss reads the first pair
+    windows = torch.stack(
+        [states, next_states], dim=1
+    )  # (batch, 2, obs_dim): the loss reads the first pair
     window_actions = torch.stack([actions, torch.zeros_like(actions)], dim=1)
     optimizer = torch.optim.Adam(model.inverse_dynamics.parameters(), lr=2e-3)
     first = decision_diffuser.inverse_dynamics_loss(model, windows, window_actions).item()
@@ -38,11 +40,17 @@ def test_inverse_dynamics_fits_a_tiny_batch_and_drops_out_only_in_training(hoppe
     assert loss.item() < 0.1 * first
     pairs = torch.cat([states, next_states], dim=-1)
     model.train()
-    assert not torch.equal(model.inverse_dynamics(pairs), model.inverse_dynamics(pairs))  # dropout 0.1
+    assert not torch.equal(
+        model.inverse_dynamics(pairs), model.inverse_dynamics(pairs)
+    )  # dropout 0.1
     model.eval()
     assert torch.equal(model.inverse_dynamics(pairs), model.inverse_dynamics(pairs))
     layers = [layer for layer in model.inverse_dynamics if isinstance(layer, torch.nn.Linear)]
-    assert [layer.out_features for layer in layers] == [1024, 1024, 3]  # paper App. D: 3 layers, 1024 units
+    assert [layer.out_features for layer in layers] == [
+        1024,
+        1024,
+        3,
+    ]  # paper App. D: 3 layers, 1024 units
 
 
 def test_a_plan_starts_at_s_t_and_every_step_replans(hopper_file):
@@ -61,7 +69,9 @@ def test_a_plan_starts_at_s_t_and_every_step_replans(hopper_file):
     actions = planner(states)
     assert actions.shape == (5, 3) and actions.abs().max() <= 1 and len(planner.seconds) == 1
     torch.manual_seed(1)
-    returns, per_episode, per_action = decision_diffuser.evaluate_planner(planner, "Hopper-v4", 2, 0)
+    returns, per_episode, per_action = decision_diffuser.evaluate_planner(
+        planner, "Hopper-v4", 2, 0
+    )
     # replay the same episodes step by step with the same noise: one plan per environment step, timed per episode
     torch.manual_seed(1)
     env, lengths, totals = gym.make("Hopper-v4"), [], []
@@ -75,7 +85,9 @@ def test_a_plan_starts_at_s_t_and_every_step_replans(hopper_file):
             done, steps, total = terminated or truncated, steps + 1, total + reward
         lengths.append(steps)
         totals.append(total)
-    assert np.allclose(returns, totals) and len(per_action) == sum(lengths) and len(per_episode) == 2
+    assert (
+        np.allclose(returns, totals) and len(per_action) == sum(lengths) and len(per_episode) == 2
+    )
     assert np.isclose(per_episode[0], sum(per_action[: lengths[0]]))
     assert np.isclose(per_episode[1], sum(per_action[lengths[0] :]))
 
@@ -87,15 +99,28 @@ def test_the_cli_trains_evaluates_and_writes_results(hopper_file, tmp_path):
         "--log-every", "10",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert "it/s" in result.stdout and "inverse dynamics" in result.stdout and "ms per action" in result.stdout
+    assert (
+        "it/s" in result.stdout
+        and "inverse dynamics" in result.stdout
+        and "ms per action" in result.stdout
+    )
     (results_path,) = tmp_path.glob("*/results.json")
     results = json.loads(results_path.read_text())
     assert results["algorithm"] == "DD" and results["iterations_done"] == 20
     assert [e["iteration"] for e in results["evaluations"]] == [10, 20]
     assert results["config"]["rtg"] == 0.7  # the DWM scripts' default g_eval for hopper
-    timing = {f"inference_s_per_{unit}_{stat}" for unit in ("episode", "action") for stat in ("mean", "std")}
+    timing = {
+        f"inference_s_per_{unit}_{stat}"
+        for unit in ("episode", "action")
+        for stat in ("mean", "std")
+    }
     assert all(timing <= set(evaluation) for evaluation in results["evaluations"])
-    assert results["inference_s_per_episode_mean"] == results["evaluations"][-1]["inference_s_per_episode_mean"]
-    model, policy = decision_diffuser.load_policy(results_path.parent / "policy.pt", torch.device("cpu"))
+    assert (
+        results["inference_s_per_episode_mean"]
+        == results["evaluations"][-1]["inference_s_per_episode_mean"]
+    )
+    model, policy = decision_diffuser.load_policy(
+        results_path.parent / "policy.pt", torch.device("cpu")
+    )
     assert policy["iteration"] == 20 and model.horizon == 8
     assert model.act(torch.zeros(1, 11), 0.7, 1.2, 3, 0.5).shape == (1, 3)

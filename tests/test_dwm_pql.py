@@ -19,7 +19,10 @@ def test_penalized_rewards_on_a_hand_made_batch():
     assert torch.allclose(penalized, torch.tensor([[1.6, 1.6]]))
     # identical samples: no penalty, the mean reward
     same = dwm_pql.penalized_rewards(
-        rewards[:, :1].repeat(1, 3, 1), states[:, :1].repeat(1, 3, 1, 1), terminals[:, :1].repeat(1, 3, 1), kappa=1.0
+        rewards[:, :1].repeat(1, 3, 1),
+        states[:, :1].repeat(1, 3, 1, 1),
+        terminals[:, :1].repeat(1, 3, 1),
+        kappa=1.0,
     )
     assert torch.allclose(same, torch.tensor([[1.0, 2.0]]))
 
@@ -35,7 +38,9 @@ def test_a_sample_that_has_ended_leaves_the_mean_and_the_spread():
     assert torch.allclose(penalized, torch.tensor([[1.6, 2.0]]))
     # the target follows sample 1, which runs on: y = 1.6 + 0.5 * 2.0 + 0.25 * V
     continues = 1.0 - terminals[:, 0, :2].float()
-    assert dwm_pql.diffusion_mve_target(penalized, continues, torch.tensor([4.0]), 0.5).item() == pytest.approx(3.6)
+    assert dwm_pql.diffusion_mve_target(
+        penalized, continues, torch.tensor([4.0]), 0.5
+    ).item() == pytest.approx(3.6)
 
 
 def test_dwm_pql_end_to_end(dwm_checkpoint, hopper_file, tmp_path):

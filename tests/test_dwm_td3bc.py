@@ -17,13 +17,17 @@ import dwm_td3bc
 
 def test_diffusion_mve_target_on_hand_computed_numbers():
     rewards = torch.tensor([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]])
-    continues = torch.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 1.0]])  # the second future terminates at step t+1
+    continues = torch.tensor(
+        [[1.0, 1.0, 1.0], [1.0, 0.0, 1.0]]
+    )  # the second future terminates at step t+1
     bootstrap = torch.tensor([10.0, 10.0])
     target = dwm_td3bc.diffusion_mve_target(rewards, continues, bootstrap, gamma=0.5)
     # 1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 10 = 4.0; after the terminal at t+1 nothing more: 1 + 0.5 * 2 = 2.0
     assert torch.allclose(target, torch.tensor([4.0, 2.0]))
     # H = 1 on data is the one-step TD target r + gamma (1 - d) Q(s')
-    one_step = dwm_td3bc.diffusion_mve_target(torch.tensor([[1.0]]), torch.tensor([[0.0]]), torch.tensor([5.0]), 0.9)
+    one_step = dwm_td3bc.diffusion_mve_target(
+        torch.tensor([[1.0]]), torch.tensor([[0.0]]), torch.tensor([5.0]), 0.9
+    )
     assert one_step.item() == 1.0
 
 
@@ -50,10 +54,16 @@ def test_the_readme_loads_and_scores_a_trained_policy(hopper_file, tmp_path):
                   "--eval-every", "100")  # fmt: skip
     (policy_path,) = tmp_path.glob("*/policy.pt")
     readme = (ROOT / "README.md").read_text()
-    snippet = readme.split("### Loading a trained policy")[1].split("```python\n")[1].split("```")[0]
+    snippet = (
+        readme.split("### Loading a trained policy")[1].split("```python\n")[1].split("```")[0]
+    )
     assert "runs/quickstart/RUN/policy.pt" in snippet and '"walker2d"' in snippet
-    snippet = snippet.replace("runs/quickstart/RUN/policy.pt", str(policy_path)).replace('"walker2d"', '"hopper"')
-    result = subprocess.run([sys.executable, "-c", snippet], cwd=ROOT, capture_output=True, text=True, check=False)
+    snippet = snippet.replace("runs/quickstart/RUN/policy.pt", str(policy_path)).replace(
+        '"walker2d"', '"hopper"'
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", snippet], cwd=ROOT, capture_output=True, text=True, check=False
+    )
     assert result.returncode == 0, result.stderr
     episode_return, score = map(float, result.stdout.split())
     assert np.isclose(score, dwm_td3bc.normalized_score("hopper", episode_return))
@@ -74,7 +84,8 @@ def test_an_interrupted_run_keeps_its_policy_and_results(hopper_file, tmp_path):
     (results_path,) = tmp_path.glob("*/results.json")
     results = json.loads(results_path.read_text())
     assert (
-        results["iterations_done"] < 1_000_000 and results["evaluations"][-1]["iteration"] == results["iterations_done"]
+        results["iterations_done"] < 1_000_000
+        and results["evaluations"][-1]["iteration"] == results["iterations_done"]
     )
     policy = torch.load(results_path.parent / "policy.pt", weights_only=False)
     assert set(policy) == {"actor", "act_dim", "obs_mean", "obs_std", "eval_env"}
@@ -85,7 +96,8 @@ def test_missing_checkpoint_names_the_command_that_makes_it(hopper_file, tmp_pat
     last_line = result.stderr.strip().splitlines()[-1]
     assert result.returncode != 0 and "Traceback" not in result.stderr
     assert (
-        last_line.startswith("error: no DWM checkpoint at") and "python train_dwm.py --env hopper-tiny-v2" in last_line
+        last_line.startswith("error: no DWM checkpoint at")
+        and "python train_dwm.py --env hopper-tiny-v2" in last_line
     )
 
 
@@ -93,7 +105,10 @@ def test_checkpoint_of_another_dataset_is_refused(dwm_checkpoint, hopper_file, t
     other = tmp_path / "walker-tiny-v2.hdf5"
     other.write_bytes(hopper_file.read_bytes())
     result = run_script("dwm_td3bc.py", "--dataset-path", other, "--checkpoint", dwm_checkpoint)
-    assert "was trained on 'hopper-tiny-v2', not 'walker-tiny-v2'" in result.stderr.strip().splitlines()[-1]
+    assert (
+        "was trained on 'hopper-tiny-v2', not 'walker-tiny-v2'"
+        in result.stderr.strip().splitlines()[-1]
+    )
 
 
 def test_nan_loss_stops_the_run(hopper_file, tmp_path):
@@ -126,7 +141,11 @@ def test_vectorized_evaluation_equals_episodes_one_by_one():
 def test_cache_holds_m_futures_of_every_pair_in_order():
     n, m = 10, 3
     data = dwm_td3bc.Transitions(
-        torch.arange(n * 2.0).reshape(n, 2), torch.zeros(n, 1), torch.arange(n * 1.0), torch.zeros(n, 2), torch.ones(n)
+        torch.arange(n * 2.0).reshape(n, 2),
+        torch.zeros(n, 1),
+        torch.arange(n * 1.0),
+        torch.zeros(n, 2),
+        torch.ones(n),
     )
     calls = []
 
@@ -136,7 +155,12 @@ def test_cache_holds_m_futures_of_every_pair_in_order():
 
     rewards, states = dwm_td3bc.cache_futures(rollout, data, futures_per_pair=m, batch_size=12)
     assert rewards.shape == (n, m, 4) and states.shape == (n, m, 2)
-    assert calls == [1, 12, 12, 6]  # one future for the memory estimate, then 4 pairs x 3 futures a call
+    assert calls == [
+        1,
+        12,
+        12,
+        6,
+    ]  # one future for the memory estimate, then 4 pairs x 3 futures a call
     assert torch.equal(states, data.observations[:, None].expand(n, m, 2))
     assert torch.allclose(rewards, data.rewards[:, None, None].expand(n, m, 4), atol=0.1)
     assert not torch.equal(rewards[:, 0], rewards[:, 1])  # M distinct samples per pair
@@ -151,31 +175,54 @@ def test_dwm_td3bc_with_the_rollout_cache(dwm_checkpoint, hopper_file, tmp_path)
     assert result.returncode == 0, result.stderr
     (results_path,) = tmp_path.glob("*/results.json")
     assert json.loads(results_path.read_text())["config"]["futures_per_pair"] == 2
-    assert "caching futures: 1500/1500 pairs" in result.stdout and "cached 2 futures per pair" in result.stdout
+    assert (
+        "caching futures: 1500/1500 pairs" in result.stdout
+        and "cached 2 futures per pair" in result.stdout
+    )
 
 
 def test_feasible_range_and_the_data_s_best_return_on_hand_made_rewards():
-    rewards, ends = torch.tensor([1.0, 4.0, 3.0, 1.0]), np.array([2, 4])  # two episodes of two steps
+    rewards, ends = (
+        torch.tensor([1.0, 4.0, 3.0, 1.0]),
+        np.array([2, 4]),
+    )  # two episodes of two steps
     watch = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=False)
     assert (watch.low, watch.high) == (0.0, 8.0)  # 0 is feasible: an episode may end at once
     # returns-to-go: episode 1 (1 + 0.5 * 4, 4) = (3, 4), episode 2 (3 + 0.5 * 1, 1) = (3.5, 1); across the
     # episode boundary step 1 would be 4 + 0.5 * 3.5 = 5.75
     assert watch.data_return_max == 4.0
-    assert dwm_td3bc.TargetWatch(torch.tensor([-1.0, 2.0]), np.array([2]), gamma=0.5, bound=False).low == -2.0
+    assert (
+        dwm_td3bc.TargetWatch(torch.tensor([-1.0, 2.0]), np.array([2]), gamma=0.5, bound=False).low
+        == -2.0
+    )
 
 
 def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees():
-    rewards, ends = torch.tensor([0.5, 2.0]), np.array([2])  # range [0, 4], the data's best return 2
+    rewards, ends = (
+        torch.tensor([0.5, 2.0]),
+        np.array([2]),
+    )  # range [0, 4], the data's best return 2
     bounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=True)
     target = torch.tensor([3.0, 12.0, -1.0])
-    assert torch.equal(bounded(target), torch.tensor([3.0, 4.0, 0.0]))  # the critic regresses to these: mean 7/3
+    assert torch.equal(
+        bounded(target), torch.tensor([3.0, 4.0, 0.0])
+    )  # the critic regresses to these: mean 7/3
     mean, outside = bounded.check(100)
-    assert mean == pytest.approx(14 / 3) and outside == pytest.approx(2 / 3)  # raw: (3 + 12 - 1) / 3, 2 of 3
+    assert mean == pytest.approx(14 / 3) and outside == pytest.approx(
+        2 / 3
+    )  # raw: (3 + 12 - 1) / 3, 2 of 3
     assert bounded.diverged_at == 100 and bounded.warned_at == 100 and bounded.level() == 2
-    assert "DIVERGED at 100" in bounded.alarm() and "WARNING at 100: 66.7% of raw targets outside" in bounded.alarm()
+    assert (
+        "DIVERGED at 100" in bounded.alarm()
+        and "WARNING at 100: 66.7% of raw targets outside" in bounded.alarm()
+    )
     assert bounded.check(200) == (mean, outside)  # no new targets: the last window stands
     report = bounded.report()
-    assert report["mean_raw_target"] == pytest.approx(14 / 3) and report["diverged"] and report["diverged_at"] == 100
+    assert (
+        report["mean_raw_target"] == pytest.approx(14 / 3)
+        and report["diverged"]
+        and report["diverged_at"] == 100
+    )
     assert report["target_outside_fraction"] == pytest.approx(2 / 3) and report["warned_at"] == 100
     unbounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=False)
     assert torch.equal(unbounded(target), target)
@@ -184,8 +231,14 @@ def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees
 @pytest.mark.parametrize(
     ("targets", "warned"),
     [
-        ([1.0] * 99 + [5.0], False),  # 1% outside the range [0, 4], mean 1.04 below the data's best return 2
-        ([1.0] * 98 + [5.0] * 2, True),  # 2% outside: the bound clips enough to change what is learned
+        (
+            [1.0] * 99 + [5.0],
+            False,
+        ),  # 1% outside the range [0, 4], mean 1.04 below the data's best return 2
+        (
+            [1.0] * 98 + [5.0] * 2,
+            True,
+        ),  # 2% outside: the bound clips enough to change what is learned
         ([2.5] * 100, True),  # all inside the range, but the mean is above the data's best return
         ([1.9] * 100, False),
     ],
@@ -208,7 +261,9 @@ def far_off_world_model(dwm_checkpoint, path):
 
 
 @pytest.mark.parametrize("bound", ["none", "data"])
-def test_alarm_on_a_diverging_run_with_the_bound_on_or_off(dwm_checkpoint, hopper_file, tmp_path, bound):
+def test_alarm_on_a_diverging_run_with_the_bound_on_or_off(
+    dwm_checkpoint, hopper_file, tmp_path, bound
+):
     checkpoint = far_off_world_model(dwm_checkpoint, tmp_path / "far.pt")
     result = run_script(
         "dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path, "--checkpoint", checkpoint,
@@ -254,14 +309,20 @@ def test_a_cached_future_is_a_fresh_one_in_distribution(dwm_checkpoint, hopper_f
         return dwm_td3bc.imagined_rollout(model, batch, 0.7, args)
 
     torch.manual_seed(0)
-    cached_rewards, _, cached_states = dwm_td3bc.cache_futures(rollout, data, futures_per_pair=m, batch_size=1000)
+    cached_rewards, _, cached_states = dwm_td3bc.cache_futures(
+        rollout, data, futures_per_pair=m, batch_size=1000
+    )
     for i in range(len(pairs)):  # on the fly: m draws for pair i alone
-        alone = dwm_td3bc.Transitions(*(column[i : i + 1].expand(m, *column.shape[1:]) for column in data))
+        alone = dwm_td3bc.Transitions(
+            *(column[i : i + 1].expand(m, *column.shape[1:]) for column in data)
+        )
         rewards, _, states = rollout(alone)
         for cached, fresh in ((cached_rewards[i], rewards), (cached_states[i], states)):
             tolerance = 5 * ((cached.var(0) + fresh.var(0)) / m).sqrt() + 1e-5
             assert ((cached.mean(0) - fresh.mean(0)).abs() <= tolerance).all()
-            assert torch.allclose(cached.std(0), fresh.std(0), rtol=0.5, atol=1e-4)  # heavy tails: std varies
+            assert torch.allclose(
+                cached.std(0), fresh.std(0), rtol=0.5, atol=1e-4
+            )  # heavy tails: std varies
     # the pairs' futures differ, so a cache that mixed pairs up would fail the comparison above
     spread = (cached_states.mean(1)[1:] - cached_states.mean(1)[:-1]).abs().amax(1)
     assert (spread > 5 * (2 * cached_states.var(1).amax(1)[1:] / m).sqrt()).all()

@@ -12,10 +12,20 @@ def test_an_rl_probe_becomes_a_task_cost(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     # 50 iterations at 10 it/s (5 s), a 30 s cache, one 25 s evaluation: wall 60 s
-    results = {"iterations_done": 50, "iterations_per_second": 10.0, "cache_build_s": 30.0, "wall_time_s": 60.0}
+    results = {
+        "iterations_done": 50,
+        "iterations_per_second": 10.0,
+        "cache_build_s": 30.0,
+        "wall_time_s": 60.0,
+    }
     (run / "results.json").write_text(json.dumps(results))
     kind = grid_cost["rl_kind"]("DWM-TD3BC", 12, 36_000, tmp_path, 5_000)
-    assert (kind.speed, kind.fixed_s, kind.evaluation_s, kind.evaluations) == (10.0, 30.0, 25.0, 8)  # 36,000 / 5,000
+    assert (kind.speed, kind.fixed_s, kind.evaluation_s, kind.evaluations) == (
+        10.0,
+        30.0,
+        25.0,
+        8,
+    )  # 36,000 / 5,000
     assert abs(kind.hours() - (3_600 + 30 + 8 * 25) / 3_600) < 1e-12  # one run: 1.064 hours
 
 

@@ -34,7 +34,9 @@ def test_termination_rule_matches_the_simulator(env_id, task):
 
 def falling_hopper_model() -> onestep_mve.GaussianDynamics:
     """A real GaussianDynamics whose weights make z fall by 0.3 a step with reward 1, nearly without noise."""
-    model = onestep_mve.GaussianDynamics({"dataset": "toy", "obs_dim": 11, "act_dim": 3, "heldout_episodes": []})
+    model = onestep_mve.GaussianDynamics(
+        {"dataset": "toy", "obs_dim": 11, "act_dim": 3, "heldout_episodes": []}
+    )
     with torch.no_grad():
         for net in (model.mean_net, model.variance_net):
             net[-1].weight.zero_()
@@ -58,8 +60,14 @@ def test_rollout_has_the_right_length_and_stops_at_a_terminal():
         calls.append(len(s))
         return torch.zeros(len(s), 3)
 
-    rewards, continues, future, uncertainty = onestep_mve.imagined_rollout(model, policy, states, actions, 4, "hopper")
-    assert rewards.shape == continues.shape == uncertainty.shape == (2, 4) and future.shape == (2, 4, 11)
+    rewards, continues, future, uncertainty = onestep_mve.imagined_rollout(
+        model, policy, states, actions, 4, "hopper"
+    )
+    assert rewards.shape == continues.shape == uncertainty.shape == (2, 4) and future.shape == (
+        2,
+        4,
+        11,
+    )
     assert calls == [2, 2, 2]  # the policy picks the actions of steps t+1, t+2, t+3
     assert torch.allclose(future[0, :, 0], torch.tensor([0.9, 0.6, 0.3, 0.0]), atol=1e-2)
     assert continues[0].tolist() == [1.0, 0.0, 0.0, 0.0]
@@ -80,6 +88,11 @@ def test_cli_end_to_end_for_each_algo(onestep_checkpoint, hopper_file, tmp_path,
 def test_checkpoint_of_another_dataset_is_refused(onestep_checkpoint, hopper_file, tmp_path):
     other = tmp_path / "other-tiny-v2.hdf5"
     other.write_bytes(hopper_file.read_bytes())
-    result = run_script("onestep_mve.py", "--dataset-path", other, "--model-checkpoint", onestep_checkpoint)
+    result = run_script(
+        "onestep_mve.py", "--dataset-path", other, "--model-checkpoint", onestep_checkpoint
+    )
     assert result.returncode != 0 and "Traceback" not in result.stderr
-    assert "was trained on 'hopper-tiny-v2', not 'other-tiny-v2'" in result.stderr.strip().splitlines()[-1]
+    assert (
+        "was trained on 'hopper-tiny-v2', not 'other-tiny-v2'"
+        in result.stderr.strip().splitlines()[-1]
+    )

@@ -19,21 +19,35 @@ def test_the_models_share_the_dwm_windows_and_report_draws_them(
         "--prediction-windows", "20",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
-    dwm_windows = json.loads(dwm_checkpoint.with_suffix(".prediction_error.json").read_text())["window_starts"]
+    dwm_windows = json.loads(dwm_checkpoint.with_suffix(".prediction_error.json").read_text())[
+        "window_starts"
+    ]
     models = ["--dwm-checkpoint", dwm_checkpoint, "--onestep-checkpoint", onestep_checkpoint]
     models += ["--transformer-checkpoint", transformer_checkpoint]
-    result = run_script(SCRIPT, "--dataset-path", hopper_file, *models, "--prediction-windows", "20")
+    result = run_script(
+        SCRIPT, "--dataset-path", hopper_file, *models, "--prediction-windows", "20"
+    )
     assert result.returncode == 0, result.stderr
     assert "one-step obs" in result.stdout and "Transformer per-step MSE on 20" in result.stdout
 
     onestep = json.loads(onestep_checkpoint.with_suffix(".study.json").read_text())
     assert onestep["steps"] == list(range(1, 9)) and onestep["windows"] == 20
     assert onestep["window_starts"] == dwm_windows
-    assert (onestep["dwm_checkpoint"], onestep["model_checkpoint"]) == (str(dwm_checkpoint), str(onestep_checkpoint))
+    assert (onestep["dwm_checkpoint"], onestep["model_checkpoint"]) == (
+        str(dwm_checkpoint),
+        str(onestep_checkpoint),
+    )
     for model in ("one_step", "dwm"):
         curves = onestep[model]
-        assert len(curves["observation_mse"]) == len(curves["reward_mse"]) == len(curves["observation_mse_std"]) == 8
-        assert curves["observation_mse"][0] == 0.0 and curves["observation_mse"][-1] > 0  # given s_t, then predicted
+        assert (
+            len(curves["observation_mse"])
+            == len(curves["reward_mse"])
+            == len(curves["observation_mse_std"])
+            == 8
+        )
+        assert (
+            curves["observation_mse"][0] == 0.0 and curves["observation_mse"][-1] > 0
+        )  # given s_t, then predicted
     assert onestep_checkpoint.with_suffix(".study.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     transformer = json.loads(transformer_checkpoint.with_suffix(".study.json").read_text())
@@ -54,7 +68,10 @@ def test_the_models_share_the_dwm_windows_and_report_draws_them(
     assert "one-step obs" not in result.stdout
 
     # benchmarks/report.py reads the files as they are written and sees the three models on the same windows
-    for name, checkpoint in (("onestep", onestep_checkpoint), ("transformer", transformer_checkpoint)):
+    for name, checkpoint in (
+        ("onestep", onestep_checkpoint),
+        ("transformer", transformer_checkpoint),
+    ):
         shutil.copy(checkpoint.with_suffix(".study.json"), tmp_path / f"{name}.study.json")
     result = run_script("benchmarks/report.py", tmp_path)
     assert result.returncode == 0, result.stderr
@@ -67,7 +84,11 @@ def places(tmp_path_factory, dwm_checkpoint, onestep_checkpoint, transformer_che
     """The cases' files: the three checkpoints, each also without its held-out episodes, and a plain file."""
     folder = tmp_path_factory.mktemp("prediction_error_refusals")
     (folder / "file.txt").write_text("not a checkpoint\n")
-    models = {"dwm": dwm_checkpoint, "onestep": onestep_checkpoint, "transformer": transformer_checkpoint}
+    models = {
+        "dwm": dwm_checkpoint,
+        "onestep": onestep_checkpoint,
+        "transformer": transformer_checkpoint,
+    }
     for name, source in models.items():
         checkpoint = torch.load(source, weights_only=False)
         checkpoint["config"]["heldout_episodes"] = []
@@ -76,14 +97,28 @@ def places(tmp_path_factory, dwm_checkpoint, onestep_checkpoint, transformer_che
     return broken | models | {"file": folder / "file.txt", "folder": folder}
 
 
-REFUSALS = [(["--onestep-checkpoint", "{onestep}", *flags], message) for flags, message in SAMPLER] + [
+REFUSALS = [
+    (["--onestep-checkpoint", "{onestep}", *flags], message) for flags, message in SAMPLER
+] + [
     (["--onestep-checkpoint", "{onestep}", "--seed=-1"], "--seed must be in [0, inf), got -1"),
-    (["--sampling-steps", "6", "--onestep-checkpoint", "{onestep}"], "--sampling-steps must be at most the DWM's K"),
+    (
+        ["--sampling-steps", "6", "--onestep-checkpoint", "{onestep}"],
+        "--sampling-steps must be at most the DWM's K",
+    ),
     ([], "name a model to compare with the DWM"),
-    (["--dwm-checkpoint", "{folder}/none.pt", "--onestep-checkpoint", "{onestep}"], "none.pt is not a file"),
+    (
+        ["--dwm-checkpoint", "{folder}/none.pt", "--onestep-checkpoint", "{onestep}"],
+        "none.pt is not a file",
+    ),
     (["--onestep-checkpoint", "{folder}"], "--onestep-checkpoint {folder} is not a file"),
-    (["--transformer-checkpoint", "{folder}/none.pt"], "--transformer-checkpoint {folder}/none.pt is not a file"),
-    (["--dwm-checkpoint", "{dwm_no_holdout}", "--onestep-checkpoint", "{onestep}"], "holds out no episode to study"),
+    (
+        ["--transformer-checkpoint", "{folder}/none.pt"],
+        "--transformer-checkpoint {folder}/none.pt is not a file",
+    ),
+    (
+        ["--dwm-checkpoint", "{dwm_no_holdout}", "--onestep-checkpoint", "{onestep}"],
+        "holds out no episode to study",
+    ),
     (["--onestep-checkpoint", "{file}"], "is not a one-step model checkpoint"),
     (["--transformer-checkpoint", "{file}"], "is not a Transformer checkpoint"),
     (["--onestep-checkpoint", "{onestep_no_holdout}"], "the one-step model and the DWM"),
@@ -91,9 +126,16 @@ REFUSALS = [(["--onestep-checkpoint", "{onestep}", *flags], message) for flags, 
 ]
 
 
-@pytest.mark.parametrize(("flags", "message"), REFUSALS, ids=[" ".join(flags) for flags, _ in REFUSALS])
+@pytest.mark.parametrize(
+    ("flags", "message"), REFUSALS, ids=[" ".join(flags) for flags, _ in REFUSALS]
+)
 def test_a_bad_input_is_one_line_with_nothing_written(flags, message, places, hopper_file, capsys):
-    folders = {places["folder"], places["onestep"].parent, places["transformer"].parent, places["dwm"].parent}
+    folders = {
+        places["folder"],
+        places["onestep"].parent,
+        places["transformer"].parent,
+        places["dwm"].parent,
+    }
     before = sorted(path for folder in folders for path in folder.iterdir())
     argv = ["--dataset-path", str(hopper_file), "--dwm-checkpoint", str(places["dwm"])]
     code, printed = run_in_process(SCRIPT, argv + [flag.format(**places) for flag in flags], capsys)
@@ -104,5 +146,9 @@ def test_a_bad_input_is_one_line_with_nothing_written(flags, message, places, ho
 
 
 def test_the_dwm_is_required(hopper_file, places, capsys):
-    code, printed = run_in_process(SCRIPT, ["--dataset-path", str(hopper_file), "--onestep-checkpoint", "x.pt"], capsys)
-    assert code == 2 and "--dwm-checkpoint" in printed  # tyro's usage error for a missing required flag
+    code, printed = run_in_process(
+        SCRIPT, ["--dataset-path", str(hopper_file), "--onestep-checkpoint", "x.pt"], capsys
+    )
+    assert (
+        code == 2 and "--dwm-checkpoint" in printed
+    )  # tyro's usage error for a missing required flag

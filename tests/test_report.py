@@ -5,7 +5,18 @@ import json
 from conftest import run_script
 
 
-def write_run(folder, algorithm, seed, scores, mean_target, horizon=5, rtg=0.7, done=True, clipped=0.0, warned=False):
+def write_run(
+    folder,
+    algorithm,
+    seed,
+    scores,
+    mean_target,
+    horizon=5,
+    rtg=0.7,
+    done=True,
+    clipped=0.0,
+    warned=False,
+):
     run = folder / f"{algorithm}-H{horizon}-seed{seed}" / "run"
     run.mkdir(parents=True)
     results = {
@@ -19,8 +30,12 @@ def write_run(folder, algorithm, seed, scores, mean_target, horizon=5, rtg=0.7, 
 
 def test_both_protocols_and_the_paper_column_on_hand_computed_numbers(tmp_path):
     write_run(tmp_path, "DWM-TD3BC", 1, [10, 20, 30, 40], 100.0)  # final 40, last three 30
-    write_run(tmp_path, "DWM-TD3BC", 2, [20, 20, 20, 60], 200.0, clipped=0.02, warned=True)  # 60, 33.33
-    write_run(tmp_path, "DWM-TD3BC", 1, [70], 90.0, horizon=1)  # the paper's protocol picks H = 1: 70 > 50
+    write_run(
+        tmp_path, "DWM-TD3BC", 2, [20, 20, 20, 60], 200.0, clipped=0.02, warned=True
+    )  # 60, 33.33
+    write_run(
+        tmp_path, "DWM-TD3BC", 1, [70], 90.0, horizon=1
+    )  # the paper's protocol picks H = 1: 70 > 50
     write_run(tmp_path, "DWM-TD3BC", 3, [0], 0.0, done=False)  # unfinished: left out
     write_run(tmp_path, "TD3+BC", 1, [30, 30], 50.0)
     write_run(tmp_path, "TD3+BC", 2, [50], 70.0)
@@ -33,35 +48,67 @@ def test_both_protocols_and_the_paper_column_on_hand_computed_numbers(tmp_path):
     assert [cell.strip() for cell in row.strip("|").split("|")][1:] == [  # DWM-TD3BC alone: no one-step runs
         "70.0 ± 0.0 (H 1)", "50.0 ± 10.0 / 31.7 ± 1.7", "150.0 (1.00%, 1/2, 0/2)", "65.0",
     ]  # fmt: skip
-    (row,) = [line for line in model_free_table.splitlines() if line.startswith("| hopper-medium-v2")]
+    (row,) = [
+        line for line in model_free_table.splitlines() if line.startswith("| hopper-medium-v2")
+    ]
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     # TD3+BC: final 30, 50; last three 30, 50; mean target 60; the paper's 0.58
-    assert cells[1:5] == ["40.0 ± 10.0", "40.0 ± 10.0 / 40.0 ± 10.0", "60.0 (0.00%, 0/2, 0/2)", "58.0"]
+    assert cells[1:5] == [
+        "40.0 ± 10.0",
+        "40.0 ± 10.0 / 40.0 ± 10.0",
+        "60.0 (0.00%, 0/2, 0/2)",
+        "58.0",
+    ]
     # DWM-TD3BC: the paper's protocol H = 1; the strict H = 5: final 50 +- 10, last three 31.7 +- 1.7, target 150,
     # 0% and 2% of the targets clipped (mean 1%), seed 2 warned
-    assert cells[5:9] == ["70.0 ± 0.0 (H 1)", "50.0 ± 10.0 / 31.7 ± 1.7", "150.0 (1.00%, 1/2, 0/2)", "65.0"]
+    assert cells[5:9] == [
+        "70.0 ± 0.0 (H 1)",
+        "50.0 ± 10.0 / 31.7 ± 1.7",
+        "150.0 (1.00%, 1/2, 0/2)",
+        "65.0",
+    ]
     (average,) = [line for line in model_free_table.splitlines() if line.startswith("| average")]
-    assert [cell.strip() for cell in average.strip("|").split("|")][5:9] == ["70.0", "50.0 / 31.7", "", "65.0"]
+    assert [cell.strip() for cell in average.strip("|").split("|")][5:9] == [
+        "70.0",
+        "50.0 / 31.7",
+        "",
+        "65.0",
+    ]
     assert (tmp_path / "return_vs_horizon.png").exists()  # DWM-TD3BC at two horizons
 
 
 def test_an_empty_folder_is_a_one_line_error(tmp_path):
     result = run_script("benchmarks/report.py", tmp_path)
-    assert result.returncode == 1 and result.stderr.startswith("error: no complete results.json or study under")
+    assert result.returncode == 1 and result.stderr.startswith(
+        "error: no complete results.json or study under"
+    )
 
 
 def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
     write_run(tmp_path, "DWM-TD3BC", 1, [40, 50, 60], 100.0)
-    write_run(tmp_path, "T-TD3BC", 1, [10, 20, 30], 80.0, rtg=9.0)  # DT's 3600 over hopper's scale 400
+    write_run(
+        tmp_path, "T-TD3BC", 1, [10, 20, 30], 80.0, rtg=9.0
+    )  # DT's 3600 over hopper's scale 400
     write_run(tmp_path, "T-TD3BC", 2, [30, 40, 50], 120.0, rtg=9.0)
-    write_run(tmp_path, "DD", 1, [15, 25], None, horizon=None)  # Decision Diffuser: no horizon, no critic
+    write_run(
+        tmp_path, "DD", 1, [15, 25], None, horizon=None
+    )  # Decision Diffuser: no horizon, no critic
     studies = tmp_path / "models"
     studies.mkdir()
     steps, windows = [1, 2, 3], [5, 17, 40]
     curve = {"observation_mse": [0.0, 0.1, 0.2], "reward_mse": [0.01, 0.02, 0.03]}
-    onestep = {"dataset": "hopper-medium-v2", "steps": steps, "window_starts": windows, "one_step": curve, "dwm": curve}
+    onestep = {
+        "dataset": "hopper-medium-v2",
+        "steps": steps,
+        "window_starts": windows,
+        "one_step": curve,
+        "dwm": curve,
+    }
     transformer = {"dataset": "hopper-medium-v2", "steps": steps, "window_starts": windows}
-    transformer["transformer"] = {"observation_mse": [0.0, 0.3, 0.9], "reward_mse": [0.01, 0.02, 0.03]}
+    transformer["transformer"] = {
+        "observation_mse": [0.0, 0.3, 0.9],
+        "reward_mse": [0.01, 0.02, 0.03],
+    }
     (studies / "onestep.study.json").write_text(json.dumps(onestep))
     (studies / "transformer.study.json").write_text(json.dumps(transformer))
     result = run_script("benchmarks/report.py", tmp_path)
@@ -71,8 +118,18 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
     (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
     cells = [cell.strip() for cell in row.strip("|").split("|")]
     # T-TD3BC at H = 5 and g_eval 9.0: final 30, 50; last three 20, 40; mean target 100; the paper's 0.58
-    assert cells[1:5] == ["40.0 ± 10.0 (H 5)", "40.0 ± 10.0 / 30.0 ± 10.0", "100.0 (0.00%, 0/2, 0/2)", "58.0"]
-    assert cells[5:9] == ["60.0 ± 0.0 (H 5)", "60.0 ± 0.0 / 50.0 ± 0.0", "100.0 (0.00%, 0/1, 0/1)", "65.0"]
+    assert cells[1:5] == [
+        "40.0 ± 10.0 (H 5)",
+        "40.0 ± 10.0 / 30.0 ± 10.0",
+        "100.0 (0.00%, 0/2, 0/2)",
+        "58.0",
+    ]
+    assert cells[5:9] == [
+        "60.0 ± 0.0 (H 5)",
+        "60.0 ± 0.0 / 50.0 ± 0.0",
+        "100.0 (0.00%, 0/1, 0/1)",
+        "65.0",
+    ]
     section = report.split("## DWM-TD3BC against Decision Diffuser")[1].split("##")[0]
     (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
     # DD at the default g_eval 0.7: final 25, last three 20, no mean target; the paper's 0.49
@@ -83,5 +140,8 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
         "49.0",
     ]
     assert "all on the same 3 held-out windows" in report
-    assert "| Transformer | 0 | 0.3 | 0.9 |" in report and "| one-step model | 0 | 0.1 | 0.2 |" in report
+    assert (
+        "| Transformer | 0 | 0.3 | 0.9 |" in report
+        and "| one-step model | 0 | 0.1 | 0.2 |" in report
+    )
     assert (tmp_path / "prediction_error_hopper-medium-v2.png").read_bytes()[:4] == b"\x89PNG"

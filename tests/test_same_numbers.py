@@ -9,9 +9,15 @@ import same_numbers
 
 
 def test_every_moved_leaf_is_listed_and_nothing_else():
-    recorded = {"losses": [0.5, 0.25], "run": {"evaluations": [{"return_mean": 10.0}], "mean_raw_target": 3.0}}
+    recorded = {
+        "losses": [0.5, 0.25],
+        "run": {"evaluations": [{"return_mean": 10.0}], "mean_raw_target": 3.0},
+    }
     assert same_numbers.differences(recorded, recorded) == []
-    measured = {"losses": [0.5, 0.25000001], "run": {"evaluations": [{"return_mean": 10.0}], "extra": 1}}
+    measured = {
+        "losses": [0.5, 0.25000001],
+        "run": {"evaluations": [{"return_mean": 10.0}], "extra": 1},
+    }
     assert same_numbers.differences(recorded, measured) == [
         "/losses[1]: recorded 0.25, now 0.25000001",
         "/run/mean_raw_target: recorded 3.0, now None",
@@ -25,5 +31,6 @@ def test_every_moved_leaf_is_listed_and_nothing_else():
 def test_it_needs_exactly_one_of_record_and_check():
     result = run_script("benchmarks/same_numbers.py")
     assert (
-        result.returncode == 1 and result.stderr.strip() == "error: pass exactly one of --record FILE and --check FILE"
+        result.returncode == 1
+        and result.stderr.strip() == "error: pass exactly one of --record FILE and --check FILE"
     )

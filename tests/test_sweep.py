@@ -20,7 +20,9 @@ def run_sweep(output_dir, *flags):
         "--output-dir",
         str(output_dir),
     ]
-    return subprocess.run([*command, "--num-cpus", "2", *flags], capture_output=True, text=True, cwd=ROOT, check=False)
+    return subprocess.run(
+        [*command, "--num-cpus", "2", *flags], capture_output=True, text=True, cwd=ROOT, check=False
+    )
 
 
 @pytest.fixture(scope="module")
@@ -36,19 +38,37 @@ def test_the_smoke_grid_runs_models_then_rl_runs(smoke_sweep):
     lines = [line for line in result.stdout.splitlines() if line.startswith("[")]
     order = [line.split(": ", 1)[1].split(" (")[0] for line in lines]
     # every RL run finished after the model it needs
-    assert order.index("hopper-medium-local DWM") < order.index("hopper-medium-local DWM-TD3BC H3 seed 1")
-    assert order.index("hopper-medium-local one-step model") < order.index("hopper-medium-local OneStep-IQL H2 seed 1")
-    assert order.index("hopper-medium-local Transformer") < order.index("hopper-medium-local T-TD3BC H2 seed 1")
+    assert order.index("hopper-medium-local DWM") < order.index(
+        "hopper-medium-local DWM-TD3BC H3 seed 1"
+    )
+    assert order.index("hopper-medium-local one-step model") < order.index(
+        "hopper-medium-local OneStep-IQL H2 seed 1"
+    )
+    assert order.index("hopper-medium-local Transformer") < order.index(
+        "hopper-medium-local T-TD3BC H2 seed 1"
+    )
     data = output_dir / "hopper-medium-local"
     for model in ("dwm-T4.pt", "onestep.pt", "transformer-T4.pt"):
         assert (data / "models" / model).exists()
-    runs = ("DWM-TD3BC/H3/seed1", "OneStep-IQL/H2/seed1", "T-TD3BC/H2/seed1", "IQL/model-free/seed1")
+    runs = (
+        "DWM-TD3BC/H3/seed1",
+        "OneStep-IQL/H2/seed1",
+        "T-TD3BC/H2/seed1",
+        "IQL/model-free/seed1",
+    )
     for run in (*runs, "DD/default-rtg/seed1"):
         (results_path,) = (data / run).glob("*/results.json")
         results = json.loads(results_path.read_text())
-        assert results["iterations_done"] == results["config"]["num_iterations"] == (5 if "DD" in run else 20)
+        assert (
+            results["iterations_done"]
+            == results["config"]["num_iterations"]
+            == (5 if "DD" in run else 20)
+        )
     dwm_run = json.loads(next((data / "DWM-TD3BC/H3/seed1").glob("*/results.json")).read_text())
-    assert dwm_run["dwm_checkpoint"] == str(data / "models" / "dwm-T4.pt") and dwm_run["config"]["horizon"] == 3
+    assert (
+        dwm_run["dwm_checkpoint"] == str(data / "models" / "dwm-T4.pt")
+        and dwm_run["config"]["horizon"] == 3
+    )
 
 
 def test_a_second_call_skips_what_is_complete(smoke_sweep):
@@ -61,7 +81,9 @@ def test_a_second_call_skips_what_is_complete(smoke_sweep):
 def test_a_failed_run_is_reported_and_the_others_go_on(smoke_sweep):
     output_dir, _ = smoke_sweep
     sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
-    grid = dataclasses.replace(sweep["GRIDS"]["smoke"], dwm_horizons=(3, 4))  # H = 4 is not below T = 4
+    grid = dataclasses.replace(
+        sweep["GRIDS"]["smoke"], dwm_horizons=(3, 4)
+    )  # H = 4 is not below T = 4
     args = sweep["Args"](grid="smoke", output_dir=str(output_dir))
     ray.init(num_cpus=2, include_dashboard=False)
     try:
@@ -69,5 +91,8 @@ def test_a_failed_run_is_reported_and_the_others_go_on(smoke_sweep):
     finally:
         ray.shutdown()
     failed = results.pop("hopper-medium-local DWM-TD3BC H4 seed 1")
-    assert failed["status"] == "failed" and "error: --horizon 4 must be in [1, T) with T = 4" in failed["log"]
+    assert (
+        failed["status"] == "failed"
+        and "error: --horizon 4 must be in [1, T) with T = 4" in failed["log"]
+    )
     assert {result["status"] for result in results.values()} == {"skipped"}

@@ -12,7 +12,9 @@ from conftest import run_script, write_d4rl_file
 import train_dwm as dwm
 
 
-def tiny_config(obs_dim=3, act_dim=2, horizon=4, diffusion_steps=5, prediction="epsilon", state_normalizer="cdf"):
+def tiny_config(
+    obs_dim=3, act_dim=2, horizon=4, diffusion_steps=5, prediction="epsilon", state_normalizer="cdf"
+):
     return {
         "dataset": "toy", "task": "hopper", "eval_env": "Hopper-v4", "obs_dim": obs_dim, "act_dim": act_dim,
         "sequence_length": horizon, "diffusion_steps": diffusion_steps, "dim": 8, "dim_mults": [1, 2],
@@ -69,7 +71,9 @@ def test_an_unflagged_seam_splits_episodes(tmp_path, hopper_file):
 
 
 def test_rollout_file_has_d4rl_semantics(tmp_path):
-    columns = write_d4rl_file(tmp_path / "f.hdf5", "Hopper-v4", num_steps=200, max_episode_steps=60, seed=3)
+    columns = write_d4rl_file(
+        tmp_path / "f.hdf5", "Hopper-v4", num_steps=200, max_episode_steps=60, seed=3
+    )
     ends = np.flatnonzero(columns["terminals"] | columns["timeouts"])
     # next_observations of a step is the observation of the next step inside an episode
     inside = np.setdiff1d(np.arange(199), ends)
@@ -106,7 +110,11 @@ def test_normalizers_are_fit_on_real_steps_not_the_padding():
     dwm.fit_normalizers(model, windows)
     assert model.reward_range.tolist() == [1.0, 4.0]
     # the x0 clip is the training table's range in the model's space: the padding's zero reward lies below -1
-    assert math.isclose(model.x0_low[-2].item(), dwm.normalize_rewards(model, torch.tensor(0.0)).item(), rel_tol=1e-6)
+    assert math.isclose(
+        model.x0_low[-2].item(),
+        dwm.normalize_rewards(model, torch.tensor(0.0)).item(),
+        rel_tol=1e-6,
+    )
     assert model.x0_high[-2] == 1 and model.x0_low[:3].tolist() == [-1, -1, -1]
 
 
@@ -135,7 +143,9 @@ def test_normalizers_round_trip():
     assert torch.allclose(normalized.median(0).values, torch.zeros(3), atol=0.05)
     rewards = torch.as_tensor(data.rewards)
     normalized_rewards = dwm.normalize_rewards(model, rewards)
-    assert math.isclose(normalized_rewards.min().item(), -1) and math.isclose(normalized_rewards.max().item(), 1)
+    assert math.isclose(normalized_rewards.min().item(), -1) and math.isclose(
+        normalized_rewards.max().item(), 1
+    )
     assert torch.allclose(model.unnormalize_rewards(normalized_rewards), rewards, atol=1e-5)
 
 
@@ -153,12 +163,17 @@ def test_cosine_schedule_matches_closed_form():
     for k in range(1, steps):
         assert math.isclose(alpha_bar[k].item(), f(k) / f(0), rel_tol=1e-12)
     # f(K) is ~0, so beta_K = 1 - f(K)/f(K-1) is clipped at 0.999
-    assert math.isclose(alpha_bar[steps].item(), alpha_bar[steps - 1].item() * (1 - 0.999), rel_tol=1e-9)
+    assert math.isclose(
+        alpha_bar[steps].item(), alpha_bar[steps - 1].item() * (1 - 0.999), rel_tol=1e-9
+    )
 
 
 def test_posterior_matches_bayes_rule():
     alpha_bar = dwm.cosine_schedule(5)
-    x_k, x0 = torch.tensor([0.3, -1.2], dtype=torch.float64), torch.tensor([0.5, 0.1], dtype=torch.float64)
+    x_k, x0 = (
+        torch.tensor([0.3, -1.2], dtype=torch.float64),
+        torch.tensor([0.5, 0.1], dtype=torch.float64),
+    )
     for k in range(2, 6):
         mean, std = dwm.posterior(x_k, x0, alpha_bar[k], alpha_bar[k - 1])
         # product of q(x_{k-1} | x0) = N(sqrt(abar_{k-1}) x0, 1 - abar_{k-1}) and q(x_k | x_{k-1})
@@ -167,7 +182,9 @@ def test_posterior_matches_bayes_rule():
         expected_mean = (
             alpha_bar[k - 1].sqrt() * x0 / (1 - alpha_bar[k - 1]) + (1 - beta).sqrt() * x_k / beta
         ) / precision
-        assert torch.allclose(mean, expected_mean) and math.isclose(std.item(), precision.rsqrt().item())
+        assert torch.allclose(mean, expected_mean) and math.isclose(
+            std.item(), precision.rsqrt().item()
+        )
     # the last step goes to alpha_bar = 1: the posterior is x0 itself, without noise
     mean, std = dwm.posterior(x_k, x0, alpha_bar[1], torch.tensor(1.0, dtype=torch.float64))
     assert torch.allclose(mean, x0) and std == 0
@@ -175,7 +192,13 @@ def test_posterior_matches_bayes_rule():
 
 def test_stride_schedule_is_equally_spaced_and_ends_at_k():
     assert dwm.stride_schedule(5, 3) == [(5, 3), (3, 1), (1, 0)]
-    assert dwm.stride_schedule(5, 5) == [(5, 4), (4, 3), (3, 2), (2, 1), (1, 0)]  # N = K: the full reverse process
+    assert dwm.stride_schedule(5, 5) == [
+        (5, 4),
+        (4, 3),
+        (3, 2),
+        (2, 1),
+        (1, 0),
+    ]  # N = K: the full reverse process
     assert dwm.stride_schedule(5, 1) == [(5, 0)]
 
 
@@ -197,21 +220,39 @@ def test_inpainting_keeps_state_and_action_exact():
     model = make_model()
     states, actions = torch.randn(6, 3), torch.rand(6, 2) * 2 - 1
     known = model.known_values(model.normalize_states(states), actions)
-    x = dwm.denoise(model, known, actions, torch.full((6,), 0.7), guidance=1.2, sampling_steps=3, temperature=0.5)
+    x = dwm.denoise(
+        model,
+        known,
+        actions,
+        torch.full((6,), 0.7),
+        guidance=1.2,
+        sampling_steps=3,
+        temperature=0.5,
+    )
     assert x.shape == (6, 4, 3 + 2 + 2)
     assert torch.equal(x[:, 0, :5], known[:, 0, :5])  # s_t (normalized) and a_t
     assert torch.equal(x[:, 1:, 3:5], torch.zeros(6, 3, 2))  # future actions are not modelled
     futures = dwm.sample_futures(model, states, actions, torch.full((6,), 0.7), guidance=1.2)
     assert torch.equal(futures.states[:, 0], states)
-    assert futures.states.shape == (6, 4, 3) and futures.rewards.shape == (6, 4) and futures.terminals.shape == (6, 4)
+    assert (
+        futures.states.shape == (6, 4, 3)
+        and futures.rewards.shape == (6, 4)
+        and futures.terminals.shape == (6, 4)
+    )
     assert futures.terminals.dtype == torch.bool
 
 
 def test_stride_sampling_calls_the_network_n_times_with_both_conditions_batched():
     model = make_model()
     calls = count_calls(model)
-    dwm.sample_futures(model, torch.randn(5, 3), torch.zeros(5, 2), torch.zeros(5), guidance=1.2, sampling_steps=3)
-    assert calls == [10, 10, 10]  # N = 3 calls, each with the conditional and null halves of the batch
+    dwm.sample_futures(
+        model, torch.randn(5, 3), torch.zeros(5, 2), torch.zeros(5), guidance=1.2, sampling_steps=3
+    )
+    assert calls == [
+        10,
+        10,
+        10,
+    ]  # N = 3 calls, each with the conditional and null halves of the batch
 
 
 def test_guidance_one_is_the_conditional_prediction():
@@ -226,7 +267,13 @@ def test_guidance_one_is_the_conditional_prediction():
             )
         torch.manual_seed(1)
         x = dwm.denoise(
-            model, model.known_values(model.normalize_states(states), actions), actions, rtg, guidance, 3, 0.5
+            model,
+            model.known_values(model.normalize_states(states), actions),
+            actions,
+            rtg,
+            guidance,
+            3,
+            0.5,
         )
         if handle:
             handle.remove()
@@ -240,7 +287,9 @@ def test_terminal_flag_is_absorbing_and_outputs_are_in_dataset_units(monkeypatch
     model = make_model()
     states = torch.randn(2, 3)
     x = model.known_values(model.normalize_states(states), torch.zeros(2, 2))
-    x[:, :, -1] = torch.tensor([[-1.0, 1.0, -1.0, -1.0], [-1.0, -1.0, -1.0, 1.0]])  # the flag channel d
+    x[:, :, -1] = torch.tensor(
+        [[-1.0, 1.0, -1.0, -1.0], [-1.0, -1.0, -1.0, 1.0]]
+    )  # the flag channel d
     x[:, :, -2] = 0.0  # normalized reward 0 is the middle of the reward range [-1, 3]
     x[:, 1:, :3] = 1.0  # normalized state 1 is the top quantile, 2
     monkeypatch.setattr(dwm, "denoise", lambda *args: x)
@@ -258,7 +307,12 @@ def real_training_batch(hopper_file, model, batch_size=32):
     rows, rtg_rows = dwm.window_tensors(model, windows, torch.device("cpu"))
     starts = torch.as_tensor(windows.starts[:batch_size])
     x0 = rows[starts[:, None] + torch.arange(model.horizon)]
-    return x0, rtg_rows[starts], torch.as_tensor(windows.states[starts]), torch.as_tensor(windows.actions[starts])
+    return (
+        x0,
+        rtg_rows[starts],
+        torch.as_tensor(windows.states[starts]),
+        torch.as_tensor(windows.actions[starts]),
+    )
 
 
 @pytest.mark.parametrize("prediction", ["epsilon", "x0"])
@@ -267,7 +321,9 @@ def test_training_shows_the_network_what_sampling_shows_it(hopper_file, predicti
 
     The first landed version inpainted the true future actions of the data in training and zeros at sampling.
     """
-    model = dwm.DiffusionWorldModel(tiny_config(obs_dim=11, act_dim=3, horizon=8, prediction=prediction))
+    model = dwm.DiffusionWorldModel(
+        tiny_config(obs_dim=11, act_dim=3, horizon=8, prediction=prediction)
+    )
     x0, rtg, states, actions = real_training_batch(hopper_file, model)
     assert x0[:, 1:, 11:14].abs().sum() > 0  # the data's future actions are there to leak
     inputs = []
@@ -276,9 +332,14 @@ def test_training_shows_the_network_what_sampling_shows_it(hopper_file, predicti
     dwm.sample_futures(model, states, actions, rtg, guidance=1.2, sampling_steps=3)
     handle.remove()
     (train_x, _, _, train_action, _), (sample_x, _, _, sample_action, _) = inputs[0], inputs[1]
-    sample_x, sample_action = sample_x[: len(states)], sample_action[: len(states)]  # the conditional half
+    sample_x, sample_action = (
+        sample_x[: len(states)],
+        sample_action[: len(states)],
+    )  # the conditional half
     assert torch.allclose(train_x[:, model.known], sample_x[:, model.known], atol=1e-6)
-    assert torch.equal(train_x[:, 1:, 11:14], torch.zeros(len(states), 7, 3))  # no future action of the data
+    assert torch.equal(
+        train_x[:, 1:, 11:14], torch.zeros(len(states), 7, 3)
+    )  # no future action of the data
     assert torch.equal(train_action, sample_action)
 
 
@@ -286,7 +347,9 @@ def test_training_shows_the_network_what_sampling_shows_it(hopper_file, predicti
 @pytest.mark.parametrize("prediction", ["epsilon", "x0"])
 def test_x0_estimate_inverts_the_regression_target(prediction, state_normalizer):
     """A perfect network (its output the regression target) gives back x0 from x_k at every diffusion step."""
-    model = dwm.DiffusionWorldModel(tiny_config(prediction=prediction, state_normalizer=state_normalizer))
+    model = dwm.DiffusionWorldModel(
+        tiny_config(prediction=prediction, state_normalizer=state_normalizer)
+    )
     model.x0_low.fill_(-10)
     model.x0_high.fill_(10)
     x0, noise = torch.rand(6, 4, 7) * 2 - 1, torch.randn(6, 4, 7)
@@ -294,7 +357,9 @@ def test_x0_estimate_inverts_the_regression_target(prediction, state_normalizer)
         alpha_bar = model.alpha_bar[k]
         x_k = alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise
         estimate = model.estimate_x0(x_k, dwm.regression_target(model, x0, noise), alpha_bar)
-        assert torch.allclose(estimate, x0, atol=2e-3 if prediction == "epsilon" and k == 5 else 1e-5)
+        assert torch.allclose(
+            estimate, x0, atol=2e-3 if prediction == "epsilon" and k == 5 else 1e-5
+        )
     model.x0_low.fill_(-1)
     model.x0_high.fill_(0.5)
     clipped = model.estimate_x0(x_k, dwm.regression_target(model, x0, noise), alpha_bar)
@@ -305,7 +370,9 @@ def test_gaussian_state_normalizer_round_trips():
     model = dwm.DiffusionWorldModel(tiny_config(state_normalizer="gaussian"))
     data = toy_dataset([np.ones(40)], [False])
     data = data._replace(
-        observations=(np.random.default_rng(0).normal(size=(40, 3)) * [1, 10, 0.1] + 5).astype(np.float32)
+        observations=(np.random.default_rng(0).normal(size=(40, 3)) * [1, 10, 0.1] + 5).astype(
+            np.float32
+        )
     )
     dwm.fit_normalizers(model, dwm.build_windows(data, horizon=4, gamma=0.99))
     states = torch.as_tensor(data.observations)
@@ -313,7 +380,9 @@ def test_gaussian_state_normalizer_round_trips():
     assert torch.allclose(normalized.mean(0), torch.zeros(3), atol=1e-5)
     assert torch.allclose(normalized.std(0, unbiased=False), torch.ones(3), atol=0.05)
     assert torch.allclose(model.unnormalize_states(normalized), states, atol=1e-4)
-    assert torch.allclose(model.x0_low[:3], normalized.min(0).values)  # the wider clip: the data's own range
+    assert torch.allclose(
+        model.x0_low[:3], normalized.min(0).values
+    )  # the wider clip: the data's own range
     assert torch.allclose(model.x0_high[:3], normalized.max(0).values)
 
 
@@ -366,13 +435,34 @@ def test_prediction_error_writes_per_step_mse(dwm_checkpoint, hopper_file):
 
 
 def test_resume_continues_exactly_like_an_uninterrupted_run(hopper_file, tmp_path):
-    common = ["--dataset-path", hopper_file, "--preset", "small", "--log-every", "10", "--checkpoint-every", "10"]
+    common = [
+        "--dataset-path",
+        hopper_file,
+        "--preset",
+        "small",
+        "--log-every",
+        "10",
+        "--checkpoint-every",
+        "10",
+    ]
     common += ["--ema-start", "10"]
-    straight = run_script("train_dwm.py", *common, "--output-dir", tmp_path / "a", "--num-iterations", "30")
+    straight = run_script(
+        "train_dwm.py", *common, "--output-dir", tmp_path / "a", "--num-iterations", "30"
+    )
     assert straight.returncode == 0, straight.stderr
-    first = run_script("train_dwm.py", *common, "--output-dir", tmp_path / "b", "--num-iterations", "20")
+    first = run_script(
+        "train_dwm.py", *common, "--output-dir", tmp_path / "b", "--num-iterations", "20"
+    )
     assert first.returncode == 0, first.stderr
-    resumed = run_script("train_dwm.py", *common, "--output-dir", tmp_path / "b", "--num-iterations", "30", "--resume")
+    resumed = run_script(
+        "train_dwm.py",
+        *common,
+        "--output-dir",
+        tmp_path / "b",
+        "--num-iterations",
+        "30",
+        "--resume",
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert "resuming from iteration 20" in resumed.stdout
     a = torch.load(tmp_path / "a" / "dwm" / "hopper-tiny-v2.pt", weights_only=True)
@@ -413,7 +503,14 @@ def test_unknown_dataset_name_lists_the_valid_ones():
 
 
 def test_missing_file(tmp_path):
-    expect_error("no dataset file at", dwm.load_dataset, "hopper-medium-v2", str(tmp_path / "none.hdf5"), "x", None)
+    expect_error(
+        "no dataset file at",
+        dwm.load_dataset,
+        "hopper-medium-v2",
+        str(tmp_path / "none.hdf5"),
+        "x",
+        None,
+    )
 
 
 def test_missing_key(tmp_path, hopper_file):
@@ -421,13 +518,17 @@ def test_missing_key(tmp_path, hopper_file):
     with h5py.File(hopper_file) as source, h5py.File(path, "w") as target:
         for key in ("observations", "actions", "rewards", "next_observations", "terminals"):
             target.create_dataset(key, data=source[key][()])
-    expect_error("has no array 'timeouts'", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None)
+    expect_error(
+        "has no array 'timeouts'", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None
+    )
 
 
 def test_not_an_hdf5_file(tmp_path):
     path = tmp_path / "text.hdf5"
     path.write_text("not hdf5")
-    expect_error("cannot read .* as HDF5", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None)
+    expect_error(
+        "cannot read .* as HDF5", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None
+    )
 
 
 def test_nan_in_the_data(tmp_path, hopper_file):
@@ -438,7 +539,9 @@ def test_nan_in_the_data(tmp_path, hopper_file):
             if key == "rewards":
                 values[7] = np.nan
             target.create_dataset(key, data=values)
-    expect_error("rewards holds NaN or inf", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None)
+    expect_error(
+        "rewards holds NaN or inf", dwm.load_dataset, "hopper-medium-v2", str(path), "x", None
+    )
 
 
 def test_eval_env_of_other_sizes(hopper_file):
@@ -450,7 +553,9 @@ def test_eval_env_of_other_sizes(hopper_file):
         "x",
         "HalfCheetah-v4",
     )
-    expect_error("--eval-env Ant-v4 is not one of", dwm.load_dataset, "x", str(hopper_file), "x", "Ant-v4")
+    expect_error(
+        "--eval-env Ant-v4 is not one of", dwm.load_dataset, "x", str(hopper_file), "x", "Ant-v4"
+    )
 
 
 def test_download_failure_says_where_to_put_the_file(tmp_path, monkeypatch):
@@ -478,7 +583,11 @@ def test_checkpoint_for_another_dataset_or_dimensions(dwm_checkpoint, hopper_fil
     )
     wider = data._replace(observations=np.zeros((10, 12), np.float32))
     expect_error(
-        r"has \(obs, act\) sizes \(11, 3\), the data \(12, 3\)", dwm.load_dwm_checkpoint, dwm_checkpoint, wider, cpu
+        r"has \(obs, act\) sizes \(11, 3\), the data \(12, 3\)",
+        dwm.load_dwm_checkpoint,
+        dwm_checkpoint,
+        wider,
+        cpu,
     )
     expect_error(
         "no DWM checkpoint at .*python train_dwm.py --env hopper-tiny-v2",
@@ -488,7 +597,9 @@ def test_checkpoint_for_another_dataset_or_dimensions(dwm_checkpoint, hopper_fil
         cpu,
     )
     (tmp_path / "junk.pt").write_text("junk")
-    expect_error("is not a DWM checkpoint", dwm.load_dwm_checkpoint, tmp_path / "junk.pt", data, cpu)
+    expect_error(
+        "is not a DWM checkpoint", dwm.load_dwm_checkpoint, tmp_path / "junk.pt", data, cpu
+    )
     expect_error(
         "is the training state of --resume, not the DWM",
         dwm.load_dwm_checkpoint,
@@ -499,8 +610,18 @@ def test_checkpoint_for_another_dataset_or_dimensions(dwm_checkpoint, hopper_fil
 
 
 def test_cli_errors_are_one_line(hopper_file, tmp_path):
-    result = run_script("train_dwm.py", "--dataset-path", hopper_file, "--output-dir", tmp_path, "--resume")
+    result = run_script(
+        "train_dwm.py", "--dataset-path", hopper_file, "--output-dir", tmp_path, "--resume"
+    )
     assert result.returncode != 0 and "Traceback" not in result.stderr
-    assert result.stderr.strip().splitlines()[-1].startswith("error: --resume but no training state at")
+    assert (
+        result.stderr.strip()
+        .splitlines()[-1]
+        .startswith("error: --resume but no training state at")
+    )
     result = run_script("train_dwm.py", "--env", "hopper-medium-v3")
-    assert result.stderr.strip().splitlines()[-1].startswith("error: unknown dataset 'hopper-medium-v3'")
+    assert (
+        result.stderr.strip()
+        .splitlines()[-1]
+        .startswith("error: unknown dataset 'hopper-medium-v3'")
+    )

@@ -43,8 +43,12 @@ def test_the_prediction_at_step_h_sees_nothing_after_the_action_of_step_h():
         changed["states"][:, h + 1 :] += 5.0
         outputs = model(**changed)
         for before, after in zip(reference, outputs):
-            assert torch.allclose(before[:, : h + 1], after[:, : h + 1], atol=1e-5)  # steps up to h: unchanged
-            assert not torch.allclose(before[:, h + 1 :], after[:, h + 1 :], atol=1e-3)  # later steps see it
+            assert torch.allclose(
+                before[:, : h + 1], after[:, : h + 1], atol=1e-5
+            )  # steps up to h: unchanged
+            assert not torch.allclose(
+                before[:, h + 1 :], after[:, h + 1 :], atol=1e-3
+            )  # later steps see it
     moved = {**inputs, "states": inputs["states"] + 1.0}
     assert not torch.allclose(model(**moved)[0][:, 0], reference[0][:, 0])  # step 0 does read s_t
 
@@ -80,28 +84,44 @@ class ScriptedModel(transformer_mve.TransformerWorldModel):
         self.reward_std.fill_(3.0)  # reward 1 standardized is 4 in dataset units
 
     def forward(self, rtg, states, first_action, rewards, terminated):
-        self.calls.append({"rtg": rtg.clone(), "rewards": rewards.clone(), "terminated": terminated.clone()})
+        self.calls.append(
+            {"rtg": rtg.clone(), "rewards": rewards.clone(), "terminated": terminated.clone()}
+        )
         batch, length = rtg.shape
         mean = torch.cat([torch.full((batch, length, 3), 0.5), torch.ones(batch, length, 1)], -1)
         return mean, torch.full_like(mean, -30.0), self.logits[:length].expand(batch, length)
 
 
 def test_rollout_length_terminals_and_rtg_follow_its_own_samples():
-    model = ScriptedModel([-5.0, 5.0, -5.0, -5.0, -5.0, -5.0])  # d = 1 at step 1 only: terminal stays terminal
+    model = ScriptedModel(
+        [-5.0, 5.0, -5.0, -5.0, -5.0, -5.0]
+    )  # d = 1 at step 1 only: terminal stays terminal
     states, actions = torch.zeros(2, 3), torch.zeros(2, 2)
-    futures = transformer_mve.sample_futures(model, states, actions, torch.full((2,), 2.0), horizon=4)
-    assert futures.states.shape == (2, 5, 3) and futures.rewards.shape == (2, 4) and futures.terminals.shape == (2, 4)
+    futures = transformer_mve.sample_futures(
+        model, states, actions, torch.full((2,), 2.0), horizon=4
+    )
+    assert (
+        futures.states.shape == (2, 5, 3)
+        and futures.rewards.shape == (2, 4)
+        and futures.terminals.shape == (2, 4)
+    )
     assert len(model.calls) == 4  # one call per step: autoregressive
-    assert torch.allclose(futures.states[0, :, 0], torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0]))  # +0.5 std of 2
+    assert torch.allclose(
+        futures.states[0, :, 0], torch.tensor([0.0, 1.0, 2.0, 3.0, 4.0])
+    )  # +0.5 std of 2
     assert torch.allclose(futures.rewards, torch.full((2, 4), 4.0))
     assert futures.terminals[0].tolist() == [False, True, True, True]
     # the inputs of the last call: R drops by r / scale = 0.4 a step (DT), its own rewards and flags fed back
     last = model.calls[-1]
     assert torch.allclose(last["rtg"][0], torch.tensor([2.0, 1.6, 1.2, 0.8]))
-    assert torch.allclose(last["rewards"][0, :3], torch.ones(3)) and last["terminated"][0, :3].tolist() == [0, 1, 1]
+    assert torch.allclose(last["rewards"][0, :3], torch.ones(3)) and last["terminated"][
+        0, :3
+    ].tolist() == [0, 1, 1]
     # Diff-MVE stops at the terminal: y = r_t + gamma r_{t+1} = 4 + 0.5 * 4, whatever the bootstrap
     continues = 1.0 - futures.terminals.float()
-    target = transformer_mve.diffusion_mve_target(futures.rewards, continues, torch.full((2,), 100.0), gamma=0.5)
+    target = transformer_mve.diffusion_mve_target(
+        futures.rewards, continues, torch.full((2,), 100.0), gamma=0.5
+    )
     assert torch.allclose(target, torch.full((2,), 6.0))
 
 
@@ -131,9 +151,14 @@ def test_the_targets_are_the_dwm_scripts_targets():
         dwm_iql.lambda_return(rewards, continues, values, 0.9, 0.95),
     )
     # DWM-PQL's penalty over a window of T = H + 1 steps is the one over H steps and their next states
-    window_rewards, window_states = torch.randn(5, 3, 5, generator=generator), torch.randn(5, 3, 5, 2)
+    window_rewards, window_states = (
+        torch.randn(5, 3, 5, generator=generator),
+        torch.randn(5, 3, 5, 2),
+    )
     window_terminals = torch.cummax(torch.rand(5, 3, 5, generator=generator) > 0.8, dim=2).values
-    assert window_terminals[:, :, :3].any() and not window_terminals[:, :, :3].all()  # some futures end early
+    assert (
+        window_terminals[:, :, :3].any() and not window_terminals[:, :, :3].all()
+    )  # some futures end early
     assert torch.allclose(
         transformer_mve.penalized_rewards(
             window_rewards[:, :, :4], window_states[:, :, 1:], window_terminals[:, :, :4], 0.1
@@ -142,32 +167,70 @@ def test_the_targets_are_the_dwm_scripts_targets():
     )
 
 
-@pytest.mark.parametrize(("algo", "name"), [("td3bc", "T-TD3BC"), ("iql", "T-IQL"), ("pql", "T-PQL")])
+@pytest.mark.parametrize(
+    ("algo", "name"), [("td3bc", "T-TD3BC"), ("iql", "T-IQL"), ("pql", "T-PQL")]
+)
 def test_cli_end_to_end_for_each_algo(transformer_checkpoint, hopper_file, tmp_path, algo, name):
     results = run_rl_script(
         "transformer_mve.py", hopper_file, tmp_path, "--algo", algo, "--model-checkpoint", transformer_checkpoint,
         "--horizon", "3", "--num-iterations", "60", "--eval-every", "60", "--batch-size", "32",
         *(["--futures-per-pair", "2"] if algo == "pql" else []),
     )  # fmt: skip
-    assert results["algorithm"] == name and results["model_checkpoint"] == str(transformer_checkpoint)
-    assert results["config"]["rtg"] == pytest.approx(3600 / 400)  # DT's target return over the RTG scale
+    assert results["algorithm"] == name and results["model_checkpoint"] == str(
+        transformer_checkpoint
+    )
+    assert results["config"]["rtg"] == pytest.approx(
+        3600 / 400
+    )  # DT's target return over the RTG scale
 
 
 def test_a_missing_model_is_trained_once_and_then_reused(hopper_file, tmp_path):
-    flags = ["--preset", "small", "--model-iterations", "5", "--model-batch-size", "8", "--warmup-steps", "2"]
-    flags += ["--horizon", "1", "--num-iterations", "20", "--eval-every", "20", "--batch-size", "16"]
+    flags = [
+        "--preset",
+        "small",
+        "--model-iterations",
+        "5",
+        "--model-batch-size",
+        "8",
+        "--warmup-steps",
+        "2",
+    ]
+    flags += [
+        "--horizon",
+        "1",
+        "--num-iterations",
+        "20",
+        "--eval-every",
+        "20",
+        "--batch-size",
+        "16",
+    ]
     run_rl_script("transformer_mve.py", hopper_file, tmp_path / "first", *flags)
     checkpoint = tmp_path / "first" / "transformer" / "hopper-tiny-v2.pt"
     assert checkpoint.exists()
     result = run_script(
-        "transformer_mve.py", "--dataset-path", hopper_file, "--output-dir", tmp_path / "first", "--model-only"
+        "transformer_mve.py",
+        "--dataset-path",
+        hopper_file,
+        "--output-dir",
+        tmp_path / "first",
+        "--model-only",
     )
-    assert result.returncode == 0 and "loaded the Transformer" in result.stdout and "training" not in result.stdout
+    assert (
+        result.returncode == 0
+        and "loaded the Transformer" in result.stdout
+        and "training" not in result.stdout
+    )
 
 
 def test_checkpoint_of_another_dataset_is_refused(transformer_checkpoint, hopper_file, tmp_path):
     other = tmp_path / "other-tiny-v2.hdf5"
     other.write_bytes(hopper_file.read_bytes())
-    result = run_script("transformer_mve.py", "--dataset-path", other, "--model-checkpoint", transformer_checkpoint)
+    result = run_script(
+        "transformer_mve.py", "--dataset-path", other, "--model-checkpoint", transformer_checkpoint
+    )
     assert result.returncode != 0 and "Traceback" not in result.stderr
-    assert "was trained on 'hopper-tiny-v2', not 'other-tiny-v2'" in result.stderr.strip().splitlines()[-1]
+    assert (
+        "was trained on 'hopper-tiny-v2', not 'other-tiny-v2'"
+        in result.stderr.strip().splitlines()[-1]
+    )

@@ -117,7 +117,16 @@ D4RL_RETURNS = {
 # The medium policy of D4RL reaches about a third of the expert's return.
 MEDIUM_TARGETS = {task: returns["expert"] / 3 for task, returns in D4RL_RETURNS.items()}
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
-COLUMNS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts", "qpos", "qvel")
+COLUMNS = (
+    "observations",
+    "actions",
+    "rewards",
+    "next_observations",
+    "terminals",
+    "timeouts",
+    "qpos",
+    "qvel",
+)
 
 
 def normalized_score(task: str, episode_return: float) -> float:
@@ -129,14 +138,18 @@ def normalized_score(task: str, episode_return: float) -> float:
 def resolve_device(choice: str) -> torch.device:
     if choice == "cuda" and not torch.cuda.is_available():
         sys.exit("error: --device cuda but no CUDA device is available; use --device cpu or auto")
-    return torch.device("cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu")
+    return torch.device(
+        "cuda" if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()) else "cpu"
+    )
 
 
 def make_env(env_id: str, max_episode_steps: int | None) -> gym.Env:
     try:
         return gym.make(env_id, max_episode_steps=max_episode_steps)
     except gym.error.Error as error:
-        sys.exit(f"error: cannot make --env {env_id} ({error}); use Hopper-v4, Walker2d-v4 or HalfCheetah-v4")
+        sys.exit(
+            f"error: cannot make --env {env_id} ({error}); use Hopper-v4, Walker2d-v4 or HalfCheetah-v4"
+        )
 
 
 # --- SAC networks (CleanRL's sizes: two hidden layers of 256 ReLU units) ---
@@ -144,7 +157,11 @@ class SoftQNetwork(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Linear(obs_dim + act_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, 1)
+            nn.Linear(obs_dim + act_dim, 256),
+            nn.ReLU(),
+            nn.Linear(256, 256),
+            nn.ReLU(),
+            nn.Linear(256, 1),
         )
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -156,10 +173,15 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, action_low: np.ndarray, action_high: np.ndarray):
         super().__init__()
-        self.trunk = nn.Sequential(nn.Linear(obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU())
+        self.trunk = nn.Sequential(
+            nn.Linear(obs_dim, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU()
+        )
         self.mean_head = nn.Linear(256, act_dim)
         self.log_std_head = nn.Linear(256, act_dim)
-        low, high = torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
+        low, high = (
+            torch.as_tensor(action_low, dtype=torch.float32),
+            torch.as_tensor(action_high, dtype=torch.float32),
+        )
         self.register_buffer("action_scale", (high - low) / 2)
         self.register_buffer("action_bias", (high + low) / 2)
 
@@ -169,7 +191,9 @@ class Actor(nn.Module):
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (squashed + 1)
         return self.mean_head(hidden), log_std
 
-    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(
+        self, obs: torch.Tensor, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """A reparameterized action and its log-probability under the squashed Gaussian (SAC, Haarnoja 2018, App. C)."""
         mean, log_std = self.distribution(obs)
         noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
@@ -211,7 +235,10 @@ class ReplayBuffer:
     def sample(self, batch_size: int, device: torch.device) -> dict[str, torch.Tensor]:
         index = torch.randint(self.size, (batch_size,)).numpy()
         keys = ("observations", "actions", "rewards", "next_observations", "terminals")
-        return {key: torch.as_tensor(self.data[key][index], device=device, dtype=torch.float32) for key in keys}
+        return {
+            key: torch.as_tensor(self.data[key][index], device=device, dtype=torch.float32)
+            for key in keys
+        }
 
 
 def simulator_state(env: gym.Env) -> dict:
@@ -238,7 +265,12 @@ def restore_simulator_state(env: gym.Env, state: dict) -> None:
 
 
 def collect_rollouts(
-    env_id: str, max_episode_steps: int | None, num_transitions: int, policy: Actor | None, seed: int, device
+    env_id: str,
+    max_episode_steps: int | None,
+    num_transitions: int,
+    policy: Actor | None,
+    seed: int,
+    device,
 ) -> dict[str, np.ndarray]:
     """`num_transitions` steps of a policy with sampled actions (as D4RL), or of uniform random actions if None.
 
@@ -275,7 +307,9 @@ def evaluate(actor: Actor, env: gym.Env, episodes: int, seed: int, device: torch
         done, episode_return = False, 0.0
         while not done:
             with torch.no_grad():
-                action = actor.mean_action(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])
+                action = actor.mean_action(
+                    torch.as_tensor(obs, dtype=torch.float32, device=device)[None]
+                )
             obs, reward, terminated, truncated, _ = env.step(action[0].cpu().numpy())
             episode_return += float(reward)
             done = terminated or truncated
@@ -302,7 +336,9 @@ def write_split(path: Path, data: dict[str, np.ndarray], report: dict, compressi
         "timeouts": int(data["timeouts"].sum()),
         "return_mean": float(returns.mean()) if len(returns) else None,
         "return_std": float(returns.std()) if len(returns) else None,
-        "normalized_score": normalized_score(report["task"], float(returns.mean())) if len(returns) else None,
+        "normalized_score": normalized_score(report["task"], float(returns.mean()))
+        if len(returns)
+        else None,
         "returns_over": "complete episodes (ending in a terminal or a timeout); a size-cut last episode is left out",
     }
     options = {"compression": "gzip", "shuffle": True} if compression == "gzip" else {}
@@ -322,10 +358,14 @@ def write_split(path: Path, data: dict[str, np.ndarray], report: dict, compressi
             os.replace(tmp, target)
         finally:
             Path(tmp).unlink(missing_ok=True)
-    print(f"wrote {path} ({n} transitions, {len(returns)} episodes, return {report['return_mean']})")
+    print(
+        f"wrote {path} ({n} transitions, {len(returns)} episodes, return {report['return_mean']})"
+    )
 
 
-def medium_replay_slice(buffer: ReplayBuffer, snapshot_step: int, size: int) -> dict[str, np.ndarray]:
+def medium_replay_slice(
+    buffer: ReplayBuffer, snapshot_step: int, size: int
+) -> dict[str, np.ndarray]:
     """The buffer up to the snapshot; with `size`, only its last episodes that fit (starting at an episode start)."""
     begin = 0
     if size > 0 and snapshot_step > size:
@@ -333,7 +373,9 @@ def medium_replay_slice(buffer: ReplayBuffer, snapshot_step: int, size: int) -> 
         starts = np.flatnonzero(flags) + 1
         starts = starts[(starts >= snapshot_step - size) & (starts < snapshot_step)]
         if len(starts) == 0:
-            sys.exit(f"error: no whole episode fits in --medium-replay-size {size}; raise it (0 keeps the buffer)")
+            sys.exit(
+                f"error: no whole episode fits in --medium-replay-size {size}; raise it (0 keeps the buffer)"
+            )
         begin = starts[0]
     return {key: column[begin:snapshot_step] for key, column in buffer.data.items()}
 
@@ -354,7 +396,9 @@ if __name__ == "__main__":
     command = shlex.join(["python", *sys.argv])
     task = args.env.split("-")[0].lower()
     if task not in D4RL_RETURNS:
-        sys.exit(f"error: --env {args.env} is not a D4RL task; use Hopper-v4, Walker2d-v4 or HalfCheetah-v4")
+        sys.exit(
+            f"error: --env {args.env} is not a D4RL task; use Hopper-v4, Walker2d-v4 or HalfCheetah-v4"
+        )
     for flag, value in [("--sac-steps", args.sac_steps), ("--learning-starts", args.learning_starts),
                         ("--batch-size", args.batch_size), ("--eval-every", args.eval_every),
                         ("--eval-episodes", args.eval_episodes), ("--checkpoint-every", args.checkpoint_every),
@@ -362,11 +406,19 @@ if __name__ == "__main__":
                         ("--torch-threads", args.torch_threads)]:  # fmt: skip
         if value < 1:
             sys.exit(f"error: {flag} must be at least 1 (got {value})")
-    for split, size in [("random", args.random_size), ("medium", args.medium_size), ("expert", args.expert_size)]:
-        if size < 1 and (split in args.splits or (split != "random" and "medium-expert" in args.splits)):
+    for split, size in [
+        ("random", args.random_size),
+        ("medium", args.medium_size),
+        ("expert", args.expert_size),
+    ]:
+        if size < 1 and (
+            split in args.splits or (split != "random" and "medium-expert" in args.splits)
+        ):
             sys.exit(f"error: --{split}-size must be at least 1 (got {size})")
     if args.medium_replay_size < 0:
-        sys.exit(f"error: --medium-replay-size must be 0 (the whole buffer) or more (got {args.medium_replay_size})")
+        sys.exit(
+            f"error: --medium-replay-size must be 0 (the whole buffer) or more (got {args.medium_replay_size})"
+        )
     if args.max_episode_steps is not None and args.max_episode_steps < 1:
         sys.exit(f"error: --max-episode-steps must be at least 1 (got {args.max_episode_steps})")
     if not args.splits:
@@ -409,11 +461,15 @@ if __name__ == "__main__":
     episode_return, last_episode_return, last_eval = 0.0, float("nan"), float("nan")
     if args.resume:
         if not checkpoint_path.exists():
-            sys.exit(f"error: --resume but no checkpoint at {checkpoint_path}; start without --resume")
+            sys.exit(
+                f"error: --resume but no checkpoint at {checkpoint_path}; start without --resume"
+            )
         try:
             state = torch.load(checkpoint_path, map_location=device, weights_only=True)
         except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as error:  # a damaged file
-            sys.exit(f"error: cannot read the checkpoint {checkpoint_path} ({type(error).__name__}); start over")
+            sys.exit(
+                f"error: cannot read the checkpoint {checkpoint_path} ({type(error).__name__}); start over"
+            )
         changed = next((key for key in config if state["config"].get(key) != config[key]), None)
         if changed is not None:
             sys.exit(f"error: {checkpoint_path} was made with --{changed.replace('_', '-')} "
@@ -437,11 +493,17 @@ if __name__ == "__main__":
         torch.set_rng_state(state["torch_rng"].cpu())
         if device.type == "cuda":
             torch.cuda.set_rng_state(state["cuda_rng"].cpu())
-        more = "" if step < args.sac_steps else f" (no more training: raise --sac-steps above {step} for that)"
+        more = (
+            ""
+            if step < args.sac_steps
+            else f" (no more training: raise --sac-steps above {step} for that)"
+        )
         print(f"resuming from SAC step {step} of {checkpoint_path}{more}")
     else:
         if checkpoint_path.exists():
-            sys.exit(f"error: a checkpoint exists at {checkpoint_path}; pass --resume to continue it, or delete it")
+            sys.exit(
+                f"error: a checkpoint exists at {checkpoint_path}; pass --resume to continue it, or delete it"
+            )
         obs, _ = env.reset(seed=args.seed)
     buffer = ReplayBuffer(max(args.sac_steps, step), obs_dim, act_dim, env.unwrapped.data.qpos.size,
                           env.unwrapped.data.qvel.size)  # fmt: skip
@@ -489,18 +551,24 @@ if __name__ == "__main__":
         """medium (rollouts of the snapshot policy) and medium-replay (the buffer up to the snapshot)."""
         if "medium" in args.splits and "medium" not in written:
             data = collect_rollouts(args.env, args.max_episode_steps, args.medium_size, medium_actor, args.seed + 1, device)  # fmt: skip
-            write_split(output_path("medium"), data, provenance("medium", medium["step"]), args.compression)
+            write_split(
+                output_path("medium"), data, provenance("medium", medium["step"]), args.compression
+            )
             written.append("medium")
         if "medium-replay" in args.splits and "medium-replay" not in written:
             data = medium_replay_slice(buffer, medium["step"], args.medium_replay_size)
-            report = provenance("medium-replay", None) | {"buffer_transitions_at_snapshot": medium["step"]}
+            report = provenance("medium-replay", None) | {
+                "buffer_transitions_at_snapshot": medium["step"]
+            }
             write_split(output_path("medium-replay"), data, report, args.compression)
             written.append("medium-replay")
 
     print(f"SAC on {args.env} ({obs_dim} obs, {act_dim} actions, time limit {max_episode_steps}) for {args.sac_steps} "
           f"steps on {device}; medium target {medium_target:.1f}; splits {', '.join(args.splits)} -> {output_dir}")  # fmt: skip
     if "random" in args.splits and "random" not in written:
-        data = collect_rollouts(args.env, args.max_episode_steps, args.random_size, None, args.seed + 3, device)
+        data = collect_rollouts(
+            args.env, args.max_episode_steps, args.random_size, None, args.seed + 3, device
+        )
         write_split(output_path("random"), data, provenance("random", 0), args.compression)
         written.append("random")
 
@@ -512,7 +580,9 @@ if __name__ == "__main__":
             action = action_rng.uniform(low, high).astype(np.float32)
         else:
             with torch.no_grad():
-                actions = actor.sample(torch.as_tensor(obs, dtype=torch.float32, device=device)[None])[0]
+                actions = actor.sample(
+                    torch.as_tensor(obs, dtype=torch.float32, device=device)[None]
+                )[0]
             action = actions[0].cpu().numpy()
         qpos, qvel = env.unwrapped.data.qpos.copy(), env.unwrapped.data.qvel.copy()
         next_obs, reward, terminated, truncated, _ = env.step(action)
@@ -535,19 +605,26 @@ if __name__ == "__main__":
                     qf2_target(batch["next_observations"], next_actions),
                 )
                 # bootstrap through time-limit cuts, not through true terminals
-                target_q = batch["rewards"] + args.gamma * (1 - batch["terminals"]) * (next_q - alpha * next_log_probs)
-            q_loss = F.mse_loss(qf1(batch["observations"], batch["actions"]), target_q) + F.mse_loss(
-                qf2(batch["observations"], batch["actions"]), target_q
-            )
+                target_q = batch["rewards"] + args.gamma * (1 - batch["terminals"]) * (
+                    next_q - alpha * next_log_probs
+                )
+            q_loss = F.mse_loss(
+                qf1(batch["observations"], batch["actions"]), target_q
+            ) + F.mse_loss(qf2(batch["observations"], batch["actions"]), target_q)
             q_optimizer.zero_grad()
             q_loss.backward()
             q_optimizer.step()
 
             if step % args.policy_frequency == 0:
-                qf1.requires_grad_(False), qf2.requires_grad_(False)  # the actor loss needs no critic gradients
+                (
+                    qf1.requires_grad_(False),
+                    qf2.requires_grad_(False),
+                )  # the actor loss needs no critic gradients
                 for _ in range(args.policy_frequency):
                     actions, log_probs = actor.sample(batch["observations"])
-                    q_pi = torch.min(qf1(batch["observations"], actions), qf2(batch["observations"], actions))
+                    q_pi = torch.min(
+                        qf1(batch["observations"], actions), qf2(batch["observations"], actions)
+                    )
                     actor_loss = (alpha * log_probs - q_pi).mean()
                     actor_optimizer.zero_grad()
                     actor_loss.backward()
@@ -572,7 +649,12 @@ if __name__ == "__main__":
             last_eval = evaluate(actor, eval_env, args.eval_episodes, args.seed + 10_000, device)
             if medium is None and last_eval >= medium_target:
                 wall = elapsed + time.time() - start_time
-                medium = {"step": step, "eval_return": last_eval, "target": medium_target, "wall_time_s": wall}
+                medium = {
+                    "step": step,
+                    "eval_return": last_eval,
+                    "target": medium_target,
+                    "wall_time_s": wall,
+                }
                 medium_actor = copy.deepcopy(actor).requires_grad_(False)
                 print(f"medium target {medium_target:.1f} reached at SAC step {step} (evaluation return "
                       f"{last_eval:.1f}, {wall / 60:.1f} min of SAC): snapshot taken")  # fmt: skip
@@ -587,15 +669,25 @@ if __name__ == "__main__":
             save_checkpoint()
 
     # --- the splits of the final policy ---
-    stopped = "" if needs_final_policy else " (no expert split asked for: stopped after the medium snapshot)"
+    stopped = (
+        ""
+        if needs_final_policy
+        else " (no expert split asked for: stopped after the medium snapshot)"
+    )
     print(f"SAC done at step {step}{stopped}; --resume with a larger --sac-steps or other --splits continues "
           f"{checkpoint_path}")  # fmt: skip
     expert_data = None
     if "expert" in args.splits or ("medium-expert" in args.splits and medium is not None):
-        expert_data = collect_rollouts(args.env, args.max_episode_steps, args.expert_size, actor, args.seed + 2, device)
+        expert_data = collect_rollouts(
+            args.env, args.max_episode_steps, args.expert_size, actor, args.seed + 2, device
+        )
     if "expert" in args.splits:
-        write_split(output_path("expert"), expert_data, provenance("expert", step), args.compression)
-    needs_medium = [split for split in ("medium", "medium-replay", "medium-expert") if split in args.splits]
+        write_split(
+            output_path("expert"), expert_data, provenance("expert", step), args.compression
+        )
+    needs_medium = [
+        split for split in ("medium", "medium-replay", "medium-expert") if split in args.splits
+    ]
     if medium is None and needs_medium:
         sys.exit(f"error: the medium target {medium_target:.1f} was never reached in {step} SAC steps (last "
                  f"evaluation {last_eval:.1f}), so {', '.join(needs_medium)} were not written; continue with --resume "
@@ -607,6 +699,8 @@ if __name__ == "__main__":
         medium_data = collect_rollouts(args.env, args.max_episode_steps, args.medium_size, medium_actor, args.seed + 1, device)  # fmt: skip
         medium_ends = np.flatnonzero(medium_data["terminals"] | medium_data["timeouts"]) + 1
         keep = int(medium_ends[-1]) if len(medium_ends) else 0
-        joined = {key: np.concatenate([medium_data[key][:keep], expert_data[key]]) for key in COLUMNS}
+        joined = {
+            key: np.concatenate([medium_data[key][:keep], expert_data[key]]) for key in COLUMNS
+        }
         report = provenance("medium-expert", step) | {"medium_transitions": int(keep), "expert_transitions": args.expert_size}  # fmt: skip
         write_split(output_path("medium-expert"), joined, report, args.compression)

@@ -11,7 +11,10 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SOURCES = ("train_dwm.py", "dwm_td3bc.py")  # where each block is edited; the first one holding it wins
+SOURCES = (
+    "train_dwm.py",
+    "dwm_td3bc.py",
+)  # where each block is edited; the first one holding it wins
 SCRIPTS = (
     "train_dwm.py",
     "dwm_td3bc.py",
