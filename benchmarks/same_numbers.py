@@ -1,15 +1,18 @@
-"""Does a refactor keep the numbers? Short runs of the real CLIs, recorded once and compared to the digit.
+"""Does a refactor keep the numbers? Short runs of the real CLIs, recorded once, compared to the digit.
 
-A refactor that changes a result is a bug. This runs, on the shipped hopper file with seed 1 and one torch
-thread (so that every run is deterministic on a CPU):
+A refactor that changes a result is a bug. This runs, on the shipped hopper file with seed 1 and one
+torch thread (so that every run is deterministic on a CPU):
 - `train_dwm.py`: a small DWM for a few hundred iterations (its logged losses and its weights' sum);
 - `train_dwm.py --prediction-error` on that DWM and on the shipped walker2d DWM, a fixed checkpoint;
-- `dwm_td3bc.py` and `dwm_iql.py` with `--world-model none`, and with that DWM on the fly (`--futures-per-pair 0`):
-  every evaluation and the mean raw TD target.
-`--record FILE` writes the numbers; `--check FILE` runs the same commands and lists every number that moved.
+- `dwm_td3bc.py`, `dwm_iql.py` and `dwm_pql.py` with `--world-model none`, and with that DWM on the
+  fly (`--futures-per-pair 0`): every evaluation and the mean raw TD target;
+- `onestep_mve.py` and `transformer_mve.py` with each learner, on a small model of their own (its
+  weights' sum), and `decision_diffuser.py` (its logged losses and its evaluations).
+`--record FILE` writes the numbers; `--check FILE` runs the same commands and lists every number
+that moved.
 
     python benchmarks/same_numbers.py --record docs/same_numbers.json    # before the refactor
-    python benchmarks/same_numbers.py --check docs/same_numbers.json     # after it: exit 1 if a number moved
+    python benchmarks/same_numbers.py --check docs/same_numbers.json     # after: exit 1 if one moved
 """
 
 import json
@@ -56,60 +59,65 @@ def run(script: str, *flags: str) -> None:
         sys.exit(f"error: {' '.join(command)} failed:\n{result.stderr[-2000:]}")
 
 
+def weight_sum(path: Path, key: str = "model") -> float:
+    weights = torch.load(path, weights_only=True)[key]
+    return sum(value.double().sum().item() for value in weights.values())
+
+
 def rl_numbers(script: str, output_dir: Path, *flags: str) -> dict:
     run(script, *HOPPER, *RL, "--output-dir", str(output_dir), *flags)
     (path,) = output_dir.glob("*/results.json")
     results = json.loads(path.read_text())
     keys = ("iteration", "return_mean", "normalized_mean", "mean_raw_target")
     return {
-        "evaluations": [{key: e[key] for key in keys} for e in results["evaluations"]],
-        "mean_raw_target": results["mean_raw_target"],
+        "evaluations": [{key: e.get(key) for key in keys} for e in results["evaluations"]],
+        "mean_raw_target": results.get("mean_raw_target"),
     }
 
 
 def measure(args: Args, folder: Path) -> dict:
     dwm = folder / "dwm.pt"
-    run("train_dwm.py", *HOPPER, "--preset", "small", "--num-iterations", str(args.dwm_iterations), "--log-every",
-        "100", "--holdout-fraction", "0.05", "--output-dir", str(folder), "--checkpoint", str(dwm))  # fmt: skip
+    run("train_dwm.py", *HOPPER, "--preset", "small", "--num-iterations", str(args.dwm_iterations),
+        "--log-every", "100", "--holdout-fraction", "0.05", "--output-dir", str(folder),
+        "--checkpoint", str(dwm))  # fmt: skip
     events = EventAccumulator(str(next(folder.glob("*__train_dwm__*")))).Reload()
-    weights = torch.load(dwm, weights_only=True)["model"]
     numbers = {
         "dwm_losses": [event.value for event in events.Scalars("losses/diffusion")],
-        "dwm_weight_sum": sum(value.double().sum().item() for value in weights.values()),
+        "dwm_weight_sum": weight_sum(dwm),
     }
-    shipped = (
-        folder / "walker2d-medium-local.dwm.pt"
-    )  # a copy: the report is written beside the checkpoint
+    shipped = folder / "walker2d-medium-local.dwm.pt"  # a copy: the report goes beside it
     shipped.write_bytes((ROOT / "data" / "walker2d-medium-local.dwm.pt").read_bytes())
     for name, flags in (("hopper", [*HOPPER, "--checkpoint", str(dwm)]),
                         ("walker2d_shipped", [*WALKER, "--checkpoint", str(shipped)])):  # fmt: skip
-        run(
-            "train_dwm.py",
-            *flags,
-            "--prediction-error",
-            "--prediction-windows",
-            "20",
-            "--output-dir",
-            str(folder),
-        )
+        run("train_dwm.py", *flags, "--prediction-error", "--prediction-windows", "20",
+            "--output-dir", str(folder))  # fmt: skip
         report = json.loads(Path(flags[-1]).with_suffix(".prediction_error.json").read_text())
-        numbers[f"prediction_error_{name}"] = {
-            key: report[key] for key in ("observation_mse", "reward_mse")
-        }
+        errors = {key: report[key] for key in ("observation_mse", "reward_mse")}
+        numbers[f"prediction_error_{name}"] = errors
     iterations = ["--num-iterations", str(args.rl_iterations)]
-    for script in ("dwm_td3bc.py", "dwm_iql.py"):
+    for script in ("dwm_td3bc.py", "dwm_iql.py", "dwm_pql.py"):
         numbers[f"{script} --world-model none"] = rl_numbers(
-            script, folder / f"{script}-none", *iterations, "--world-model", "none"
-        )
+            script, folder / f"{script}-none", *iterations, "--world-model", "none")  # fmt: skip
         numbers[f"{script} with the DWM on the fly"] = rl_numbers(
-            script,
-            folder / f"{script}-dwm",
-            *iterations,
-            "--checkpoint",
-            str(dwm),
-            "--futures-per-pair",
-            "0",
-        )
+            script, folder / f"{script}-dwm", *iterations, "--checkpoint", str(dwm),
+            "--futures-per-pair", "0")  # fmt: skip
+    models = {"onestep_mve.py": ["--model-iterations", "200"],
+              "transformer_mve.py": ["--preset", "small", "--model-iterations", "30",
+                                     "--model-batch-size", "8", "--warmup-steps", "2"]}  # fmt: skip
+    for script, model_flags in models.items():
+        for algo in ("td3bc", "iql", "pql"):
+            model = folder / f"{script}-{algo}.pt"
+            numbers[f"{script} --algo {algo}"] = rl_numbers(
+                script, folder / f"{script}-{algo}", *iterations, *model_flags, "--algo", algo,
+                "--horizon", "2", "--model-checkpoint", str(model))  # fmt: skip
+            numbers[f"{script} --algo {algo}"]["model_weight_sum"] = weight_sum(model)
+    numbers["decision_diffuser.py"] = rl_numbers(
+        "decision_diffuser.py", folder / "dd", "--preset", "small", "--num-iterations", "100",
+        "--batch-size", "16", "--eval-episodes", "1")  # fmt: skip
+    events = EventAccumulator(str(next((folder / "dd").glob("*")))).Reload()
+    numbers["decision_diffuser.py"]["losses"] = [
+        event.value for event in events.Scalars("losses/diffusion")
+    ]
     return numbers
 
 
@@ -138,9 +146,8 @@ if __name__ == "__main__":
     os.environ["OMP_NUM_THREADS"] = "1"  # one thread: the same floating-point sums in every run
     with tempfile.TemporaryDirectory() as folder:
         numbers = measure(args, Path(folder))
-    numbers = {
-        "config": {"dwm_iterations": args.dwm_iterations, "rl_iterations": args.rl_iterations}
-    } | numbers
+    config = {"dwm_iterations": args.dwm_iterations, "rl_iterations": args.rl_iterations}
+    numbers = {"config": config} | numbers
     if args.record:
         Path(args.record).write_text(json.dumps(numbers, indent=2) + "\n")
         print(f"wrote {args.record}")
