@@ -759,7 +759,7 @@ def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size:
         free = torch.cuda.mem_get_info(device)[0]
     else:  # Linux's MemAvailable (free and reclaimable); not checked where there is none
         free = int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if meminfo else math.inf
-    size = f"needs {needed / 2**30:.1f} GiB and {device} has {free / 2**30:.1f} GiB free"
+    size = f"needs {needed / 2**30:.2f} GiB and {device} has {free / 2**30:.1f} GiB free"
     print(f"the rollout cache of {m} futures per pair {size}")
     require(needed <= free, f"the rollout cache of --futures-per-pair {m} {size}; lower it, or 0")
     chunks, start, pairs_per_call = [], time.time(), max(batch_size // m, 1)
