@@ -165,7 +165,8 @@ ARG_INTERVALS = {
 
 # The embedding size of each --preset; 4 layers and 4 heads in both (paper App., after ODT).
 PRESETS = {"paper": 512, "small": 128}
-# Decision Transformer's target returns, over the RTG scale as the paper takes them (App.).
+# Decision Transformer's target returns, over the RTG scale as the paper takes them (App.); for the
+# mazes, which DT did not run, their expert's return (the waypoint controller's), as DT's are.
 DEFAULT_RTG = {"hopper": 3600.0, "walker2d": 5000.0, "halfcheetah": 6000.0}
 
 
@@ -520,11 +521,17 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/gym_mujoco_v2/{file}"
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
-# Per task: the gymnasium env of D4RL's v2 data (v4 has the MuJoCo model of D4RL's gym v3) and its
-# (obs, act) sizes, D4RL's reference returns of the normalized score, the RTG scale (paper App. A).
+# Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
+# normalized score, the RTG scale (paper App. A). Locomotion: D4RL's v2 data, v4 envs (the MuJoCo
+# model of D4RL's gym v3), D4RL's references. maze2d: D4RL's sparse-reward mazes in the point mazes
+# of gymnasium-robotics (the same layouts), evaluated as D4RL does (the goal fixed at the cell
+# marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references are the random
+# policy and D4RL's waypoint controller measured on these envs by tools/build_dataset.py (D4RL's
+# own, for its env: 23.85 / 161.86, 13.13 / 277.39, 6.7 / 273.99); RTG scale 100 = 1 / (1 - gamma),
+# the return of a reward at every step (decision).
 TASKS = {
     "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
                "rtg_scale": 400.0},
@@ -532,7 +539,31 @@ TASKS = {
                  "rtg_scale": 550.0},
     "halfcheetah": {"eval_env": "HalfCheetah-v4", "dims": (17, 6), "random": -280.178953,
                     "expert": 12135.0, "rtg_scale": 1200.0},
+    "maze2d-umaze": {"eval_env": "PointMaze_UMaze-v3", "dims": (4, 2), "random": 17.2,
+                     "expert": 218.94, "rtg_scale": 100.0, "goal_cell": (1, 1)},
+    "maze2d-medium": {"eval_env": "PointMaze_Medium-v3", "dims": (4, 2), "random": 12.78,
+                      "expert": 415.94, "rtg_scale": 100.0, "goal_cell": (6, 6)},
+    "maze2d-large": {"eval_env": "PointMaze_Large-v3", "dims": (4, 2), "random": 5.71,
+                     "expert": 559.39, "rtg_scale": 100.0, "goal_cell": (7, 9)},
 }  # fmt: skip
+# D4RL's files: gym_mujoco_v2/hopper_medium-v2.hdf5 for hopper-medium-v2, ...; maze2d/
+# maze2d-umaze-sparse-v1.hdf5 for maze2d-umaze-v1, ...
+D4RL_FILES = {
+    f"{task}-{split}-v2": f"gym_mujoco_v2/{task}_{split.replace('-', '_')}-v2.hdf5"
+    for task in TASKS
+    if "goal_cell" not in TASKS[task]
+    for split in D4RL_SPLITS
+} | {f"{task}-v1": f"maze2d/{task}-sparse-v1.hdf5" for task in TASKS if "goal_cell" in TASKS[task]}
+
+
+def task_of(env: str, eval_env: str | None) -> str:
+    """The TASKS key of a dataset name (its prefix) or of an eval env (its id up to the version)."""
+    if eval_env is None:
+        return next((task for task in TASKS if env == task or env.startswith(f"{task}-")), "")
+    base = eval_env.split("-v")[0].lower()
+    return next(
+        (t for t, spec in TASKS.items() if spec["eval_env"].split("-v")[0].lower() == base), ""
+    )
 
 
 class Dataset(NamedTuple):
@@ -547,9 +578,9 @@ class Dataset(NamedTuple):
     episode_ends: np.ndarray  # (episodes,) one past each episode's last transition
 
 
-def download_d4rl(path: Path) -> None:
+def download_d4rl(name: str, path: Path) -> None:
     """Download a D4RL file with progress to a temporary file, renamed into place when complete."""
-    url, part = D4RL_URL.format(file=path.name), path.with_suffix(".part")
+    url, part = D4RL_URL.format(file=D4RL_FILES[name]), path.with_suffix(".part")
 
     def progress(blocks: int, size: int, total: int) -> None:
         print(f"\r{url}: {blocks * size / 2**20:.0f} / {total / 2**20:.0f} MiB", end="")
@@ -566,20 +597,20 @@ def download_d4rl(path: Path) -> None:
 
 def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None):
     """Read a D4RL-format HDF5 file (downloaded when missing); every problem is a one-line error."""
-    names = [f"{task}-{split}-v2" for task in TASKS for split in D4RL_SPLITS]
-    unknown = dataset_path is None and env not in names
-    require(not unknown, f"unknown dataset {env!r}; choose one of {', '.join(names)}")
-    d4rl_file = Path(data_dir).expanduser() / f"{env[:-3].replace('-', '_')}-v2.hdf5"
+    if dataset_path is None:
+        names = ", ".join(D4RL_FILES)
+        require(env in D4RL_FILES, f"unknown dataset {env!r}; choose one of {names}")
+    d4rl_file = Path(data_dir).expanduser() / Path(D4RL_FILES.get(env, "none")).name
     path = Path(dataset_path or d4rl_file)
     if dataset_path is None and not path.exists():
-        download_d4rl(path)
+        download_d4rl(env, path)
     require(path.exists(), f"no dataset file at {path}; check --dataset-path")
-    name, task = (env if dataset_path is None else path.stem), env.split("-")[0]
-    if eval_env is not None:
-        task = next((task for task in TASKS if eval_env.lower().startswith(task)), "")
-        known = ", ".join(spec["eval_env"] for spec in TASKS.values())
-        require(task in TASKS, f"--eval-env {eval_env} is not one of {known}")
-    require(task in TASKS, f"cannot tell the task of {env!r}; name its env with --eval-env")
+    name, task = (env if dataset_path is None else path.stem), task_of(env, eval_env)
+    known = ", ".join(spec["eval_env"] for spec in TASKS.values())
+    require(task or eval_env is None, f"--eval-env {eval_env} is not one of {known}")
+    require(
+        task in TASKS, f"cannot tell the task of {env!r}; name it by --eval-env, e.g. Hopper-v4"
+    )
     try:
         with h5py.File(path, "r") as file:
             keys = [key for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)]
@@ -608,7 +639,8 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     require(same, f"{path}: next_observations and observations have different shapes")
     dims, env_dims = (obs.shape[1], arrays["actions"].shape[1]), TASKS[task]["dims"]
     eval_env = eval_env or TASKS[task]["eval_env"]
-    require(dims == env_dims, f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}")
+    sizes = f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}"
+    require(dims == env_dims, f"{sizes}; name the file's task with --env or --eval-env")
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # them), and where a row does not continue the one before (a seam, such as the join of
     # medium-expert's two parts; the original IQL code splits there too).
@@ -623,6 +655,26 @@ def normalized_score(task: str, episode_return: float) -> float:
     """D4RL's normalized score, 0 random to 100 expert (the paper's tables divide it by 100)."""
     spec = TASKS[task]
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
+
+
+def make_eval_envs(eval_env: str, num_envs: int) -> gym.vector.VectorEnv:
+    """The evaluation envs: a MuJoCo task as gymnasium has it, or a point maze as D4RL evaluates it
+    (the goal fixed, no termination at it), its observation the data's [x, y, vx, vy]."""
+    spec = TASKS[task_of("", eval_env)]
+    if "goal_cell" not in spec:
+        return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync")
+    import gymnasium_robotics  # registers the mazes (imported here alone: it warns of Adroit envs)
+
+    gym.register_envs(gymnasium_robotics)
+    maze_map = [list(row) for row in gym.spec(eval_env).kwargs["maze_map"]]
+    maze_map[spec["goal_cell"][0]][spec["goal_cell"][1]] = "g"
+
+    def observation(env: gym.Env) -> gym.Env:
+        return gym.wrappers.FlattenObservation(gym.wrappers.FilterObservation(env, ["observation"]))
+
+    return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync",
+                        wrappers=[observation], maze_map=maze_map, continuing_task=True,
+                        reset_target=False)  # fmt: skip
 
 
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
@@ -864,7 +916,7 @@ def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) 
     Episode i is reset with seed + i. A finished episode's env resets itself on its next step;
     what it does after that no longer counts.
     """
-    envs = gym.make_vec(eval_env, num_envs=episodes, vectorization_mode="sync")
+    envs = make_eval_envs(eval_env, episodes)
     obs, _ = envs.reset(seed=seed)
     returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
     while not done.all():
@@ -924,7 +976,8 @@ if __name__ == "__main__":
     if args.model_only:
         sys.exit(0)
 
-    default_rtg = DEFAULT_RTG[dataset.task] / TASKS[dataset.task]["rtg_scale"]
+    spec = TASKS[dataset.task]
+    default_rtg = DEFAULT_RTG.get(dataset.task, spec["expert"]) / spec["rtg_scale"]
     rtg = args.rtg if args.rtg is not None else default_rtg
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
     # reward normalization for IQL and PQL (paper App. D), none for TD3+BC

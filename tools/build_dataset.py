@@ -9,6 +9,13 @@ Each split is written as `{task}-{split}-local.hdf5` with D4RL's keys and dtypes
     python tools/build_dataset.py --env Hopper-v4 --sac-steps 1000000 --resume   # after an interruption
     python tools/build_dataset.py --env Hopper-v4 --splits medium --medium-size 20000   # SAC stops at the snapshot
 
+The maze2d tasks follow D4RL's maze2d recipe instead (its generate_maze2d_datasets.py): a waypoint
+controller plans over the maze's cells (breadth-first) and steers gymnasium-robotics' point mass with a
+PD law towards random goals, one long stream of steps (new goals as goals are reached), with the
+rewards relabelled to D4RL's fixed evaluation goal; it writes `maze2d-{maze}-local.hdf5`:
+
+    python tools/build_dataset.py --env PointMaze_UMaze-v3          # 1e6 steps, D4RL's size
+
 The builder's checkpoint is `{task}-local.checkpoint.pt` in --output-dir (keep it out of the repository); a
 resumed run continues the same trajectory as an uninterrupted one. medium and medium-replay are written as soon
 as the snapshot is taken; if the target is never reached, the other splits are still written and the script
@@ -78,6 +85,14 @@ class Args:
     """evaluation return that makes the medium snapshot (None: a third of D4RL's expert return of the task)"""
     compression: Literal["gzip", "none"] = "gzip"
     """HDF5 compression of the datasets (h5py reads gzip transparently; D4RL's own files are not compressed)"""
+
+    # --- maze2d (D4RL's maze2d recipe; --env PointMaze_UMaze-v3, _Medium-v3 or _Large-v3) ---
+    maze_size: int | None = None
+    """steps of the maze stream (None: D4RL's 1e6, 2e6, 4e6 for umaze, medium, large)"""
+    action_noise: float = 0.5
+    """std of the Gaussian noise on the controller's actions (Minari's D4RL-pointmaze value)"""
+    reference_episodes: int = 100
+    """episodes of the random policy and of the controller on the evaluation env (D4RL's 100)"""
 
     # --- SAC (CleanRL's sac_continuous_action.py defaults) ---
     sac_steps: int = 1_000_000
@@ -324,8 +339,10 @@ def episode_returns(data: dict[str, np.ndarray]) -> np.ndarray:
     return np.diff(np.concatenate([[0.0], sums[ends - 1]])) if len(ends) else np.zeros(0)
 
 
-def write_split(path: Path, data: dict[str, np.ndarray], report: dict, compression: str) -> None:
-    """The HDF5 file with D4RL's keys and dtypes and its JSON report, each written atomically."""
+def write_split(path: Path, data: dict, report: dict, compression: str, score=None) -> None:
+    """The HDF5 file with D4RL's keys and dtypes and its JSON report, each written atomically; `score`
+    normalizes a return (None: D4RL's reference returns of the task)."""
+    score = score or (lambda value: normalized_score(report["task"], value))
     returns = episode_returns(data)
     n = len(data["rewards"])
     report |= {
@@ -336,9 +353,7 @@ def write_split(path: Path, data: dict[str, np.ndarray], report: dict, compressi
         "timeouts": int(data["timeouts"].sum()),
         "return_mean": float(returns.mean()) if len(returns) else None,
         "return_std": float(returns.std()) if len(returns) else None,
-        "normalized_score": normalized_score(report["task"], float(returns.mean()))
-        if len(returns)
-        else None,
+        "normalized_score": score(float(returns.mean())) if len(returns) else None,
         "returns_over": "complete episodes (ending in a terminal or a timeout); a size-cut last episode is left out",
     }
     options = {"compression": "gzip", "shuffle": True} if compression == "gzip" else {}
@@ -349,9 +364,10 @@ def write_split(path: Path, data: dict[str, np.ndarray], report: dict, compressi
         try:
             if writer == "hdf5":
                 with h5py.File(tmp, "w") as file:
-                    for key in COLUMNS:
-                        name = f"infos/{key}" if key in ("qpos", "qvel") else key
-                        file.create_dataset(name, data=data[key][:n], **options)
+                    for key in (*COLUMNS, "goal"):
+                        name = f"infos/{key}" if key in ("qpos", "qvel", "goal") else key
+                        if key in data:
+                            file.create_dataset(name, data=data[key][:n], **options)
             else:
                 Path(tmp).write_text(json.dumps(report, indent=2) + "\n")
             os.chmod(tmp, 0o644)
@@ -380,6 +396,143 @@ def medium_replay_slice(
     return {key: column[begin:snapshot_step] for key, column in buffer.data.items()}
 
 
+# The maze2d tasks: D4RL's name, size and fixed evaluation goal (the cell marked G in D4RL's maze
+# strings, (row, column) of gymnasium-robotics' map of the same layout).
+MAZES = {
+    "PointMaze_UMaze-v3": ("maze2d-umaze", 1_000_000, (1, 1)),
+    "PointMaze_Medium-v3": ("maze2d-medium", 2_000_000, (6, 6)),
+    "PointMaze_Large-v3": ("maze2d-large", 4_000_000, (7, 9)),
+}
+GOAL_RADIUS = 0.45  # gymnasium-robotics' sparse reward: 1 within this distance of the goal
+
+
+def make_maze_env(env_id: str, evaluation: bool, max_episode_steps: int | None = None) -> gym.Env:
+    """A gymnasium-robotics point maze: for data, a continuing task whose goal moves on when reached;
+    for evaluation, D4RL's protocol (a fixed goal, the episode length of the env, no termination)."""
+    import gymnasium_robotics  # registers the mazes (imported here: it warns about Adroit envs)
+
+    gym.register_envs(gymnasium_robotics)
+    if not evaluation:
+        return gym.make(env_id, continuing_task=True, reset_target=True,
+                        max_episode_steps=max_episode_steps)  # fmt: skip
+    maze_map = [list(row) for row in gym.spec(env_id).kwargs["maze_map"]]
+    row, column = MAZES[env_id][2]
+    maze_map[row][column] = "g"
+    return gym.make(env_id, maze_map=maze_map, continuing_task=True, reset_target=False)
+
+
+class WaypointController:
+    """D4RL's maze2d controller: the shortest path over the maze's cells to the goal, then a PD law
+    a = 10 (waypoint - position) - 1 velocity towards each waypoint (cell centers jittered by up to
+    0.2, as D4RL's), the goal itself last; a waypoint is passed within 0.1 of it."""
+
+    def __init__(self, maze):
+        self.maze, self.goal, self.waypoints = maze, None, []
+
+    def plan(self, position: np.ndarray, goal: np.ndarray) -> None:
+        start, end = (tuple(self.maze.cell_xy_to_rowcol(xy)) for xy in (position, goal))
+        previous, frontier = {start: None}, [start]
+        for cell in frontier:  # breadth-first search over the free cells
+            for step in ((0, 1), (1, 0), (0, -1), (-1, 0)):
+                row, column = cell[0] + step[0], cell[1] + step[1]
+                if self.maze.maze_map[row][column] != 1 and (row, column) not in previous:
+                    previous[(row, column)] = cell
+                    frontier.append((row, column))
+        path, cell = [], end
+        while cell != start:
+            path.append(cell)
+            cell = previous[cell]
+        jitter = np.random.uniform(size=(len(path), 2)) * 0.2
+        self.waypoints = [
+            self.maze.cell_rowcol_to_xy(np.array(c)) - j for c, j in zip(path[::-1], jitter)
+        ]
+        self.waypoints[-1:] = [goal.copy()]
+        self.goal = goal.copy()
+
+    def act(self, observation: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        position, velocity = observation[:2], observation[2:]
+        if self.goal is None or np.linalg.norm(goal - self.goal) > 1e-6:
+            self.plan(position, goal)
+        if len(self.waypoints) > 1 and np.linalg.norm(self.waypoints[0] - position) <= 0.1:
+            self.waypoints.pop(0)
+        return np.clip(10.0 * (self.waypoints[0] - position) - 1.0 * velocity, -1.0, 1.0)
+
+
+def maze_returns(env_id: str, policy, episodes: int, seed: int) -> list[float]:
+    """Undiscounted returns on the evaluation env, episode i reset with seed + i."""
+    env, returns = make_maze_env(env_id, evaluation=True), []
+    for episode in range(episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(policy(obs))
+            total, done = total + float(reward), terminated or truncated
+        returns.append(total)
+    env.close()
+    return returns
+
+
+def build_maze(args: Args, command: str) -> None:
+    """One long stream of the noisy controller towards random goals, cut into episodes where a goal is
+    reached (Minari's cut; D4RL's files mark the same ends), rewards relabelled to the evaluation goal."""
+    name, d4rl_size, goal_cell = MAZES[args.env]
+    size = args.maze_size or d4rl_size
+    start = time.time()
+    env = make_maze_env(args.env, evaluation=False, max_episode_steps=size + 1)
+    maze = env.unwrapped.maze
+    eval_goal = maze.cell_rowcol_to_xy(np.array(goal_cell))
+    controller, rng = WaypointController(maze), np.random.default_rng(args.seed)
+    np.random.seed(args.seed)  # the waypoints' jitter
+    obs, _ = env.reset(seed=args.seed)
+    columns = {key: [] for key in ("observations", "actions", "next_observations", "timeouts",
+                                   "qpos", "qvel", "goal")}  # fmt: skip
+    for step in range(size):
+        action = controller.act(obs["observation"], obs["desired_goal"])
+        action = np.clip(action + args.action_noise * rng.standard_normal(2), -1.0, 1.0)
+        next_obs, _, _, _, info = env.step(action)
+        for key, value in (("observations", obs["observation"]), ("actions", action),
+                           ("next_observations", next_obs["observation"]),
+                           ("timeouts", bool(info["success"])), ("qpos", obs["observation"][:2]),
+                           ("qvel", obs["observation"][2:]), ("goal", obs["desired_goal"])):  # fmt: skip
+            columns[key].append(value)
+        obs = next_obs
+        if (step + 1) % args.log_every == 0:
+            print(f"maze step {step + 1}/{size} | {(step + 1) / (time.time() - start):.0f} steps/s")
+    env.close()
+    data = {key: np.array(value, dtype=bool if key == "timeouts" else np.float32)
+            for key, value in columns.items()}  # fmt: skip
+    data["timeouts"][-1] = True  # the stream's end
+    # D4RL's relabelling: the sparse reward of the evaluation goal, on the position the step reaches
+    # (where the evaluation env computes its reward).
+    distance = np.linalg.norm(data["next_observations"][:, :2] - eval_goal, axis=1)
+    data["rewards"] = (distance <= GOAL_RADIUS).astype(np.float32)
+    data["terminals"] = np.zeros(
+        size, dtype=bool
+    )  # reaching a goal ends no episode in D4RL's maze2d
+    build_s = time.time() - start
+    controller = WaypointController(make_maze_env(args.env, evaluation=True).unwrapped.maze)
+    seeds = args.seed + 10_000  # reference episodes apart from the data's
+    expert = maze_returns(args.env, lambda o: controller.act(o["observation"], o["desired_goal"]),
+                          args.reference_episodes, seeds)  # fmt: skip
+    action_rng = np.random.default_rng(seeds)
+    random_returns = maze_returns(args.env, lambda o: action_rng.uniform(-1, 1, 2),
+                                  args.reference_episodes, seeds)  # fmt: skip
+    reference = {"random": float(np.mean(random_returns)), "expert": float(np.mean(expert))}
+    report = {
+        "task": name, "env": args.env, "recipe": "D4RL maze2d: waypoint controller, sparse rewards "
+        "relabelled to the evaluation goal", "evaluation_goal_cell": list(goal_cell),
+        "evaluation_goal_xy": eval_goal.tolist(), "goal_radius": GOAL_RADIUS,
+        "action_noise": args.action_noise, "seed": args.seed, "command": command,
+        "goals_reached": int(data["timeouts"][:-1].sum()), "reward_steps": int(data["rewards"].sum()),
+        "reference_returns": reference | {"episodes": args.reference_episodes, "random_policy":
+                                          "uniform actions", "expert_policy": "the controller, no noise"},
+        "build_s": build_s, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+    }  # fmt: skip
+    # No normalized score of the data's episodes: they run from goal to goal, not 300-800 steps.
+    write_split(Path(args.output_dir) / f"{name}-local.hdf5", data, report, args.compression,
+                score=lambda value: None)  # fmt: skip
+
+
 def save_atomically(payload: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
@@ -394,6 +547,15 @@ def save_atomically(payload: dict, path: Path) -> None:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     command = shlex.join(["python", *sys.argv])
+    if args.env in MAZES:
+        for flag, value in (("--maze-size", args.maze_size or 1), ("--log-every", args.log_every),
+                            ("--reference-episodes", args.reference_episodes)):  # fmt: skip
+            if value < 1:
+                sys.exit(f"error: {flag} must be at least 1 (got {value})")
+        if args.action_noise < 0:
+            sys.exit(f"error: --action-noise must be at least 0 (got {args.action_noise})")
+        build_maze(args, command)
+        sys.exit(0)
     task = args.env.split("-")[0].lower()
     if task not in D4RL_RETURNS:
         sys.exit(
