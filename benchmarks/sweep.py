@@ -61,17 +61,12 @@ class Grid:
     rtgs: dict[str, tuple[float | None, ...]]  # per dataset; None takes the script's default
     onestep_algorithms: tuple[str, ...]  # OneStep-* with MVE
     onestep_horizons: tuple[int, ...]
-    transformer_algorithms: tuple[
-        str, ...
-    ]  # T-* with Diffusion-MVE from the Transformer (the paper's ablation)
+    # T-* with Diffusion-MVE from the Transformer (the paper's ablation)
+    transformer_algorithms: tuple[str, ...]
     transformer_horizons: tuple[int, ...]
     model_free: tuple[str, ...]  # of td3bc, iql: the scripts with --world-model none
-    decision_diffuser: (
-        bool  # Decision Diffuser over the grid's RTGs (it trains and acts in one run)
-    )
-    decision_diffuser_flags: tuple[
-        str, ...
-    ]  # decision_diffuser.py: its budget, preset and evaluation
+    decision_diffuser: bool  # DD over the grid's RTGs (it trains and acts in one run)
+    decision_diffuser_flags: tuple[str, ...]  # its budget, preset and evaluation
     seeds: tuple[int, ...]
     sequence_length: int  # T of the DWM
     dwm_flags: tuple[str, ...]  # train_dwm.py: its budget and preset
