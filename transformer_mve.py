@@ -810,17 +810,21 @@ class TargetWatch:
     Every discounted return of the data's rewards is in [min(r_min, 0), max(r_max, 0)] / (1 - gamma)
     (0 as an episode may end at any step): a target outside it is the critic extrapolating where the
     data has no state (in Diffusion-MVE: at the imagined s_hat_{t+H}). The alarm reads the targets
-    before the clip, since after it their mean could never leave the range. Per window it says
-    - WARNING when over 1% of the raw targets lie outside the range (the bound changes what the
-      critic learns) or their mean is above the data's best discounted return-to-go (no value
-      averaged over the data's states should be: an unbounded walker2d run crossed it long before
-      the range's top);
+    before the clip, since after it their mean could never leave the range. A target counts as
+    outside when it lies beyond the range by more than one step's reward span, max(r_max, 0) -
+    min(r_min, 0): less is the noise of one transition (a critic near 0 on sparse rewards puts half
+    its targets a little below 0). Per window the alarm says
+    - WARNING when over 1% of the raw targets lie outside (the bound changes what the critic
+      learns) or their mean is above the data's best discounted return-to-go (no value averaged
+      over the data's states should be: an unbounded walker2d run crossed it long before the
+      range's top);
     - DIVERGED when the raw mean leaves the range.
     """
 
     def __init__(self, rewards: torch.Tensor, episode_ends: np.ndarray, gamma: float, bound: bool):
         self.low = min(rewards.min().item(), 0.0) / (1 - gamma)
         self.high = max(rewards.max().item(), 0.0) / (1 - gamma)
+        self.tolerance = (self.high - self.low) * (1 - gamma)  # one step's reward span
         values, last_steps = rewards.tolist(), set((episode_ends - 1).tolist())
         running, self.data_return_max = 0.0, -math.inf
         for t in reversed(range(len(values))):  # g_t = r_t + gamma g_{t+1}, within each episode
@@ -832,7 +836,8 @@ class TargetWatch:
 
     def __call__(self, target: torch.Tensor) -> torch.Tensor:
         """Record a batch of raw targets; return them clipped to the range with the bound on."""
-        outside = ((target < self.low) | (target > self.high)).float().mean()
+        beyond = (self.low - target).clamp(min=0) + (target - self.high).clamp(min=0)
+        outside = (beyond > self.tolerance).float().mean()
         self.sums += torch.stack([target.mean(), outside])
         self.batches = [self.batches[0] + 1, self.batches[1] + 1]
         return target.clamp(self.low, self.high) if self.bound else target
@@ -867,7 +872,8 @@ class TargetWatch:
         mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
         return {
             "mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
-            "feasible_target_range": [self.low, self.high], "data_return_max": self.data_return_max,
+            "feasible_target_range": [self.low, self.high], "target_tolerance": self.tolerance,
+            "data_return_max": self.data_return_max,
             "warned": self.warned_at is not None, "warned_at": self.warned_at,
             "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at,
         }  # fmt: skip

@@ -203,27 +203,22 @@ def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees
         np.array([2]),
     )  # range [0, 4], the data's best return 2
     bounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=True)
-    target = torch.tensor([3.0, 12.0, -1.0])
-    assert torch.equal(
-        bounded(target), torch.tensor([3.0, 4.0, 0.0])
-    )  # the critic regresses to these: mean 7/3
+    assert bounded.tolerance == 2.0  # one step's reward span, 2 - 0
+    target = torch.tensor([3.0, 20.0, -3.0, -1.0])
+    # the critic regresses to these: mean 7/4
+    assert torch.equal(bounded(target), torch.tensor([3.0, 4.0, 0.0, 0.0]))
     mean, outside = bounded.check(100)
-    assert mean == pytest.approx(14 / 3) and outside == pytest.approx(
-        2 / 3
-    )  # raw: (3 + 12 - 1) / 3, 2 of 3
+    # raw: (3 + 20 - 3 - 1) / 4, above the range; 20 and -3 lie beyond it by more than 2, -1 by less
+    assert mean == pytest.approx(19 / 4) and outside == pytest.approx(2 / 4)
     assert bounded.diverged_at == 100 and bounded.warned_at == 100 and bounded.level() == 2
     assert (
         "DIVERGED at 100" in bounded.alarm()
-        and "WARNING at 100: 66.7% of raw targets outside" in bounded.alarm()
+        and "WARNING at 100: 50.0% of raw targets outside" in bounded.alarm()
     )
     assert bounded.check(200) == (mean, outside)  # no new targets: the last window stands
     report = bounded.report()
-    assert (
-        report["mean_raw_target"] == pytest.approx(14 / 3)
-        and report["diverged"]
-        and report["diverged_at"] == 100
-    )
-    assert report["target_outside_fraction"] == pytest.approx(2 / 3) and report["warned_at"] == 100
+    assert report["mean_raw_target"] == pytest.approx(19 / 4) and report["diverged_at"] == 100
+    assert report["target_outside_fraction"] == pytest.approx(2 / 4) and report["warned_at"] == 100
     unbounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=False)
     assert torch.equal(unbounded(target), target)
 
@@ -231,14 +226,11 @@ def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees
 @pytest.mark.parametrize(
     ("targets", "warned"),
     [
-        (
-            [1.0] * 99 + [5.0],
-            False,
-        ),  # 1% outside the range [0, 4], mean 1.04 below the data's best return 2
-        (
-            [1.0] * 98 + [5.0] * 2,
-            True,
-        ),  # 2% outside: the bound clips enough to change what is learned
+        # 1% outside the range [0, 4] by more than one step's reward span 2, the mean below the
+        # data's best return 2
+        ([1.0] * 99 + [-2.5], False),
+        ([1.0] * 98 + [-2.5] * 2, True),  # 2% outside: the bound changes what is learned
+        ([2.0] * 50 + [-1.5] * 50, False),  # half below 0, but within one step's reward of it
         ([2.5] * 100, True),  # all inside the range, but the mean is above the data's best return
         ([1.9] * 100, False),
     ],
