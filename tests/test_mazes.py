@@ -82,3 +82,14 @@ def test_every_script_runs_on_a_maze_file(maze_file, tmp_path):
         # a 300-step episode of the maze, its sparse rewards counted (0 to 300 of them)
         assert 0 <= evaluation["return_mean"] <= 300, script
         assert np.isfinite(evaluation["normalized_mean"]), script
+
+
+def test_d4rl_s_maze_files_are_fetched_from_d4rl_s_maze2d_folder(tmp_path, monkeypatch):
+    monkeypatch.setattr(dwm, "D4RL_URL", "http://127.0.0.1:9/{file}")
+    with pytest.raises(
+        SystemExit,
+        match="could not download http://127.0.0.1:9/maze2d/maze2d-umaze"
+        f"-sparse-v1.hdf5 .*; put the file at {tmp_path}/maze2d-umaze-sparse-v1.hdf5",
+    ):
+        dwm.load_dataset("maze2d-umaze-v1", None, str(tmp_path), None)
+    assert list(tmp_path.iterdir()) == []  # no half-written file left behind
