@@ -31,10 +31,8 @@ import matplotlib.pyplot as plt
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from dwm_td3bc import DEFAULT_RTG  # the g_eval every DWM script takes by default
-from transformer_mve import (
-    DEFAULT_RTG as TRANSFORMER_RETURN,  # DT's target return, the Transformer's default
-)
+from dwm_td3bc import DEFAULT_RTG, task_of  # the g_eval every DWM script takes by default
+from transformer_mve import DEFAULT_RTG as TRANSFORMER_RETURN  # DT's return, the Transformer's
 from transformer_mve import TASKS
 
 ONESTEP = ("OneStep-TD3BC", "OneStep-IQL", "OneStep-PQL")
@@ -53,35 +51,18 @@ PAPER_SCORES = {
     "halfcheetah-medium-v2": (0.44, 0.44, 0.45, 0.46, 0.44, 0.44, 0.47, 0.46, 0.42, 0.43, 0.49),
     "hopper-medium-replay-v2": (0.26, 0.25, 0.32, 0.53, 0.61, 0.39, 0.53, 0.25, 0.25, 0.26, 0.66),
     "walker2d-medium-replay-v2": (0.23, 0.24, 0.62, 0.46, 0.35, 0.35, 0.75, 0.48, 0.13, 0.23, 0.44),
-    "halfcheetah-medium-replay-v2": (
-        0.43,
-        0.42,
-        0.42,
-        0.43,
-        0.41,
-        0.43,
-        0.43,
-        0.44,
-        0.40,
-        0.39,
-        0.38,
-    ),
+    "halfcheetah-medium-replay-v2": (0.43, 0.42, 0.42, 0.43, 0.41, 0.43, 0.43, 0.44, 0.40, 0.39,
+                                     0.38),
     "hopper-medium-expert-v2": (0.31, 0.39, 0.43, 1.03, 0.90, 0.80, 0.90, 0.86, 0.66, 0.62, 1.06),
     "walker2d-medium-expert-v2": (0.60, 0.57, 0.61, 1.10, 1.04, 1.10, 1.08, 1.09, 0.58, 1.03, 0.99),
-    "halfcheetah-medium-expert-v2": (
-        0.27,
-        0.61,
-        0.61,
-        0.75,
-        0.71,
-        0.69,
-        0.73,
-        0.60,
-        0.36,
-        0.44,
-        0.91,
-    ),
-}
+    "halfcheetah-medium-expert-v2": (0.27, 0.61, 0.61, 0.75, 0.71, 0.69, 0.73, 0.60, 0.36, 0.44,
+                                     0.91),
+    # its sparse-reward table (App. "Additional Environments: Sparse-reward Tasks"): DWM-TD3BC, DWM-IQL,
+    # TD3+BC, IQL and DD alone
+    "maze2d-umaze-v1": (None, None, None, 0.36, 0.39, None, 0.05, 0.08, None, None, 0.40),
+    "maze2d-medium-v1": (None, None, None, 0.57, 0.41, None, 0.00, 0.10, None, None, 0.20),
+    "maze2d-large-v1": (None, None, None, 0.28, 0.11, None, -0.01, 0.01, None, None, 0.02),
+}  # fmt: skip
 # The models of the prediction-error studies, as their JSON files name them.
 STUDY_MODELS = {"dwm": "DWM", "one_step": "one-step model", "transformer": "Transformer"}
 
@@ -149,10 +130,15 @@ def load_runs(folder: Path) -> dict[tuple, Setting]:
 
 
 def default_rtg(dataset: str, algorithm: str) -> float:
-    task = dataset.split("-")[0]
-    if algorithm in TRANSFORMER:
-        return TRANSFORMER_RETURN[task] / TASKS[task]["rtg_scale"]
+    task = task_of(dataset, None)
+    if algorithm in TRANSFORMER:  # DT's target return, or the maze's expert return
+        return TRANSFORMER_RETURN.get(task, TASKS[task]["expert"]) / TASKS[task]["rtg_scale"]
     return DEFAULT_RTG[task][int("medium-expert" in dataset)]
+
+
+def paper_score(dataset: str, algorithm: str) -> float | None:
+    scores = PAPER_SCORES.get(dataset)
+    return scores[PAPER_COLUMNS.index(algorithm)] if scores and algorithm in PAPER_COLUMNS else None
 
 
 def paper_choice(settings: dict[tuple, Setting], dataset: str, algorithm: str) -> tuple | None:
@@ -211,8 +197,8 @@ def table(
             else:
                 row += ["", ""]
             if any(d in PAPER_SCORES for d in datasets):
-                paper = PAPER_SCORES.get(dataset) if algorithm in PAPER_COLUMNS else None
-                row.append(f"{100 * paper[PAPER_COLUMNS.index(algorithm)]:.1f}" if paper else "")
+                paper = paper_score(dataset, algorithm)
+                row.append(f"{100 * paper:.1f}" if paper is not None else "")
         rows.append(row)
     average = ["average"]
     for algorithm in algorithms:
@@ -225,11 +211,8 @@ def table(
         )
         average.append("")
         if any(d in PAPER_SCORES for d in datasets):
-            known = [
-                PAPER_SCORES[d][PAPER_COLUMNS.index(algorithm)]
-                for d in datasets
-                if d in PAPER_SCORES and algorithm in PAPER_COLUMNS
-            ]
+            known = [paper_score(d, algorithm) for d in datasets]
+            known = [score for score in known if score is not None]
             average.append(f"{100 * np.mean(known):.1f}" if len(known) == len(datasets) else "")
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows + [average]])
@@ -337,43 +320,54 @@ if __name__ == "__main__":
         sys.exit(
             f"error: no complete results.json or study under {folder}; run benchmarks/sweep.py first"
         )
-    datasets = sorted({key[0] for key in settings})
+    everything = sorted({key[0] for key in settings})
+    mazes = [dataset for dataset in everything if "goal_cell" in TASKS[task_of(dataset, None)]]
+    datasets = [dataset for dataset in everything if dataset not in mazes]
     runs = sum(len(s.final) for s in settings.values())
     present = {key[1] for key in settings}
     parts = [
         f"# Results of {folder}\n",
-        f"{runs} complete runs, {len(settings)} settings, {len(datasets)} datasets. D4RL normalized scores (0-100),",
+        f"{runs} complete runs, {len(settings)} settings, {len(everything)} datasets. D4RL normalized scores (0-100),",
         "mean ± std over seeds. The paper's protocol takes per dataset the (H, g_eval) with the best mean final score;",
         f"the strict one takes H = {args.dwm_horizon} (DWM, Transformer), H = {args.onestep_horizon} (one-step) and the default",
         "g_eval everywhere. Beside it: the strict setting's mean raw TD target over the run (before the bound), the",
         "share of targets the bound clipped, and how many seeds the alarm warned about and declared diverged.\n",
     ]
     onestep_vs_dwm = tuple(a for a in ONESTEP + DWM if a in present)
-    if onestep_vs_dwm:
+    if onestep_vs_dwm and datasets:
         parts += [
             "## One-step models against DWM\n",
             table(settings, datasets, onestep_vs_dwm, args),
             "",
         ]
     pairs = tuple(a for dwm in MODEL_FREE_TWIN for a in (MODEL_FREE_TWIN[dwm], dwm) if a in present)
-    if pairs:
+    if pairs and datasets:
         parts += [
             "## DWM against its model-free counterparts\n",
             table(settings, datasets, pairs, args),
             "",
         ]
     transformer_vs_dwm = tuple(a for a in TRANSFORMER + DWM if a in present)
-    if any(a in present for a in TRANSFORMER):
+    if any(a in present for a in TRANSFORMER) and datasets:
         parts += [
             "## DWM against the Transformer world model\n",
             table(settings, datasets, transformer_vs_dwm, args),
         ]
         parts += [""]
-    if "DD" in present:
+    if "DD" in present and datasets:
         planners = tuple(a for a in ("DD", "DWM-TD3BC") if a in present)
         parts += [
             "## DWM-TD3BC against Decision Diffuser\n",
             table(settings, datasets, planners, args),
+            "",
+        ]
+    sparse = tuple(a for a in ("TD3+BC", "DWM-TD3BC", "IQL", "DWM-IQL", "DD") if a in present)
+    if mazes and sparse:
+        parts += [
+            "## Sparse-reward mazes\n",
+            "Normalized by the random policy and D4RL's waypoint controller measured on gymnasium-robotics'",
+            "point mazes, the evaluation envs here (not D4RL's references, which are for its own env).\n",
+            table(settings, mazes, sparse, args),
             "",
         ]
     for index, label, name in (

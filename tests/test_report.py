@@ -16,11 +16,12 @@ def write_run(
     done=True,
     clipped=0.0,
     warned=False,
+    dataset="hopper-medium-v2",
 ):
-    run = folder / f"{algorithm}-H{horizon}-seed{seed}" / "run"
+    run = folder / dataset / f"{algorithm}-H{horizon}-seed{seed}" / "run"
     run.mkdir(parents=True)
     results = {
-        "algorithm": algorithm, "dataset": "hopper-medium-v2", "mean_raw_target": mean_target,
+        "algorithm": algorithm, "dataset": dataset, "mean_raw_target": mean_target,
         "target_outside_fraction": clipped, "warned": warned, "diverged": False,
         "config": {"num_iterations": 100, "horizon": horizon, "rtg": rtg, "seed": seed},
         "iterations_done": 100 if done else 50, "evaluations": [{"normalized_mean": s} for s in scores],
@@ -145,3 +146,26 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
         and "| one-step model | 0 | 0.1 | 0.2 |" in report
     )
     assert (tmp_path / "prediction_error_hopper-medium-v2.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_the_mazes_have_their_own_table_beside_the_paper_s(tmp_path):
+    for seed, (dwm, free) in enumerate(((40, 10), (60, 30)), start=1):
+        write_run(tmp_path, "DWM-TD3BC", seed, [dwm], 20.0, rtg=0.3, dataset="maze2d-umaze-v1")
+        write_run(tmp_path, "TD3+BC", seed, [free], 2.0, dataset="maze2d-umaze-v1")
+    write_run(tmp_path, "TD3+BC", 1, [30], 50.0)  # a locomotion run keeps its own tables
+    result = run_script("benchmarks/report.py", tmp_path)
+    assert result.returncode == 0, result.stderr
+    report = (tmp_path / "report.md").read_text()
+    locomotion, mazes = report.split("## Sparse-reward mazes")
+    assert "maze2d" not in locomotion and "hopper-medium-v2" not in mazes
+    (row,) = [line for line in mazes.splitlines() if line.startswith("| maze2d-umaze-v1")]
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    # TD3+BC: final 10, 30, the paper's 0.05; DWM-TD3BC at its default g_eval 0.3: 40, 60, the paper's 0.36
+    assert cells[1:5] == [
+        "20.0 ± 10.0",
+        "20.0 ± 10.0 / 20.0 ± 10.0",
+        "2.0 (0.00%, 0/2, 0/2)",
+        "5.0",
+    ]
+    assert cells[5:9] == ["50.0 ± 10.0 (H 5)", "50.0 ± 10.0 / 50.0 ± 10.0", "20.0 (0.00%, 0/2, 0/2)",
+                          "36.0"]  # fmt: skip
