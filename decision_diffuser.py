@@ -127,10 +127,8 @@ ARG_INTERVALS = {
 # U-Net dim and multipliers, prediction target and state normalizer: train_dwm.py's presets, so
 # that DD and the DWM it is compared with have the same network (the paper gives DD no other).
 PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
-# g_eval by default, as the DWM scripts take it: the middle of the paper's searched range (App. D),
-# per task (others, medium-expert).
-# The mazes have no paper range: 0.3, about the 99th percentile of the window RTGs of the umaze
-# build (decision).
+# g_eval by default, as the DWM scripts take it, per task (others, medium-expert): the middle of
+# the paper's searched range (App. D); for the mazes, 0.3 (the DWM scripts' decision).
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 DEFAULT_RTG |= {f"maze2d-{maze}": (0.3, 0.3) for maze in ("umaze", "medium", "large")}
 INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT = 1024, 0.1  # paper App. D: 3 layers, ReLU

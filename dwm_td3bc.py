@@ -127,10 +127,9 @@ ARG_INTERVALS = {
 
 # ALGO LOGIC: DWM-TD3BC (paper App. C.1); the copied blocks after it are the infrastructure.
 
-# g_eval by default: the middle of the paper's searched range (App. D, Table D.3), per task
-# (others, medium-expert).
-# The mazes have no paper range: 0.3, about the 99th percentile of the window RTGs of the umaze
-# build (decision).
+# g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
+# (App. D, Table D.3); for the mazes, where it gives none, 0.3, about the 99th percentile of the
+# window RTGs of the umaze build (decision).
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 DEFAULT_RTG |= {f"maze2d-{maze}": (0.3, 0.3) for maze in ("umaze", "medium", "large")}
 
