@@ -191,8 +191,8 @@ def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, d
     """Per-step MSE of DWM samples against held-out windows, in dataset units (paper App. E, Table
     E.1). As in the paper: a window (s_t, ..., s_{t+T-1}) inside one held-out episode; the DWM is
     given s_t, the true a_t and the window's true RTG; step 1 is s_t itself (error 0) and r_t."""
-    held_out = np.isin(windows.episodes, model.config["heldout_episodes"]) & windows.inside
-    heldout = np.flatnonzero(held_out)
+    episodes = model.config["heldout_episodes"]
+    heldout = np.flatnonzero(np.isin(windows.episodes, episodes) & windows.inside)
     require(len(heldout) > 0, "this checkpoint has no held-out windows; use --holdout-fraction")
     count = min(args.prediction_windows, len(heldout))
     chosen = np.random.default_rng(args.seed).choice(heldout, count, replace=False)
@@ -793,9 +793,9 @@ if __name__ == "__main__":
     windows = build_windows(dataset, args.sequence_length, args.gamma)
     heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
     train_windows = np.flatnonzero(~np.isin(windows.episodes, heldout))
-    held_out = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
+    split = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
     require(len(train_windows) > 0, f"{dataset.name} has no window of {args.sequence_length} "
-            f"steps to train on ({held_out}, and one cut by a timeout must be at least T long); "
+            f"steps to train on ({split}, and one cut by a timeout must be at least T long); "
             "lower --sequence-length or --holdout-fraction")  # fmt: skip
     dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
     config = {

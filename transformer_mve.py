@@ -970,9 +970,9 @@ if __name__ == "__main__":
     else:
         heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
         train = np.flatnonzero(~np.isin(windows.episodes, heldout))
-        held_out = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
+        split = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
         require(len(train) > 0, f"{dataset.name} has no window of {T} steps to train on "
-                f"({held_out}, and one cut by a timeout must be at least T long); lower "
+                f"({split}, and one cut by a timeout must be at least T long); lower "
                 "--sequence-length or --holdout-fraction")  # fmt: skip
         world_model = train_world_model(dataset, windows, windows.starts[train], heldout, args,
                                         device)  # fmt: skip
