@@ -83,12 +83,8 @@ class Setting:
 
     final: list[float]
     last_three: list[float]
-    mean_target: list[
-        float | None
-    ]  # the raw mean TD target; None for Decision Diffuser, which has no critic
-    clipped: list[
-        float | None
-    ]  # the share of targets outside the feasible range, which the bound clipped
+    mean_target: list[float | None]  # the raw mean TD target; None for DD, which has no critic
+    clipped: list[float | None]  # the share of targets beyond the feasible range
     warned: list[bool]
     diverged: list[bool]
 
