@@ -863,6 +863,10 @@ if __name__ == "__main__":
     continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
     data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
     reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
     bound = args.target_bound == "data"
     watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
@@ -896,7 +900,7 @@ if __name__ == "__main__":
         wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
                    sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = [], 0.0, time.time()
@@ -904,7 +908,7 @@ if __name__ == "__main__":
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
-        obs = (batch.observations - obs_mean) / obs_std
+        obs = normalize(batch.observations)
 
         with torch.no_grad():
             # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
@@ -917,7 +921,7 @@ if __name__ == "__main__":
                 rewards, continues = batch.rewards[:, None], batch.continues[:, None]
                 future_obs = batch.next_observations[:, None]
             # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", as its lambda-return (App. E)
-            future_values = value((future_obs - obs_mean) / obs_std).squeeze(-1)  # (batch, H)
+            future_values = value(normalize(future_obs)).squeeze(-1)  # (batch, H)
             rewards = rewards * reward_scale
             target = watch(lambda_return(rewards, continues, future_values, args.gamma, args.lam))
             target_q = torch.min(*critic_target(obs, batch.actions))

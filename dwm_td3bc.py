@@ -838,6 +838,10 @@ if __name__ == "__main__":
     continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
     data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # TD3+BC's
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
     watch = TargetWatch(data.rewards, dataset.episode_ends, args.gamma, args.target_bound == "data")
     actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
     actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
@@ -867,7 +871,7 @@ if __name__ == "__main__":
         wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
                    sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = [], 0.0, time.time()
@@ -876,7 +880,7 @@ if __name__ == "__main__":
         # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
-        obs = (batch.observations - obs_mean) / obs_std
+        obs = normalize(batch.observations)
 
         with torch.no_grad():
             # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
@@ -888,7 +892,7 @@ if __name__ == "__main__":
             else:  # model-free TD3+BC: the dataset's own next state
                 rewards, continues = batch.rewards[:, None], batch.continues[:, None]
                 last_obs = batch.next_observations
-            last_obs = (last_obs - obs_mean) / obs_std
+            last_obs = normalize(last_obs)
             # "Sample eps ~ N(0, sigma^2 I)"; "a_hat_{t+H} = Clip(pi_bar(s_hat_{t+H}) + eps, -C, C)"
             # (eps clipped to [-C, C] and the action to [-1, 1], as TD3 does)
             noise = torch.randn_like(batch.actions) * args.policy_noise

@@ -840,7 +840,7 @@ if __name__ == "__main__":
         wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
                    sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(f"{args.output_dir}/{run_name}")
-    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
     num_parameters = sum(p.numel() for p in model.unet.parameters())
     preset = f"{args.preset} preset, predicts {config['prediction']}"

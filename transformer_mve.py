@@ -1026,7 +1026,7 @@ if __name__ == "__main__":
         wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
                    sync_tensorboard=True)  # fmt: skip
     writer = SummaryWriter(str(run_dir))
-    table = "\n".join(f"|{key}|{value}|" for key, value in vars(args).items())
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = [], 0.0, time.time()
