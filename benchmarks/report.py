@@ -132,8 +132,15 @@ def default_rtg(dataset: str, algorithm: str) -> float:
     return DEFAULT_RTG[task][int("medium-expert" in dataset)]
 
 
+def paper_row(dataset: str) -> str:
+    """The paper's row of a dataset: its own, or for a local maze D4RL's file of that maze (other data
+    and other references, so a number beside ours, not the same measurement)."""
+    task = task_of(dataset, None)
+    return f"{task}-v1" if "goal_cell" in TASKS.get(task, {}) else dataset
+
+
 def paper_score(dataset: str, algorithm: str) -> float | None:
-    scores = PAPER_SCORES.get(dataset)
+    scores = PAPER_SCORES.get(paper_row(dataset))
     return scores[PAPER_COLUMNS.index(algorithm)] if scores and algorithm in PAPER_COLUMNS else None
 
 
@@ -167,7 +174,11 @@ def table(
     for algorithm in algorithms:
         header += [f"{algorithm} paper's (final)", f"{algorithm} strict (final / last three)"]
         header += ["mean raw target (clipped, warned, diverged)"]
-        header += [f"{algorithm} in the paper"] if any(d in PAPER_SCORES for d in datasets) else []
+        header += (
+            [f"{algorithm} in the paper"]
+            if any(paper_row(d) in PAPER_SCORES for d in datasets)
+            else []
+        )
     rows, columns = [], defaultdict(list)
     for dataset in datasets:
         row = [dataset]
@@ -192,7 +203,7 @@ def table(
                 columns[algorithm, "strict last three"].append(np.mean(strict.last_three))
             else:
                 row += ["", ""]
-            if any(d in PAPER_SCORES for d in datasets):
+            if any(paper_row(d) in PAPER_SCORES for d in datasets):
                 paper = paper_score(dataset, algorithm)
                 row.append(f"{100 * paper:.1f}" if paper is not None else "")
         rows.append(row)
@@ -206,7 +217,7 @@ def table(
             f"{np.mean(strict):.1f} / {np.mean(last):.1f}" if len(strict) == len(datasets) else ""
         )
         average.append("")
-        if any(d in PAPER_SCORES for d in datasets):
+        if any(paper_row(d) in PAPER_SCORES for d in datasets):
             known = [paper_score(d, algorithm) for d in datasets]
             known = [score for score in known if score is not None]
             average.append(f"{100 * np.mean(known):.1f}" if len(known) == len(datasets) else "")
@@ -362,7 +373,8 @@ if __name__ == "__main__":
         parts += [
             "## Sparse-reward mazes\n",
             "Normalized by the random policy and D4RL's waypoint controller measured on gymnasium-robotics'",
-            "point mazes, the evaluation envs here (not D4RL's references, which are for its own env).\n",
+            "point mazes, the evaluation envs here (not D4RL's references, which are for its own env). The",
+            "paper's column is its number for D4RL's file of the maze: other data, other references.\n",
             table(settings, mazes, sparse, args),
             "",
         ]

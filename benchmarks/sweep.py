@@ -10,6 +10,9 @@ with the tail of its log and does not stop the others.
 
     python benchmarks/sweep.py --grid local --output-dir runs/sweep            # Ray on this machine
     python benchmarks/sweep.py --grid paper --address auto --gpus-per-run 0.25  # on a Ray cluster
+
+The maze grids (`paper-mazes` on D4RL's maze2d files, `local-mazes` on the local ones) run the paper's
+sparse-reward table; `local-mazes` first builds the medium and large files into data/ when missing.
 """
 
 import dataclasses
@@ -26,11 +29,19 @@ import torch
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
-# Files shipped in data/ (name: path, gymnasium env); any other dataset name is a D4RL one.
+# Files made here (name: path, gymnasium env); any other dataset name is a D4RL one. The locomotion
+# files and maze2d-umaze-local are shipped in data/; the other two mazes are built there when missing.
 LOCAL_DATA = {
     "hopper-medium-local": ("data/hopper-medium-local.hdf5", "Hopper-v4"),
     "walker2d-medium-local": ("data/walker2d-medium-local.hdf5", "Walker2d-v4"),
+    "maze2d-umaze-local": ("data/maze2d-umaze-local.hdf5", "PointMaze_UMaze-v3"),
+    "maze2d-medium-local": ("data/maze2d-medium-local.hdf5", "PointMaze_Medium-v3"),
+    "maze2d-large-local": ("data/maze2d-large-local.hdf5", "PointMaze_Large-v3"),
 }
+# The shipped maze's recipe: D4RL's maze2d controller, 100,000 steps (D4RL's files hold 1-4 million).
+MAZE_BUILD = ("--maze-size", "100000", "--reference-episodes", "10")
+LOCAL_MAZES = ("maze2d-umaze-local", "maze2d-medium-local", "maze2d-large-local")
+D4RL_MAZES = ("maze2d-umaze-v1", "maze2d-medium-v1", "maze2d-large-v1")
 D4RL_LOCOMOTION = tuple(
     f"{task}-{split}-v2"
     for task in ("hopper", "walker2d", "halfcheetah")
@@ -90,6 +101,33 @@ PAPER = Grid(  # the paper's protocol (App. D): 5 seeds, its budgets, H in {1, 3
     onestep_rl_iterations=200_000, transformer_rl_iterations=500_000, model_free_iterations=1_000_000, rl_flags=(),
     futures_per_pair=0,
 )  # fmt: skip
+# the same shape on the shipped locomotion files at a budget for 2 CPU cores (about an hour), the
+# rollout cache on
+LOCAL = Grid(
+    datasets=("hopper-medium-local", "walker2d-medium-local"),
+    dwm_algorithms=("td3bc", "iql"),
+    dwm_horizons=(1, 5),
+    rtgs={},
+    onestep_algorithms=("td3bc", "iql"),
+    onestep_horizons=(1, 3),
+    transformer_algorithms=("td3bc",),
+    transformer_horizons=(5,),
+    model_free=("td3bc", "iql"),
+    decision_diffuser=False,  # 12 minutes a seed here: BENCHMARKS.md has its own runs
+    decision_diffuser_flags=(),
+    seeds=(1, 2, 3),
+    sequence_length=8,
+    dwm_flags=("--preset", "small", "--num-iterations", "5000"),
+    onestep_model_iterations=20_000,
+    transformer_flags=("--preset", "small", "--model-iterations", "5000")
+    + ("--model-batch-size", "64", "--warmup-steps", "500"),
+    dwm_rl_iterations=6_000,
+    onestep_rl_iterations=6_000,
+    transformer_rl_iterations=6_000,
+    model_free_iterations=6_000,
+    rl_flags=("--eval-every", "2000"),
+    futures_per_pair=4,
+)
 GRIDS = {
     "paper": PAPER,
     # the long-horizon study: a T = 32 DWM, H up to 31 (the paper's figure of return against H)
@@ -103,31 +141,30 @@ GRIDS = {
         decision_diffuser=False,
         sequence_length=32,
     ),
-    # the same shape on the shipped files at a budget for 2 CPU cores (about an hour), the rollout cache on
-    "local": Grid(
-        datasets=tuple(LOCAL_DATA),
+    # the paper's sparse-reward table (App. "Additional Environments: Sparse-reward Tasks"), "the
+    # same protocol as the main experiments": its methods on D4RL's maze2d files
+    "paper-mazes": dataclasses.replace(
+        PAPER,
+        datasets=D4RL_MAZES,
         dwm_algorithms=("td3bc", "iql"),
-        dwm_horizons=(1, 5),
-        rtgs={},
-        onestep_algorithms=("td3bc", "iql"),
-        onestep_horizons=(1, 3),
-        transformer_algorithms=("td3bc",),
-        transformer_horizons=(5,),
-        model_free=("td3bc", "iql"),
-        decision_diffuser=False,  # 12 minutes a seed here: BENCHMARKS.md has its own runs
-        decision_diffuser_flags=(),
-        seeds=(1, 2, 3),
-        sequence_length=8,
-        dwm_flags=("--preset", "small", "--num-iterations", "5000"),
-        onestep_model_iterations=20_000,
-        transformer_flags=("--preset", "small", "--model-iterations", "5000")
-        + ("--model-batch-size", "64", "--warmup-steps", "500"),
-        dwm_rl_iterations=6_000,
-        onestep_rl_iterations=6_000,
-        transformer_rl_iterations=6_000,
-        model_free_iterations=6_000,
-        rl_flags=("--eval-every", "2000"),
-        futures_per_pair=4,
+        onestep_algorithms=(),
+        transformer_algorithms=(),
+    ),
+    "local": LOCAL,
+    # BENCHMARKS.md's maze table: the paper's sparse-reward methods on the three local mazes, at H = 5
+    # and the default g_eval chosen on umaze, 20,000 RL iterations (about 2 hours on 2 cores)
+    "local-mazes": dataclasses.replace(
+        LOCAL,
+        datasets=LOCAL_MAZES,
+        dwm_horizons=(5,),
+        onestep_algorithms=(),
+        transformer_algorithms=(),
+        decision_diffuser=True,
+        decision_diffuser_flags=("--preset", "small", "--num-iterations", "4000"),
+        dwm_flags=("--preset", "small", "--num-iterations", "5000", "--holdout-fraction", "0.05"),
+        dwm_rl_iterations=20_000,
+        model_free_iterations=20_000,
+        rl_flags=("--eval-every", "4000"),
     ),
     # a handful of tiny runs, for the test
     "smoke": Grid(
@@ -168,7 +205,7 @@ GRIDS = {
 @dataclass
 class Args:
     grid: str = "local"
-    """which grid of GRIDS: paper, paper-long-horizon, local or smoke"""
+    """which grid of GRIDS: paper, paper-long-horizon, paper-mazes, local, local-mazes or smoke"""
     output_dir: str = "runs/sweep"
     """where every model and run goes"""
     address: str | None = None
@@ -191,6 +228,16 @@ def dataset_flags(dataset: str) -> list[str]:
         path, eval_env = LOCAL_DATA[dataset]
         return ["--dataset-path", str(ROOT / path), "--eval-env", eval_env]
     return ["--env", dataset]
+
+
+def build_missing_mazes(datasets: tuple[str, ...]) -> None:
+    """A local maze file missing from data/ is built first, by the shipped one's recipe (seconds)."""
+    for dataset in datasets:
+        path, eval_env = LOCAL_DATA.get(dataset, ("", ""))
+        if dataset in LOCAL_MAZES and not (ROOT / path).exists():
+            build = [sys.executable, str(ROOT / "tools" / "build_dataset.py"), "--env", eval_env]
+            print(f"building {path}", flush=True)
+            subprocess.run([*build, *MAZE_BUILD, "--output-dir", str(ROOT / "data")], check=True)
 
 
 def completed(folder: Path) -> bool:
@@ -415,6 +462,7 @@ if __name__ == "__main__":
         include_dashboard=False,
     )
     start = time.time()
+    build_missing_mazes(GRIDS[args.grid].datasets)
     pending = submit(GRIDS[args.grid], args)
     total, finished = len(pending), []
     print(

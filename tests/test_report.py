@@ -169,3 +169,18 @@ def test_the_mazes_have_their_own_table_beside_the_paper_s(tmp_path):
     ]
     assert cells[5:9] == ["50.0 ± 10.0 (H 5)", "50.0 ± 10.0 / 50.0 ± 10.0", "20.0 (0.00%, 0/2, 0/2)",
                           "36.0"]  # fmt: skip
+
+
+def test_a_local_maze_stands_beside_the_paper_s_number_for_that_maze(tmp_path):
+    write_run(tmp_path, "DWM-TD3BC", 1, [40], 20.0, rtg=0.3, dataset="maze2d-medium-local")
+    result = run_script("benchmarks/report.py", tmp_path)
+    assert result.returncode == 0, result.stderr
+    (row,) = [line for line in (tmp_path / "report.md").read_text().splitlines()
+              if line.startswith("| maze2d-medium-local")]  # fmt: skip
+    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    assert cells[1:5] == [
+        "40.0 ± 0.0 (H 5)",
+        "40.0 ± 0.0 / 40.0 ± 0.0",
+        "20.0 (0.00%, 0/1, 0/1)",
+        "57.0",
+    ]
