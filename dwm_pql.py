@@ -266,11 +266,11 @@ TASKS = {
     "halfcheetah": {"eval_env": "HalfCheetah-v4", "dims": (17, 6), "random": -280.178953,
                     "expert": 12135.0, "rtg_scale": 1200.0},
     "maze2d-umaze": {"eval_env": "PointMaze_UMaze-v3", "dims": (4, 2), "random": 17.2,
-                     "expert": 218.94, "rtg_scale": 100.0, "goal_cell": (1, 1)},
+                     "expert": 218.94, "rtg_scale": 100.0, "goal_cell": (1, 1), "cells": (5, 5)},
     "maze2d-medium": {"eval_env": "PointMaze_Medium-v3", "dims": (4, 2), "random": 12.78,
-                      "expert": 415.94, "rtg_scale": 100.0, "goal_cell": (6, 6)},
+                      "expert": 415.94, "rtg_scale": 100.0, "goal_cell": (6, 6), "cells": (8, 8)},
     "maze2d-large": {"eval_env": "PointMaze_Large-v3", "dims": (4, 2), "random": 5.71,
-                     "expert": 559.39, "rtg_scale": 100.0, "goal_cell": (7, 9)},
+                     "expert": 559.39, "rtg_scale": 100.0, "goal_cell": (7, 9), "cells": (9, 12)},
 }  # fmt: skip
 # D4RL's files: gym_mujoco_v2/hopper_medium-v2.hdf5 for hopper-medium-v2, ...; maze2d/
 # maze2d-umaze-sparse-v1.hdf5 for maze2d-umaze-v1, ...
@@ -343,7 +343,9 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
             arrays = {key: file[key][()] for key in keys}
     except OSError as error:
         sys.exit(f"error: cannot read {path} as HDF5 ({error}); re-download it or fix the path")
-    for key in D4RL_KEYS:
+    # maze2d and antmaze files hold no next_observations (D4RL's qlearning_dataset makes them)
+    derive_next = "next_observations" not in arrays
+    for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
         numbers = array.dtype.kind in "biuf"
@@ -360,6 +362,12 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
         require(finite, f"{path}: {key} holds NaN or inf values; the file is corrupt")
         flags = key not in ("terminals", "timeouts") or np.isin(array, (0, 1)).all()
         require(flags, f"{path}: {key} holds values other than 0 and 1; it flags episode ends")
+    if derive_next:  # the next row's observation; a timeout's row, and the last, have none
+        keep = ~arrays["timeouts"].astype(bool) & (np.arange(n) < n - 1)
+        arrays["next_observations"] = np.roll(arrays["observations"], -1, axis=0)
+        arrays = {key: array[keep] for key, array in arrays.items()}
+        require(keep.any(), f"{path} holds no transition with a next observation")
+        n = int(keep.sum())
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     same = obs.shape == next_obs.shape
     require(same, f"{path}: next_observations and observations have different shapes")
@@ -367,8 +375,18 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     eval_env = eval_env or TASKS[task]["eval_env"]
     sizes = f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}"
     require(dims == env_dims, f"{sizes}; name the file's task with --env or --eval-env")
+    if "cells" in TASKS[task] and path.name in [Path(file).name for file in D4RL_FILES.values()]:
+        # D4RL's maze2d frame to gymnasium-robotics': D4RL's position is the particle's offset from
+        # (1.2, 1.2), cell (row, col) centred at (row + 1, col + 1) (D4RL's maze_model.py); the
+        # point mazes centre the maze at 0, x along the columns, y up the rows.
+        rows, cols = TASKS[task]["cells"]
+        for key in ("observations", "next_observations"):
+            x, y, vx, vy = arrays[key].T
+            arrays[key] = np.stack([y + 0.2 - (cols - 1) / 2, (rows - 1) / 2 - 0.2 - x, vy, -vx], 1)
+        arrays["actions"] = arrays["actions"][:, ::-1] * np.array([1, -1], np.float32)
+        obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
-    # them), and where a row does not continue the one before (a seam, such as the join of
+    # those with a next observation), and where a row does not continue the one before (a seam, such as the join of
     # medium-expert's two parts; the original IQL code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)

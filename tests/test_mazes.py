@@ -58,6 +58,56 @@ def test_the_loader_knows_the_maze(maze_file):
     assert dwm.D4RL_FILES["maze2d-umaze-v1"] == "maze2d/maze2d-umaze-sparse-v1.hdf5"
 
 
+def to_d4rl_frame(rows: np.ndarray, cells=(5, 5)) -> np.ndarray:
+    """[x, y, vx, vy] of the point mazes in D4RL's maze2d frame: the particle's offset from (1.2, 1.2),
+    cell (row, col) centred at (row + 1, col + 1) (D4RL's maze_model.py)."""
+    x, y, vx, vy = rows.T
+    return np.stack([(cells[0] - 1) / 2 - 0.2 - y, x + (cells[1] - 1) / 2 - 0.2, -vy, vx], 1)
+
+
+def test_d4rl_s_maze_file_loads_without_next_observations_in_the_point_maze_s_frame(
+    maze_file, tmp_path
+):
+    with h5py.File(maze_file) as file:
+        data = {key: file[key][()] for key in dwm.D4RL_KEYS}
+    # D4RL's cell centres land on gymnasium-robotics' own centres of the same cells
+    import gymnasium_robotics  # noqa: F401 (registers the mazes)
+
+    maze = dwm.gym.make("PointMaze_UMaze-v3").unwrapped.maze
+    cells = np.array([(1, 1), (1, 3), (3, 2), (2, 3)])
+    centres = np.array([maze.cell_rowcol_to_xy(cell) for cell in cells])
+    data["observations"][: len(cells), :2] = centres
+    data["observations"][: len(cells), 2:] = [[1, 0], [0, 1], [-1, 0], [0, -1]]
+    data["actions"][: len(cells)] = data["observations"][
+        : len(cells), 2:
+    ]  # force along the velocity
+    d4rl_rows = to_d4rl_frame(data["observations"])
+    assert np.allclose(d4rl_rows[: len(cells), :2], cells - 0.2)
+    path = tmp_path / "maze2d-umaze-sparse-v1.hdf5"  # D4RL's file name
+    with h5py.File(path, "w") as file:  # D4RL's keys: no next_observations
+        file["observations"] = d4rl_rows
+        file["actions"] = to_d4rl_frame(np.c_[np.zeros_like(data["actions"]), data["actions"]])[
+            :, 2:
+        ]
+        for key in ("rewards", "terminals", "timeouts"):
+            file[key] = data[key]
+    dataset = dwm.load_dataset("maze2d-umaze-v1", str(path), "unused", None)
+    keep = ~data["timeouts"].astype(bool)  # D4RL's qlearning_dataset drops them: no next row
+    keep[-1] = False
+    assert len(dataset.observations) == keep.sum() < len(data["observations"])
+    assert np.allclose(dataset.observations, data["observations"][keep], atol=1e-5)
+    assert np.allclose(dataset.actions, data["actions"][keep], atol=1e-6)
+    assert np.allclose(dataset.next_observations, data["observations"][1:][keep[:-1]], atol=1e-5)
+    assert np.array_equal(dataset.rewards, data["rewards"][keep])
+    # an episode ends where a dropped row was, and the file's other episodes are all there
+    assert len(dataset.episode_ends) == int(data["timeouts"].sum())
+    # the same file under another name is taken as it is, in the point maze's frame
+    local = tmp_path / "maze2d-umaze-mine.hdf5"
+    path.rename(local)
+    mine = dwm.load_dataset("maze2d-umaze-mine", str(local), "unused", None)
+    assert np.allclose(mine.observations, d4rl_rows[keep])
+
+
 def test_every_script_runs_on_a_maze_file(maze_file, tmp_path):
     data = ("--dataset-path", maze_file, "--env", "maze2d-umaze-local")
     result = run_script("train_dwm.py", *data, "--preset", "small", "--num-iterations", "20",
