@@ -235,7 +235,8 @@ D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "termina
 # marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references are the random
 # policy and D4RL's waypoint controller measured on these envs by tools/build_dataset.py (D4RL's
 # own, for its env: 23.85 / 161.86, 13.13 / 277.39, 6.7 / 273.99); RTG scale 100 = 1 / (1 - gamma),
-# the return of a reward at every step (decision).
+# the return of a reward at every step (decision). antmaze-umaze: D4RL's file loads (the ant's
+# 29-d state, 8-d action, D4RL's references 0 / 1), but no env here evaluates it (NO_ANTMAZE_ENV).
 TASKS = {
     "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
                "rtg_scale": 400.0},
@@ -249,15 +250,23 @@ TASKS = {
                       "expert": 415.94, "rtg_scale": 100.0, "goal_cell": (6, 6), "cells": (8, 8)},
     "maze2d-large": {"eval_env": "PointMaze_Large-v3", "dims": (4, 2), "random": 5.71,
                      "expert": 559.39, "rtg_scale": 100.0, "goal_cell": (7, 9), "cells": (9, 12)},
+    "antmaze-umaze": {"eval_env": "", "dims": (29, 8), "random": 0.0, "expert": 1.0,
+                      "rtg_scale": 100.0},
 }  # fmt: skip
+NO_ANTMAZE_ENV = (
+    "antmaze has no evaluation env here: D4RL's ant maze needs mujoco-py and gym 0.x, and "
+    "gymnasium-robotics' AntMaze_UMaze-v5 is another ant in another frame; train_dwm.py trains on it"
+)
 # D4RL's files: gym_mujoco_v2/hopper_medium-v2.hdf5 for hopper-medium-v2, ...; maze2d/
-# maze2d-umaze-sparse-v1.hdf5 for maze2d-umaze-v1, ...
+# maze2d-umaze-sparse-v1.hdf5 for maze2d-umaze-v1, ...; antmaze-umaze-v2's own name
 D4RL_FILES = {
     f"{task}-{split}-v2": f"gym_mujoco_v2/{task}_{split.replace('-', '_')}-v2.hdf5"
-    for task in TASKS
-    if "goal_cell" not in TASKS[task]
+    for task in ("hopper", "walker2d", "halfcheetah")
     for split in D4RL_SPLITS
 } | {f"{task}-v1": f"maze2d/{task}-sparse-v1.hdf5" for task in TASKS if "goal_cell" in TASKS[task]}
+D4RL_FILES["antmaze-umaze-v2"] = (
+    "ant_maze_v2/Ant_maze_u-maze_noisy_multistart_False_multigoal_False_sparse_fixed.hdf5"
+)
 
 
 def task_of(env: str, eval_env: str | None) -> str:
@@ -310,7 +319,7 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
         download_d4rl(env, path)
     require(path.exists(), f"no dataset file at {path}; check --dataset-path")
     name, task = (env if dataset_path is None else path.stem), task_of(env, eval_env)
-    known = ", ".join(spec["eval_env"] for spec in TASKS.values())
+    known = ", ".join(spec["eval_env"] for spec in TASKS.values() if spec["eval_env"])
     require(task or eval_env is None, f"--eval-env {eval_env} is not one of {known}")
     require(
         task in TASKS, f"cannot tell the task of {env!r}; name it by --eval-env, e.g. Hopper-v4"
@@ -351,7 +360,7 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     require(same, f"{path}: next_observations and observations have different shapes")
     dims, env_dims = (obs.shape[1], arrays["actions"].shape[1]), TASKS[task]["dims"]
     eval_env = eval_env or TASKS[task]["eval_env"]
-    sizes = f"{eval_env} has (obs, act) sizes {env_dims} but {path} has {dims}"
+    sizes = f"{eval_env or task} has (obs, act) sizes {env_dims} but {path} has {dims}"
     require(dims == env_dims, f"{sizes}; name the file's task with --env or --eval-env")
     if "cells" in TASKS[task] and path.name in [Path(file).name for file in D4RL_FILES.values()]:
         # D4RL's maze2d frame to gymnasium-robotics': D4RL's position is the particle's offset from
@@ -382,6 +391,7 @@ def normalized_score(task: str, episode_return: float) -> float:
 def make_eval_envs(eval_env: str, num_envs: int) -> gym.vector.VectorEnv:
     """The evaluation envs: a MuJoCo task as gymnasium has it, or a point maze as D4RL evaluates it
     (the goal fixed, no termination at it), its observation the data's [x, y, vx, vy]."""
+    require(eval_env != "", NO_ANTMAZE_ENV)
     spec = TASKS[task_of("", eval_env)]
     if "goal_cell" not in spec:
         return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync")
@@ -864,6 +874,7 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     checkpoint_path, world_model = None, None
     if args.world_model == "dwm":

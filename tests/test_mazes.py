@@ -143,3 +143,41 @@ def test_d4rl_s_maze_files_are_fetched_from_d4rl_s_maze2d_folder(tmp_path, monke
     ):
         dwm.load_dataset("maze2d-umaze-v1", None, str(tmp_path), None)
     assert list(tmp_path.iterdir()) == []  # no half-written file left behind
+
+
+def test_d4rl_s_antmaze_file_trains_a_dwm_and_the_rl_scripts_say_what_is_missing(tmp_path):
+    """D4RL's antmaze-umaze-v2 layout: the ant's qpos and qvel (29), 8 actions, no next_observations;
+    written here from real AntMaze_UMaze-v5 steps."""
+    import gymnasium_robotics  # noqa: F401 (registers the mazes)
+
+    env = dwm.gym.make("AntMaze_UMaze-v5", continuing_task=True)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    ant, rows, actions, rewards = env.unwrapped.ant_env.unwrapped, [], [], []
+    for _ in range(120):
+        rows.append(np.concatenate([ant.data.qpos, ant.data.qvel]))
+        actions.append(env.action_space.sample())
+        rewards.append(env.step(actions[-1])[1])
+    env.close()
+    timeouts = np.zeros(120, bool)
+    timeouts[[59, 119]] = True  # two episodes
+    path = tmp_path / Path(dwm.D4RL_FILES["antmaze-umaze-v2"]).name
+    with h5py.File(path, "w") as file:
+        file["observations"], file["actions"] = np.array(rows), np.array(actions)
+        file["rewards"], file["terminals"], file["timeouts"] = (
+            rewards,
+            np.zeros(120, bool),
+            timeouts,
+        )
+    dataset = dwm.load_dataset("antmaze-umaze-v2", str(path), "unused", None)
+    assert dataset.task == "antmaze-umaze" and dataset.observations.shape == (118, 29)
+    assert np.array_equal(dataset.episode_ends, [59, 118])
+    data = ("--env", "antmaze-umaze-v2", "--dataset-path", path)
+    result = run_script("train_dwm.py", *data, "--preset", "small", "--num-iterations", "5",
+                        "--log-every", "5", "--output-dir", tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    result = run_script(
+        "dwm_td3bc.py", *data, "--world-model", "none", *RL, "--output-dir", tmp_path
+    )
+    assert result.returncode == 1
+    assert result.stderr.strip() == f"error: {dwm.NO_ANTMAZE_ENV}"
