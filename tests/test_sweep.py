@@ -96,3 +96,22 @@ def test_a_failed_run_is_reported_and_the_others_go_on(smoke_sweep):
         and "error: --horizon 4 must be in [1, T) with T = 4" in failed["log"]
     )
     assert {result["status"] for result in results.values()} == {"skipped"}
+
+
+def test_the_maze_grids_run_the_paper_s_sparse_reward_methods_on_files_the_loader_knows():
+    import train_dwm
+
+    sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
+    paper, local = sweep["GRIDS"]["paper-mazes"], sweep["GRIDS"]["local-mazes"]
+    for grid in (paper, local):  # the paper's table: DWM-TD3BC, DWM-IQL, TD3+BC, IQL, DD
+        assert (grid.dwm_algorithms, grid.model_free) == (("td3bc", "iql"), ("td3bc", "iql"))
+        assert grid.decision_diffuser and not grid.onestep_algorithms + grid.transformer_algorithms
+    assert all(name in train_dwm.D4RL_FILES for name in paper.datasets) and len(paper.datasets) == 3
+    for name in local.datasets:
+        path, eval_env = sweep["LOCAL_DATA"][name]
+        task = train_dwm.task_of(name, None)
+        assert (
+            "goal_cell" in train_dwm.TASKS[task] and train_dwm.TASKS[task]["eval_env"] == eval_env
+        )
+        assert path == f"data/{name}.hdf5"  # the name tools/build_dataset.py writes
+    assert (ROOT / sweep["LOCAL_DATA"]["maze2d-umaze-local"][0]).exists()  # shipped
