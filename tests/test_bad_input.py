@@ -248,10 +248,16 @@ def bad_files(folder, good):
                     file.create_dataset(key, data=values)
         return path
 
-    cases = []
+    # without next_observations a file is D4RL's maze2d or antmaze form: the next rows stand in,
+    # unless every row is a timeout's
+    cases = [
+        ("no-next", write("no-next", {"timeouts": np.ones(n)}, drop=["next_observations"]),
+         "holds no transition with a next observation"),
+    ]  # fmt: skip
     for key in KEYS:
+        if key != "next_observations":
+            cases.append((f"no-{key}", write(f"no-{key}", {}, drop=[key]), f"has no array {key!r}"))
         cases += [
-            (f"no-{key}", write(f"no-{key}", {}, drop=[key]), f"has no array {key!r}"),
             (
                 f"text-{key}",
                 write(f"text-{key}", {key: np.array([b"x"] * n)}),
