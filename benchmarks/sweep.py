@@ -151,12 +151,12 @@ GRIDS = {
         transformer_algorithms=(),
     ),
     "local": LOCAL,
-    # BENCHMARKS.md's maze table: the paper's sparse-reward methods on the three local mazes, at H = 5
-    # and the default g_eval chosen on umaze, 20,000 RL iterations (about 2 hours on 2 cores)
+    # BENCHMARKS.md's maze table: the paper's sparse-reward methods on the three local mazes, at the
+    # H = 7 and default g_eval (0.3) chosen on umaze, 20,000 RL iterations (about 3 hours on 2 cores)
     "local-mazes": dataclasses.replace(
         LOCAL,
         datasets=LOCAL_MAZES,
-        dwm_horizons=(5,),
+        dwm_horizons=(7,),
         onestep_algorithms=(),
         transformer_algorithms=(),
         decision_diffuser=True,
