@@ -283,6 +283,7 @@ class Dataset(NamedTuple):
     next_observations: np.ndarray  # (N, obs_dim) float32
     terminals: np.ndarray  # (N,) bool: the transition ends the episode in a true terminal state
     episode_ends: np.ndarray  # (episodes,) one past each episode's last transition
+    flags: str  # the command-line flags that load this data again (for the hints of errors)
 
 
 def download_d4rl(name: str, path: Path) -> None:
@@ -373,7 +374,10 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [n])
     columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
-    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends)
+    flags = (
+        f"--env {env}" if dataset_path is None else f"--dataset-path {path} --eval-env {eval_env}"
+    )
+    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends, flags)
 
 
 def normalized_score(task: str, episode_return: float) -> float:
@@ -581,7 +585,7 @@ class DiffusionWorldModel(nn.Module):
 
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
     """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
-    hint = f"`python train_dwm.py --env {dataset.name}` (same --output-dir)"
+    hint = f"`python train_dwm.py {dataset.flags}` (same --output-dir)"
     require(path.exists(), f"no DWM checkpoint at {path}; make it with {hint}")
     try:
         checkpoint = torch.load(path, map_location=device, weights_only=True)

@@ -92,13 +92,20 @@ def test_an_interrupted_run_keeps_its_policy_and_results(hopper_file, tmp_path):
 
 
 def test_missing_checkpoint_names_the_command_that_makes_it(hopper_file, tmp_path):
-    result = run_script("dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path)
+    rl = ("dwm_td3bc.py", "--dataset-path", hopper_file, "--output-dir", tmp_path)
+    result = run_script(*rl)
     last_line = result.stderr.strip().splitlines()[-1]
     assert result.returncode != 0 and "Traceback" not in result.stderr
     assert (
-        last_line.startswith("error: no DWM checkpoint at")
-        and "python train_dwm.py --env hopper-tiny-v2" in last_line
+        last_line.startswith("error: no DWM checkpoint at") and "(same --output-dir)" in last_line
     )
+    # the hint is a command that works: run it (at a tiny budget), and the RL run finds its DWM
+    script, *flags = last_line.split("`")[1].split()[1:]
+    assert script == "train_dwm.py" and "--dataset-path" in flags  # a file, not a D4RL name
+    tiny = ("--preset", "small", "--num-iterations", "5", "--log-every", "5")
+    assert run_script(script, *flags, *tiny, "--output-dir", tmp_path).returncode == 0
+    result = run_script(*rl, "--num-iterations", "2", "--eval-every", "2", "--eval-episodes", "1")
+    assert result.returncode == 0, result.stderr
 
 
 def test_checkpoint_of_another_dataset_is_refused(dwm_checkpoint, hopper_file, tmp_path):

@@ -32,7 +32,7 @@ def toy_dataset(rewards_per_episode, terminal_per_episode, obs_dim=3, act_dim=2)
     observations = np.arange(n * obs_dim, dtype=np.float32).reshape(n, obs_dim)
     return dwm.Dataset(
         "toy", "hopper", "Hopper-v4", observations, np.full((n, act_dim), 0.5, np.float32), rewards,
-        observations + 1000, terminals, ends,
+        observations + 1000, terminals, ends, "--env toy",
     )  # fmt: skip
 
 
@@ -590,7 +590,7 @@ def test_checkpoint_for_another_dataset_or_dimensions(dwm_checkpoint, hopper_fil
         cpu,
     )
     expect_error(
-        "no DWM checkpoint at .*python train_dwm.py --env hopper-tiny-v2",
+        "no DWM checkpoint at .*python train_dwm.py --dataset-path .*hopper-tiny-v2.hdf5 --eval-env Hopper-v4",
         dwm.load_dwm_checkpoint,
         tmp_path / "none.pt",
         data,
