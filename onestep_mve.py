@@ -17,8 +17,10 @@ training windows, the target watch, evaluation) can be skipped on a first read; 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import importlib.util
+import io
 import itertools
 import json
 import math
@@ -28,6 +30,7 @@ import sys
 import tempfile
 import time
 import urllib.request
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -532,8 +535,12 @@ def make_eval_envs(eval_env: str, num_envs: int) -> gym.vector.VectorEnv:
     require(eval_env != "", NO_ANTMAZE_ENV)
     spec = TASKS[task_of("", eval_env)]
     if "goal_cell" not in spec:
-        return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync")
-    import gymnasium_robotics  # registers the mazes (imported here alone: it warns of Adroit envs)
+        with warnings.catch_warnings():  # gymnasium calls v4 out of date at every make; for D4RL's
+            # v2 data it is the right env, the MuJoCo model of D4RL's gym v3 (TASKS)
+            warnings.filterwarnings("ignore", ".*-v4 is out of date", DeprecationWarning)
+            return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync")
+    with contextlib.redirect_stderr(io.StringIO()):  # its import prints a note on its Adroit envs
+        import gymnasium_robotics  # registers the mazes (imported only where a maze is evaluated)
 
     gym.register_envs(gymnasium_robotics)
     maze_map = [list(row) for row in gym.spec(eval_env).kwargs["maze_map"]]

@@ -2,12 +2,14 @@
 script end to end on the file it writes."""
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
-from conftest import run_script
+from conftest import ROOT, run_script
 
 import train_dwm as dwm
 
@@ -181,3 +183,16 @@ def test_d4rl_s_antmaze_file_trains_a_dwm_and_the_rl_scripts_say_what_is_missing
     )
     assert result.returncode == 1
     assert result.stderr.strip() == f"error: {dwm.NO_ANTMAZE_ENV}"
+
+
+def test_making_the_evaluation_envs_prints_nothing():
+    """gymnasium's v4 deprecation (v4 is D4RL's v2 data's env) and gymnasium-robotics' note on its Adroit
+    envs are silenced where the envs are made; any other warning still shows."""
+    code = (
+        "import warnings; warnings.simplefilter('always'); import train_dwm as d; "
+        "d.make_eval_envs('Hopper-v4', 1).close(); d.make_eval_envs('PointMaze_UMaze-v3', 1).close()"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=False
+    )
+    assert result.returncode == 0 and result.stderr == "", result.stderr
