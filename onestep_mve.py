@@ -695,7 +695,8 @@ class TargetWatch:
       learns) or their mean is above the data's best discounted return-to-go (no value averaged
       over the data's states should be: an unbounded walker2d run crossed it long before the
       range's top);
-    - DIVERGED when the raw mean leaves the range.
+    - DIVERGED when the raw mean leaves the range by more than that span (a sparse-reward critic
+      near 0 has a raw mean a hair below 0 in its first window).
     """
 
     def __init__(self, rewards: torch.Tensor, episode_ends: np.ndarray, gamma: float, bound: bool):
@@ -728,7 +729,8 @@ class TargetWatch:
                 self.warned_at, best = iteration, self.data_return_max
                 self.warning = f"{outside:.1%} of raw targets outside the range, raw mean"
                 self.warning += f" {mean:.1f} (the data's best return {best:.1f})"
-            if self.diverged_at is None and not self.low <= mean <= self.high:
+            inside = self.low - self.tolerance <= mean <= self.high + self.tolerance
+            if self.diverged_at is None and not inside:
                 self.diverged_at = iteration
         return self.last
 

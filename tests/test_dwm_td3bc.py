@@ -211,12 +211,13 @@ def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees
     )  # range [0, 4], the data's best return 2
     bounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=True)
     assert bounded.tolerance == 2.0  # one step's reward span, 2 - 0
-    target = torch.tensor([3.0, 20.0, -3.0, -1.0])
+    target = torch.tensor([3.0, 30.0, -3.0, -1.0])
     # the critic regresses to these: mean 7/4
     assert torch.equal(bounded(target), torch.tensor([3.0, 4.0, 0.0, 0.0]))
     mean, outside = bounded.check(100)
-    # raw: (3 + 20 - 3 - 1) / 4, above the range; 20 and -3 lie beyond it by more than 2, -1 by less
-    assert mean == pytest.approx(19 / 4) and outside == pytest.approx(2 / 4)
+    # raw: (3 + 30 - 3 - 1) / 4, above the range by more than 2; 30 and -3 lie beyond it by more
+    # than 2, -1 by less
+    assert mean == pytest.approx(29 / 4) and outside == pytest.approx(2 / 4)
     assert bounded.diverged_at == 100 and bounded.warned_at == 100 and bounded.level() == 2
     assert (
         "DIVERGED at 100" in bounded.alarm()
@@ -224,7 +225,7 @@ def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees
     )
     assert bounded.check(200) == (mean, outside)  # no new targets: the last window stands
     report = bounded.report()
-    assert report["mean_raw_target"] == pytest.approx(19 / 4) and report["diverged_at"] == 100
+    assert report["mean_raw_target"] == pytest.approx(29 / 4) and report["diverged_at"] == 100
     assert report["target_outside_fraction"] == pytest.approx(2 / 4) and report["warned_at"] == 100
     unbounded = dwm_td3bc.TargetWatch(rewards, ends, gamma=0.5, bound=False)
     assert torch.equal(unbounded(target), target)
@@ -240,6 +241,8 @@ def test_the_watch_measures_raw_targets_and_the_bound_clips_what_the_critic_sees
         ([2.0] * 50 + [-1.5] * 50, False),  # half below 0, but within one step's reward of it
         ([2.5] * 100, True),  # all inside the range, but the mean is above the data's best return
         ([1.9] * 100, False),
+        ([-0.01] * 100, False),  # a raw mean a hair below 0 (a sparse-reward critic near 0)
+        ([5.9] * 100, True),  # the mean above the range's top 4, but by less than 2
     ],
 )
 def test_the_warning_comes_before_divergence(targets, warned):
@@ -248,6 +251,16 @@ def test_the_warning_comes_before_divergence(targets, warned):
     watch.check(10)
     assert (watch.warned_at == 10) is warned and watch.diverged_at is None
     assert watch.level() == int(warned) and ("WARNING at 10" in watch.alarm()) is warned
+
+
+def test_divergence_is_a_raw_mean_beyond_the_range_by_more_than_one_step_s_reward():
+    for targets, diverged in (([-2.1] * 100, True), ([-1.9] * 100, False), ([6.1] * 100, True)):
+        watch = dwm_td3bc.TargetWatch(
+            torch.tensor([0.5, 2.0]), np.array([2]), gamma=0.5, bound=True
+        )
+        watch(torch.tensor(targets))
+        watch.check(10)
+        assert (watch.diverged_at == 10) is diverged, targets
 
 
 def far_off_world_model(dwm_checkpoint, path):
