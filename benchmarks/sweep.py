@@ -152,7 +152,7 @@ GRIDS = {
     ),
     "local": LOCAL,
     # BENCHMARKS.md's maze table: the paper's sparse-reward methods on the three local mazes, at the
-    # H = 7 and default g_eval (0.3) chosen on umaze, 20,000 RL iterations (about 3 hours on 2 cores)
+    # H = 7 and default g_eval (0.3) chosen on umaze, 20,000 RL iterations (about 2 hours on 2 cores)
     "local-mazes": dataclasses.replace(
         LOCAL,
         datasets=LOCAL_MAZES,
