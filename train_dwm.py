@@ -252,7 +252,8 @@ TASKS = {
 }  # fmt: skip
 NO_ANTMAZE_ENV = (
     "antmaze has no evaluation env here: D4RL's ant maze needs mujoco-py and gym 0.x, and "
-    "gymnasium-robotics' AntMaze_UMaze-v5 is another ant in another frame; train_dwm.py trains on it"
+    "gymnasium-robotics' AntMaze_UMaze-v5 is another ant in another frame; "
+    "train_dwm.py trains on it"
 )
 # D4RL's files: gym_mujoco_v2/hopper_medium-v2.hdf5 for hopper-medium-v2, ...; maze2d/
 # maze2d-umaze-sparse-v1.hdf5 for maze2d-umaze-v1, ...; antmaze-umaze-v2's own name
@@ -371,8 +372,8 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
         arrays["actions"] = arrays["actions"][:, ::-1] * np.array([1, -1], np.float32)
         obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
-    # those with a next observation), and where a row does not continue the one before (a seam, such as the join of
-    # medium-expert's two parts; the original IQL code splits there too).
+    # those with a next observation), and where a row does not continue the one before (a seam,
+    # such as the join of medium-expert's two parts; the original IQL code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [n])
