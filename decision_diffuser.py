@@ -445,10 +445,10 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [n])
     columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
-    flags = (
+    again = (
         f"--env {env}" if dataset_path is None else f"--dataset-path {path} --eval-env {eval_env}"
     )
-    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends, flags)
+    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends, again)
 
 
 def normalized_score(task: str, episode_return: float) -> float:
