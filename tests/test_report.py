@@ -29,6 +29,12 @@ def write_run(
     (run / "results.json").write_text(json.dumps(results))
 
 
+def row_cells(text: str, dataset: str) -> list[str]:
+    """The cells of the one table row of `dataset` in `text`."""
+    (row,) = [line for line in text.splitlines() if line.startswith(f"| {dataset} ")]
+    return [cell.strip() for cell in row.strip("|").split("|")]
+
+
 def test_both_protocols_and_the_paper_column_on_hand_computed_numbers(tmp_path):
     write_run(tmp_path, "DWM-TD3BC", 1, [10, 20, 30, 40], 100.0)  # final 40, last three 30
     write_run(
@@ -45,14 +51,10 @@ def test_both_protocols_and_the_paper_column_on_hand_computed_numbers(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "5 complete runs, 3 settings, 1 datasets" in report
     onestep_table, model_free_table = report.split("## DWM against its model-free counterparts")
-    (row,) = [line for line in onestep_table.splitlines() if line.startswith("| hopper-medium-v2")]
-    assert [cell.strip() for cell in row.strip("|").split("|")][1:] == [  # DWM-TD3BC alone: no one-step runs
+    assert row_cells(onestep_table, "hopper-medium-v2")[1:] == [  # DWM-TD3BC alone: no one-step runs
         "70.0 ± 0.0 (H 1)", "50.0 ± 10.0 / 31.7 ± 1.7", "150.0 (1.00%, 1/2, 0/2)", "65.0",
     ]  # fmt: skip
-    (row,) = [
-        line for line in model_free_table.splitlines() if line.startswith("| hopper-medium-v2")
-    ]
-    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    cells = row_cells(model_free_table, "hopper-medium-v2")
     # TD3+BC: final 30, 50; last three 30, 50; mean target 60; the paper's 0.58
     assert cells[1:5] == [
         "40.0 ± 10.0",
@@ -116,8 +118,7 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
     assert result.returncode == 0, result.stderr
     report = (tmp_path / "report.md").read_text()
     section = report.split("## DWM against the Transformer world model")[1].split("##")[0]
-    (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
-    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    cells = row_cells(section, "hopper-medium-v2")
     # T-TD3BC at H = 5 and g_eval 9.0: final 30, 50; last three 20, 40; mean target 100; the paper's 0.58
     assert cells[1:5] == [
         "40.0 ± 10.0 (H 5)",
@@ -132,9 +133,8 @@ def test_the_transformer_table_and_the_prediction_error_figure(tmp_path):
         "65.0",
     ]
     section = report.split("## DWM-TD3BC against Decision Diffuser")[1].split("##")[0]
-    (row,) = [line for line in section.splitlines() if line.startswith("| hopper-medium-v2")]
     # DD at the default g_eval 0.7: final 25, last three 20, no mean target; the paper's 0.49
-    assert [cell.strip() for cell in row.strip("|").split("|")][1:5] == [
+    assert row_cells(section, "hopper-medium-v2")[1:5] == [
         "25.0 ± 0.0",
         "25.0 ± 0.0 / 20.0 ± 0.0",
         "",
@@ -158,8 +158,7 @@ def test_the_mazes_have_their_own_table_beside_the_paper_s(tmp_path):
     report = (tmp_path / "report.md").read_text()
     locomotion, mazes = report.split("## Sparse-reward mazes")
     assert "maze2d" not in locomotion and "hopper-medium-v2" not in mazes
-    (row,) = [line for line in mazes.splitlines() if line.startswith("| maze2d-umaze-v1")]
-    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    cells = row_cells(mazes, "maze2d-umaze-v1")
     # TD3+BC: final 10, 30, the paper's 0.05; DWM-TD3BC at its default g_eval 0.3: 40, 60, the paper's 0.36
     assert cells[1:5] == [
         "20.0 ± 10.0",
@@ -175,9 +174,7 @@ def test_a_local_maze_stands_beside_the_paper_s_number_for_that_maze(tmp_path):
     write_run(tmp_path, "DWM-TD3BC", 1, [40], 20.0, rtg=0.3, dataset="maze2d-medium-local")
     result = run_script("benchmarks/report.py", tmp_path)
     assert result.returncode == 0, result.stderr
-    (row,) = [line for line in (tmp_path / "report.md").read_text().splitlines()
-              if line.startswith("| maze2d-medium-local")]  # fmt: skip
-    cells = [cell.strip() for cell in row.strip("|").split("|")]
+    cells = row_cells((tmp_path / "report.md").read_text(), "maze2d-medium-local")
     assert cells[1:5] == [
         "40.0 ± 0.0 (H 5)",
         "40.0 ± 0.0 / 40.0 ± 0.0",
