@@ -1,9 +1,10 @@
 """What a grid of benchmarks/sweep.py costs on this machine's device: every kind of run timed briefly, multiplied out.
 
 Each kind of task of the grid (the DWM, the one-step model and the Transformer; DWM-*, OneStep-*, T-*, the
-model-free runs and Decision Diffuser) runs once through its real command line with the grid's flags for a few iterations, and its
-measured speed is multiplied by the grid's budgets and counts: models at their iterations per second, RL runs
-at theirs plus the rollout cache's build and one evaluation per `--eval-every` iterations. The RL probes use
+model-free runs, Decision Diffuser, DA's transition model and DA-*, DWM-IQL(R) and its baseline) runs once through
+its real command line with the grid's flags for a few iterations, and its measured speed is multiplied by the grid's
+budgets and counts: models at their iterations per second, RL runs at theirs plus the rollout cache's build (DA:
+the synthetic data's sampling) and one evaluation per `--eval-every` iterations. The RL probes use
 the largest `H` of the grid (the one-step and Transformer rollouts grow with `H`, so their cost is an upper
 bound), and one dataset stands for all (their sizes differ). Run on a GPU it gives the grid's GPU hours.
 
@@ -84,11 +85,12 @@ def model_speed(output: str) -> float:
 
 
 def rl_kind(name: str, count: int, iterations: int, folder: Path, eval_every: int) -> Kind:
-    """An RL kind from its probe's results.json: the loop's speed, the cache's build and one evaluation."""
+    """An RL kind from its probe's results.json: the loop's speed, what comes before it (the rollout
+    cache's build, or DA's sampling of synthetic data: `model_s`) and one evaluation."""
     (results_path,) = folder.glob("*/results.json")
     results = json.loads(results_path.read_text())
     train_s = results["iterations_done"] / results["iterations_per_second"]
-    cache_s = results.get("cache_build_s", 0.0)
+    cache_s = results.get("cache_build_s", 0.0) + results.get("model_s", 0.0)
     evaluation_s = max(results["wall_time_s"] - train_s - cache_s, 0.0)
     evaluations = -(-iterations // eval_every)
     return Kind(
@@ -292,6 +294,41 @@ def grid_cost(grid: Grid, args: Args) -> list[Kind]:
         kinds.append(
             rl_kind(
                 algorithm.upper(), datasets * seeds, grid.model_free_iterations, folder, eval_every
+            )
+        )
+
+    # DWM-IQL(R) and its baseline, DWM-IQL without lambda: on the fly, as the sweep runs them
+    relabel_pair = (("DWM-IQL(R)", "dwm_iql_relabel.py", []),
+                    ("DWM-IQL-nolambda", "dwm_iql.py", ["--lam", "1"]))  # fmt: skip
+    for name, script, extra in relabel_pair if grid.relabel_horizons else ():
+        folder = out / name
+        command = [python, str(ROOT / script), *data, "--checkpoint", str(dwm), *extra]
+        command += ["--horizon", str(max(grid.relabel_horizons)), *rl_flags]
+        probe([*command, "--output-dir", str(folder)], folder / "log.txt")
+        count = datasets * len(grid.relabel_horizons) * seeds
+        kinds.append(rl_kind(name, count, grid.dwm_rl_iterations, folder, eval_every))
+
+    if grid.da_algorithms:
+        da_model = out / "da.pt"
+        da_flags = list(grid.da_flags)
+        if "--model-iterations" in da_flags:
+            da_flags[da_flags.index("--model-iterations") + 1] = str(args.model_iterations)
+        else:
+            da_flags += ["--model-iterations", str(args.model_iterations)]
+        command = [python, str(ROOT / "data_augmentation.py"), *data, *da_flags, "--model-only"]
+        command += ["--model-checkpoint", str(da_model), "--log-every", str(args.model_iterations)]
+        iterations = flag_value(grid.da_flags, "--model-iterations", 2_000_000)
+        speed = model_speed(probe(command, out / "da.log"))
+        kinds.append(Kind("transition model", datasets, iterations, speed))
+    for algorithm in grid.da_algorithms:
+        folder = out / f"DA-{algorithm}"
+        command = [python, str(ROOT / "data_augmentation.py"), *data, "--algo", algorithm]
+        command += ["--model-checkpoint", str(da_model), *rl_flags, "--output-dir", str(folder)]
+        probe(command, folder / "log.txt")
+        count = datasets * seeds
+        kinds.append(
+            rl_kind(
+                f"DA-{algorithm.upper()}", count, grid.model_free_iterations, folder, eval_every
             )
         )
     return kinds

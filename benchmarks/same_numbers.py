@@ -6,8 +6,9 @@ torch thread (so that every run is deterministic on a CPU):
 - `train_dwm.py --prediction-error` on that DWM and on the shipped walker2d DWM, a fixed checkpoint;
 - `dwm_td3bc.py`, `dwm_iql.py` and `dwm_pql.py` with `--world-model none`, and with that DWM on the
   fly (`--futures-per-pair 0`): every evaluation and the mean raw TD target;
-- `onestep_mve.py` and `transformer_mve.py` with each learner, on a small model of their own (its
-  weights' sum), and `decision_diffuser.py` (its logged losses and its evaluations).
+- `dwm_iql_relabel.py` with that DWM, fine-tuned on relabelled returns after half the run;
+- `onestep_mve.py`, `transformer_mve.py` and `data_augmentation.py` with each learner, on a small model
+  of their own (its weights' sum), and `decision_diffuser.py` (its logged losses and its evaluations).
 `--record FILE` writes the numbers; `--check FILE` runs the same commands and lists every number
 that moved.
 
@@ -101,15 +102,22 @@ def measure(args: Args, folder: Path) -> dict:
         numbers[f"{script} with the DWM on the fly"] = rl_numbers(
             script, folder / f"{script}-dwm", *iterations, "--checkpoint", str(dwm),
             "--futures-per-pair", "0")  # fmt: skip
-    models = {"onestep_mve.py": ["--model-iterations", "200"],
-              "transformer_mve.py": ["--preset", "small", "--model-iterations", "30",
-                                     "--model-batch-size", "8", "--warmup-steps", "2"]}  # fmt: skip
-    for script, model_flags in models.items():
-        for algo in ("td3bc", "iql", "pql"):
+    numbers["dwm_iql_relabel.py"] = rl_numbers(
+        "dwm_iql_relabel.py", folder / "relabel", *iterations, "--checkpoint", str(dwm),
+        "--warmup-fraction", "0.5")  # fmt: skip
+    models = {"onestep_mve.py": (("td3bc", "iql", "pql"), ["--model-iterations", "200",
+                                                          "--horizon", "2"]),
+              "transformer_mve.py": (("td3bc", "iql", "pql"), ["--preset", "small",
+                                     "--model-iterations", "30", "--model-batch-size", "8",
+                                     "--warmup-steps", "2", "--horizon", "2"]),
+              "data_augmentation.py": (("td3bc", "iql"), ["--preset", "small",
+                                       "--model-iterations", "200", "--synthetic-size", "2000"])}  # fmt: skip
+    for script, (algos, model_flags) in models.items():
+        for algo in algos:
             model = folder / f"{script}-{algo}.pt"
             numbers[f"{script} --algo {algo}"] = rl_numbers(
                 script, folder / f"{script}-{algo}", *iterations, *model_flags, "--algo", algo,
-                "--horizon", "2", "--model-checkpoint", str(model))  # fmt: skip
+                "--model-checkpoint", str(model))  # fmt: skip
             numbers[f"{script} --algo {algo}"]["model_weight_sum"] = weight_sum(model)
     numbers["decision_diffuser.py"] = rl_numbers(
         "decision_diffuser.py", folder / "dd", "--preset", "small", "--num-iterations", "100",

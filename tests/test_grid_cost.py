@@ -34,3 +34,20 @@ def test_a_model_probe_speed_is_its_last_progress_line():
     assert grid_cost["model_speed"](output) == 4.25
     kind = grid_cost["Kind"]("DWM", 9, 2_000_000, 4.25)
     assert abs(kind.hours() - 2_000_000 / 4.25 / 3_600) < 1e-9
+
+
+def test_a_da_probe_counts_its_sampling_once_not_per_evaluation(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    # data_augmentation.py: 40 s to load the model and sample, 50 iterations at 25 it/s (2 s), one
+    # 8 s evaluation: wall 50 s
+    results = {
+        "iterations_done": 50,
+        "iterations_per_second": 25.0,
+        "model_s": 40.0,
+        "wall_time_s": 50.0,
+    }
+    (run / "results.json").write_text(json.dumps(results))
+    kind = grid_cost["rl_kind"]("DA-IQL", 6, 10_000, tmp_path, 2_000)
+    assert (kind.fixed_s, kind.evaluation_s, kind.evaluations) == (40.0, 8.0, 5)
+    assert abs(kind.hours() - (400 + 40 + 5 * 8) / 3_600) < 1e-12
