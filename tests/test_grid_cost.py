@@ -8,17 +8,16 @@ from conftest import ROOT
 grid_cost = runpy.run_path(str(ROOT / "benchmarks" / "grid_cost.py"))
 
 
+def write_probe(folder, **results):
+    """A probe's run folder with its results.json, as the scripts write it."""
+    (folder / "run").mkdir()
+    (folder / "run" / "results.json").write_text(json.dumps(results))
+
+
 def test_an_rl_probe_becomes_a_task_cost(tmp_path):
-    run = tmp_path / "run"
-    run.mkdir()
     # 50 iterations at 10 it/s (5 s), a 30 s cache, one 25 s evaluation: wall 60 s
-    results = {
-        "iterations_done": 50,
-        "iterations_per_second": 10.0,
-        "cache_build_s": 30.0,
-        "wall_time_s": 60.0,
-    }
-    (run / "results.json").write_text(json.dumps(results))
+    write_probe(tmp_path, iterations_done=50, iterations_per_second=10.0, cache_build_s=30.0,
+                wall_time_s=60.0)  # fmt: skip
     kind = grid_cost["rl_kind"]("DWM-TD3BC", 12, 36_000, tmp_path, 5_000)
     assert (kind.speed, kind.fixed_s, kind.evaluation_s, kind.evaluations) == (
         10.0,
@@ -37,17 +36,10 @@ def test_a_model_probe_speed_is_its_last_progress_line():
 
 
 def test_a_da_probe_counts_its_sampling_once_not_per_evaluation(tmp_path):
-    run = tmp_path / "run"
-    run.mkdir()
     # data_augmentation.py: 40 s to load the model and sample, 50 iterations at 25 it/s (2 s), one
     # 8 s evaluation: wall 50 s
-    results = {
-        "iterations_done": 50,
-        "iterations_per_second": 25.0,
-        "model_s": 40.0,
-        "wall_time_s": 50.0,
-    }
-    (run / "results.json").write_text(json.dumps(results))
+    write_probe(tmp_path, iterations_done=50, iterations_per_second=25.0, model_s=40.0,
+                wall_time_s=50.0)  # fmt: skip
     kind = grid_cost["rl_kind"]("DA-IQL", 6, 10_000, tmp_path, 2_000)
     assert (kind.fixed_s, kind.evaluation_s, kind.evaluations) == (40.0, 8.0, 5)
     assert abs(kind.hours() - (400 + 40 + 5 * 8) / 3_600) < 1e-12
