@@ -2,6 +2,7 @@
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,15 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# pytest-xdist runs a test per core (pyproject's -n auto): a torch of one thread in each, and in the
+# scripts they start, since two threads a process beside the other worker oversubscribe the cores and
+# the runs get several times slower (7 s to 51 s for a TD3+BC run here). Set before torch is imported.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def pytest_collection_modifyitems(items):
+    """The smoke sweep first (the longest setup, one worker's), so the other worker overlaps it."""
+    items.sort(key=lambda item: "test_sweep.py" not in item.nodeid)
 
 
 def write_d4rl_file(

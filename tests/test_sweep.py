@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 import runpy
 import subprocess
 import sys
@@ -9,6 +10,11 @@ import sys
 import pytest
 import ray
 from conftest import ROOT
+
+# One worker runs this file's tests in order (they share the smoke sweep); Ray starts its workers at
+# nice 15, which starves them beside the other test worker: here they run at the suite's priority.
+pytestmark = pytest.mark.xdist_group("ray")
+RAY_ENV = {"RAY_worker_niceness": "0"}
 
 
 def run_sweep(output_dir, *flags):
@@ -21,8 +27,9 @@ def run_sweep(output_dir, *flags):
         str(output_dir),
     ]
     return subprocess.run(
-        [*command, "--num-cpus", "2", *flags], capture_output=True, text=True, cwd=ROOT, check=False
-    )
+        [*command, "--num-cpus", "2", *flags], capture_output=True, text=True, cwd=ROOT,
+        check=False, env=os.environ | RAY_ENV,
+    )  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +99,10 @@ def test_a_second_call_skips_what_is_complete(smoke_sweep):
     assert result.stdout.count("] skipped: ") == 12 and "] done: " not in result.stdout
 
 
-def test_a_failed_run_is_reported_and_the_others_go_on(smoke_sweep):
+def test_a_failed_run_is_reported_and_the_others_go_on(smoke_sweep, monkeypatch):
     output_dir, _ = smoke_sweep
+    for name, value in RAY_ENV.items():
+        monkeypatch.setenv(name, value)
     sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
     grid = dataclasses.replace(
         sweep["GRIDS"]["smoke"], dwm_horizons=(3, 4)
