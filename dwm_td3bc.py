@@ -63,7 +63,7 @@ class Args:
     env: str = "hopper-medium-v2"
     """D4RL name (hopper-medium-v2) or Minari id (mujoco/hopper/medium-v0): the data, its env"""
     dataset_path: str | None = None
-    """a D4RL-format HDF5 file to use instead of the D4RL download (named after the file)"""
+    """a D4RL-format HDF5 file instead of the download; its name (hopper-medium-x) tells its task"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
@@ -342,12 +342,12 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     if dataset_path is None and not path.exists():
         download_d4rl(env, path)
     require(path.exists(), f"no dataset file at {path}; check --dataset-path")
-    name, task = (env if dataset_path is None else path.stem), task_of(env, eval_env)
+    name = env if dataset_path is None else path.stem  # a file's name tells its task, else --env
+    task = task_of(name, eval_env) or task_of(env, eval_env)
     known = ", ".join(spec["eval_env"] for spec in TASKS.values() if spec["eval_env"])
     require(task or eval_env is None, f"--eval-env {eval_env} is not one of {known}")
-    require(
-        task in TASKS, f"cannot tell the task of {env!r}; name it by --eval-env, e.g. Hopper-v4"
-    )
+    told = f"cannot tell the task of {env!r}; name it by --eval-env, e.g. Hopper-v4"
+    require(task in TASKS, told)
     try:
         with h5py.File(path, "r") as file:
             keys = [key for key in D4RL_KEYS if isinstance(file.get(key), h5py.Dataset)]
@@ -376,6 +376,9 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     if derive_next:  # the next row's observation; a timeout's row, and the last, have none
         keep = ~arrays["timeouts"].astype(bool) & (np.arange(n) < n - 1)
         arrays["next_observations"] = np.roll(arrays["observations"], -1, axis=0)
+        # the row before a dropped timeout ends its episode: D4RL's maze2d generator does not
+        # advance s after a done step, so the row after it repeats it and shows no seam
+        arrays["timeouts"] = np.roll(arrays["timeouts"], -1)
         arrays = {key: array[keep] for key, array in arrays.items()}
         require(keep.any(), f"{path} holds no transition with a next observation")
         n = int(keep.sum())
@@ -386,10 +389,14 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     eval_env = eval_env or TASKS[task]["eval_env"]
     sizes = f"{eval_env or task} has (obs, act) sizes {env_dims} but {path} has {dims}"
     require(dims == env_dims, f"{sizes}; name the file's task with --env or --eval-env")
-    if "cells" in TASKS[task] and path.name in [Path(file).name for file in D4RL_FILES.values()]:
+    d4rl_maze = "cells" in TASKS[task] and path.name in [Path(f).name for f in D4RL_FILES.values()]
+    if "cells" in TASKS[task]:  # where the data pays, make_eval_envs fixes the goal (FixedGoal)
+        TASKS[task] = TASKS[task] | {"goal": (0.2, -0.2, 0.5) if d4rl_maze else (0.0, 0.0, 0.45)}
+    if d4rl_maze:
         # D4RL's maze2d frame to gymnasium-robotics': D4RL's position is the particle's offset from
         # (1.2, 1.2), cell (row, col) centred at (row + 1, col + 1) (D4RL's maze_model.py); the
-        # point mazes centre the maze at 0, x along the columns, y up the rows.
+        # point mazes centre the maze at 0, x along the columns, y up the rows. D4RL's relabelling
+        # pays within 0.5 of the goal cell's index: (0.2, -0.2) from its centre in this frame.
         rows, cols = TASKS[task]["cells"]
         for key in ("observations", "next_observations"):
             x, y, vx, vy = arrays[key].T
@@ -403,9 +410,7 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [n])
     columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
-    again = (
-        f"--env {env}" if dataset_path is None else f"--dataset-path {path} --eval-env {eval_env}"
-    )
+    again = f"--dataset-path {path} --eval-env {eval_env}" if dataset_path else f"--env {env}"
     return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends, again)
 
 
@@ -432,12 +437,27 @@ def make_eval_envs(eval_env: str, num_envs: int) -> gym.vector.VectorEnv:
     maze_map = [list(row) for row in gym.spec(eval_env).kwargs["maze_map"]]
     maze_map[spec["goal_cell"][0]][spec["goal_cell"][1]] = "g"
 
-    def observation(env: gym.Env) -> gym.Env:
-        return gym.wrappers.FlattenObservation(gym.wrappers.FilterObservation(env, ["observation"]))
+    def wrap(env: gym.Env) -> gym.Env:  # the data's [x, y, vx, vy], the goal where the data pays
+        env = gym.wrappers.FlattenObservation(gym.wrappers.FilterObservation(env, ["observation"]))
+        return FixedGoal(env, spec["goal_cell"], spec.get("goal", (0.0, 0.0, 0.45)))
 
-    return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync",
-                        wrappers=[observation], maze_map=maze_map, continuing_task=True,
-                        reset_target=False)  # fmt: skip
+    return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync", wrappers=[wrap],
+                        maze_map=maze_map, continuing_task=True, reset_target=False)  # fmt: skip
+
+
+class FixedGoal(gym.Wrapper):
+    """D4RL's evaluation goal, fixed where the data's rewards are (gymnasium-robotics jitters it by
+    up to 0.25 at every reset): a reward of 1 where a step ends within the radius of that point."""
+
+    def __init__(self, env: gym.Env, cell: tuple, goal: tuple):  # goal: (shift x, shift y, radius)
+        super().__init__(env)
+        self.goal = env.unwrapped.maze.cell_rowcol_to_xy(np.array(cell)) + goal[:2]
+        self.radius = goal[2]
+
+    def step(self, action):
+        observation, _, terminated, truncated, info = self.env.step(action)
+        reward = float(np.linalg.norm(observation[:2] - self.goal) <= self.radius)
+        return observation, reward, terminated, truncated, info
 
 
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:

@@ -2,6 +2,7 @@
 script end to end on the file it writes."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -110,30 +111,109 @@ def test_d4rl_s_maze_file_loads_without_next_observations_in_the_point_maze_s_fr
     assert np.allclose(mine.observations, d4rl_rows[keep])
 
 
-def test_every_script_runs_on_a_maze_file(maze_file, tmp_path):
-    data = ("--dataset-path", maze_file, "--env", "maze2d-umaze-local")
-    result = run_script("train_dwm.py", *data, "--preset", "small", "--num-iterations", "20",
-                        "--log-every", "10", "--output-dir", tmp_path / "dwm")  # fmt: skip
+@pytest.fixture(scope="module")
+def maze_dwm(maze_file, tmp_path_factory) -> Path:
+    """A tiny DWM of the maze file, trained by the real CLI; the file alone names its task."""
+    output_dir = tmp_path_factory.mktemp("maze_dwm")
+    result = run_script("train_dwm.py", "--dataset-path", maze_file, "--preset", "small",
+                        "--num-iterations", "20", "--log-every", "10", "--output-dir", output_dir)  # fmt: skip
     assert result.returncode == 0, result.stderr
-    checkpoint = tmp_path / "dwm" / "dwm" / "maze2d-umaze-local.pt"
-    runs = {
-        "dwm_td3bc.py": ("--checkpoint", checkpoint, "--horizon", "3"),
-        "dwm_iql.py": ("--world-model", "none"),
-        "dwm_pql.py": ("--checkpoint", checkpoint, "--horizon", "3"),
-        "onestep_mve.py": ("--model-iterations", "20", "--algo", "td3bc", "--horizon", "2"),
-        "transformer_mve.py": ("--preset", "small", "--model-iterations", "5", "--warmup-steps", "2",
-                               "--model-batch-size", "8", "--horizon", "2", "--algo", "iql"),
-        "decision_diffuser.py": ("--preset", "small", "--sequence-length", "8"),
-    }  # fmt: skip
-    for script, flags in runs.items():
-        output_dir = tmp_path / script
-        result = run_script(script, *data, *RL, *flags, "--output-dir", output_dir)
-        assert result.returncode == 0, (script, result.stderr)
-        (path,) = output_dir.glob("*/results.json")
-        evaluation = json.loads(path.read_text())["evaluations"][-1]
-        # a 300-step episode of the maze, its sparse rewards counted (0 to 300 of them)
-        assert 0 <= evaluation["return_mean"] <= 300, script
-        assert np.isfinite(evaluation["normalized_mean"]), script
+    return output_dir / "dwm" / "maze2d-umaze-local.pt"
+
+
+MAZE_RUNS = {
+    "dwm_td3bc.py": ("--horizon", "3"),
+    "dwm_iql.py": ("--world-model", "none"),
+    "dwm_pql.py": ("--horizon", "3"),
+    "onestep_mve.py": ("--model-iterations", "20", "--algo", "td3bc", "--horizon", "2"),
+    "transformer_mve.py": ("--preset", "small", "--model-iterations", "5", "--warmup-steps", "2",
+                           "--model-batch-size", "8", "--horizon", "2", "--algo", "iql"),
+    "decision_diffuser.py": ("--preset", "small", "--sequence-length", "8"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("script", list(MAZE_RUNS))
+def test_every_script_runs_on_a_maze_file(maze_file, maze_dwm, tmp_path, script):
+    # --dataset-path alone: the file's name says which maze it is (no --env, no --eval-env)
+    checkpoint = ("--checkpoint", maze_dwm) if "--horizon" in MAZE_RUNS[script][:2] else ()
+    result = run_script(script, "--dataset-path", maze_file, *RL, *MAZE_RUNS[script], *checkpoint,
+                        "--output-dir", tmp_path)  # fmt: skip
+    assert result.returncode == 0, (script, result.stderr)
+    (path,) = tmp_path.glob("*/results.json")
+    evaluation = json.loads(path.read_text())["evaluations"][-1]
+    # a 300-step episode of the maze, its sparse rewards counted (0 to 300 of them)
+    assert 0 <= evaluation["return_mean"] <= 300, script
+    assert np.isfinite(evaluation["normalized_mean"]), script
+
+
+def write_d4rl_way(maze_file: Path, path: Path) -> dict:
+    """The local stream written as D4RL's generate_maze2d_datasets.py writes its files: D4RL's frame
+    and keys (no next_observations), and s not advanced after a done step, so the row after each
+    timeout repeats the observation of the timeout's row."""
+    with h5py.File(maze_file) as file:
+        data = {key: file[key][()] for key in dwm.D4RL_KEYS}
+    done = np.flatnonzero(data["timeouts"][:-1])
+    data["observations"][done + 1] = data["observations"][done]
+    with h5py.File(path, "w") as file:
+        file["observations"] = to_d4rl_frame(data["observations"])
+        file["actions"] = to_d4rl_frame(np.c_[np.zeros_like(data["actions"]), data["actions"]])[
+            :, 2:
+        ]
+        for key in ("rewards", "terminals", "timeouts"):
+            file[key] = data[key]
+    return data
+
+
+def test_a_d4rl_way_file_loads_with_its_episodes_and_iql_s_reward_scale(maze_file, tmp_path):
+    import dwm_iql
+
+    data = write_d4rl_way(maze_file, tmp_path / "maze2d-umaze-sparse-v1.hdf5")
+    dataset = dwm.load_dataset("maze2d-umaze-v1", str(tmp_path / "maze2d-umaze-sparse-v1.hdf5"),
+                               "unused", None)  # fmt: skip
+    # by hand: an episode runs from the row after a timeout to the row before the next one (the
+    # timeout's row is dropped: its next observation is lost); no seam shows where a row repeats
+    segments = np.split(data["rewards"], np.flatnonzero(data["timeouts"]) + 1)
+    kept = [segment[:-1] for segment in segments if len(segment) > 1]
+    assert len(kept) >= 20 and np.array_equal(
+        dataset.episode_ends, np.cumsum([len(k) for k in kept])
+    )
+    returns = [segment.sum() for segment in kept]
+    scale = 1000.0 / (max(returns) - min(returns))
+    assert math.isclose(dwm_iql.iql_reward_scale(dataset), scale, rel_tol=1e-6)
+
+
+def test_a_policy_parked_where_the_data_pays_is_rewarded_at_every_step(maze_file, tmp_path):
+    """The evaluation goal is fixed at the point the data's rewards are relabelled to: the goal
+    cell's centre within 0.45 for a local build, D4RL's goal (the cell's index in D4RL's frame)
+    within 0.5 for D4RL's files. A policy parked 0.4 from that point, on the side away from the
+    cell's centre, is paid at every step of every episode."""
+    report = json.loads(maze_file.with_suffix(".json").read_text())
+    centre = np.array(report["evaluation_goal_xy"])
+    write_d4rl_way(maze_file, tmp_path / "maze2d-umaze-sparse-v1.hdf5")
+    for name, path in (("maze2d-umaze-local", maze_file),
+                       ("maze2d-umaze-v1", tmp_path / "maze2d-umaze-sparse-v1.hdf5")):  # fmt: skip
+        dataset = dwm.load_dataset(name, str(path), "unused", None)
+        if name == "maze2d-umaze-local":
+            parked = centre + [0.4, 0.0]  # the build's rule: paid within 0.45 of the centre
+            assert np.linalg.norm(parked - centre) <= report["goal_radius"]
+        else:  # D4RL's relabelling rule, in D4RL's frame: paid within 0.5 of the cell's index
+            parked = centre + [0.2, -0.2] + [0.4, 0.0]
+            d4rl_xy = to_d4rl_frame(np.r_[parked, 0.0, 0.0][None])[0, :2]
+            assert np.linalg.norm(d4rl_xy - np.array(dwm.TASKS["maze2d-umaze"]["goal_cell"])) <= 0.5
+        envs = dwm.make_eval_envs(dataset.eval_env, 10)
+        obs, _ = envs.reset(seed=0)
+        for env in envs.envs:
+            env.unwrapped.point_env.set_state(parked, np.zeros(2))
+        obs = np.array(
+            [env.unwrapped.point_env.data.qpos.tolist() + [0.0, 0.0] for env in envs.envs]
+        )
+        for _ in range(300):  # a PD law holds the point mass where it was put
+            obs, rewards, _, truncations, _ = envs.step(
+                np.clip(10 * (parked - obs[:, :2]) - obs[:, 2:], -1, 1)
+            )
+            assert (rewards == 1.0).all(), name
+        assert truncations.all()  # 300 steps, one whole episode
+        envs.close()
 
 
 def test_d4rl_s_maze_files_are_fetched_from_d4rl_s_maze2d_folder(tmp_path, monkeypatch):
