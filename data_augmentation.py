@@ -61,10 +61,10 @@ class Args:
     output_dir: str = "runs"
     """root folder of run directories; transition models go to {output-dir}/da"""
     # --- data ---
-    env: str = "hopper-medium-v2"
-    """D4RL name (hopper-medium-v2) or Minari id (mujoco/hopper/medium-v0): the data, its env"""
+    env: str | None = None
+    """D4RL name, Minari id (mujoco/hopper/medium-v0); None: the file's task or hopper-medium-v2"""
     dataset_path: str | None = None
-    """a D4RL-format HDF5 file instead of the download; its name (hopper-medium-x) tells its task"""
+    """a D4RL-format HDF5 file instead of the download (named after the file: a task's name)"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
@@ -547,9 +547,12 @@ def load_minari(dataset_id: str, eval_env: str | None) -> Dataset:
     return Dataset(name, task, eval_env, *columns, terminals, ends, f"--env {dataset_id}")
 
 
-def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: str | None):
+def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_env: str | None):
     """Read a D4RL-format HDF5 file (downloaded when missing) or a Minari dataset (an id with a `/`,
-    load_minari); every problem is a one-line error."""
+    load_minari); every problem is a one-line error. Without --env, a file named after its task
+    (maze2d-umaze-local.hdf5) is that task's, any other data hopper-medium-v2."""
+    stem = Path(dataset_path).stem if dataset_path else ""
+    env = env or (stem if task_of(stem, None) else "hopper-medium-v2")
     if dataset_path is None and "/" in env:  # mujoco/hopper/medium-v0, ...
         return load_minari(env, eval_env)
     if dataset_path is None:
@@ -560,8 +563,7 @@ def load_dataset(env: str, dataset_path: str | None, data_dir: str, eval_env: st
     if dataset_path is None and not path.exists():
         download_d4rl(env, path)
     require(path.exists(), f"no dataset file at {path}; check --dataset-path")
-    name = env if dataset_path is None else path.stem  # a file's name tells its task, else --env
-    task = task_of(name, eval_env) or task_of(env, eval_env)
+    name, task = (env if dataset_path is None else path.stem), task_of(env, eval_env)
     known = ", ".join(spec["eval_env"] for spec in TASKS.values() if spec["eval_env"])
     require(task or eval_env is None, f"--eval-env {eval_env} is not one of {known}")
     told = f"cannot tell the task of {env!r}; name it by --eval-env, e.g. Hopper-v4"
