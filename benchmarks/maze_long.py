@@ -1,0 +1,171 @@
+"""BENCHMARKS.md's long maze table: DWM-TD3BC, TD3+BC, DWM-IQL and IQL on the three local mazes at
+100,000 RL iterations (5x the first table's), evaluated every 5,000, seeds 1-3.
+
+Every run is the script's own command line on the shipped files (`data/maze2d-{maze}-local.hdf5` and
+the small DWM beside it, so that every run uses the same one), one torch thread each; the DWM runs
+share one rollout cache per maze (`{output-dir}/rollout_cache`). Each finished run is appended to
+`--record` (atomically) with its evaluations, the mean raw target and the alarm, the data's size,
+the wall time and whether its cache was sampled or loaded: a run already recorded is skipped, so a
+table too long for one sitting is finished later from the records. `--table` prints the table:
+best and last three evaluations (CORL's columns), rliable's IQM and P(DWM-X > X) over the runs.
+
+    python benchmarks/maze_long.py --jobs 2                  # run what is not recorded yet
+    python benchmarks/maze_long.py --table                   # the table from the records
+"""
+
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from dwm_td3bc import save_atomically  # the scripts' atomic write
+
+# method: script, its flags beside the data's (the DWM ones at the maze table's H = 7)
+METHODS = {
+    "DWM-TD3BC": ("dwm_td3bc.py", ("--horizon", "7")),
+    "TD3+BC": ("dwm_td3bc.py", ("--world-model", "none")),
+    "DWM-IQL": ("dwm_iql.py", ("--horizon", "7")),
+    "IQL": ("dwm_iql.py", ("--world-model", "none")),
+}
+# the paper's numbers on D4RL's files (its sparse-reward table, 0-1 times 100) and CORL's last scores
+# on D4RL's maze2d files: other data, other references
+PAPER = {"umaze": {"DWM-TD3BC": 36, "TD3+BC": 5, "DWM-IQL": 39, "IQL": 8},
+         "medium": {"DWM-TD3BC": 57, "TD3+BC": 0, "DWM-IQL": 41, "IQL": 10},
+         "large": {"DWM-TD3BC": 28, "TD3+BC": -1, "DWM-IQL": 11, "IQL": 1}}  # fmt: skip
+CORL = {"umaze": {"TD3+BC": "99 / 29", "IQL": "51 / 42"},  # best / last, as CORL's tables give them
+        "medium": {"TD3+BC": "151 / 59", "IQL": "123 / 35"},
+        "large": {"TD3+BC": "198 / 97", "IQL": "162 / 62"}}  # fmt: skip
+
+
+@dataclass
+class Args:
+    mazes: tuple[str, ...] = ("umaze", "medium", "large")
+    """the local mazes to run (maze2d-{maze}-local)"""
+    methods: tuple[str, ...] = tuple(METHODS)
+    """of DWM-TD3BC, TD3+BC, DWM-IQL, IQL"""
+    seeds: tuple[int, ...] = (1, 2, 3)
+    """seeds of every method"""
+    num_iterations: int = 100_000
+    """RL iterations of every run"""
+    eval_every: int = 5_000
+    """evaluations every this many iterations"""
+    futures_per_pair: int = 4
+    """M of the DWM runs' shared rollout cache"""
+    jobs: int = 1
+    """runs at once (one torch thread each)"""
+    output_dir: str = "runs/maze_long"
+    """the runs' folders and the shared caches"""
+    record: str = "docs/maze2d/long.json"
+    """the records, one per finished run"""
+    table: bool = False
+    """print the table from the records instead of running"""
+
+
+def run(args: Args, maze: str, method: str, seed: int) -> dict:
+    """One run as its command line; its record from its results.json. Every run writes under the one
+    --output-dir, where the DWM runs of a maze find the rollout cache that the first of them wrote."""
+    script, flags = METHODS[method]
+    data = f"data/maze2d-{maze}-local"
+    checkpoint = ("--checkpoint", f"{data}.dwm.pt") if "DWM" in method else ()
+    cache = ("--futures-per-pair", str(args.futures_per_pair)) if "DWM" in method else ()
+    command = [sys.executable, script, "--dataset-path", f"{data}.hdf5", *flags, *checkpoint,
+               *cache, "--seed", str(seed), "--num-iterations", str(args.num_iterations),
+               "--eval-every", str(args.eval_every), "--output-dir", args.output_dir]  # fmt: skip
+    start, log = time.time(), Path(args.output_dir) / "logs" / f"{maze}-{method}-{seed}.txt"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("w") as out:
+        env = os.environ | {"OMP_NUM_THREADS": "1"}
+        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env,
+                              check=False)  # fmt: skip
+    if done.returncode != 0:
+        return {"maze": maze, "method": method, "seed": seed, "failed": log.read_text()[-300:]}
+    exp_name = method.lower().replace("+", "").replace("-", "_")  # the scripts' run folder names
+    folders = Path(args.output_dir).glob(f"maze2d-{maze}-local__{exp_name}__{seed}__*")
+    results = json.loads((max(folders, key=os.path.getmtime) / "results.json").read_text())
+    return {
+        "maze": f"maze2d-{maze}-local", "method": method, "seed": seed,
+        "iterations": [e["iteration"] for e in results["evaluations"]],
+        "scores": [round(e["normalized_mean"], 2) for e in results["evaluations"]],
+        "mean_raw_target": results["mean_raw_target"],
+        "target_outside_fraction": results["target_outside_fraction"],
+        "warned_at": results["warned_at"], "diverged": results["diverged"],
+        "data_return_max": results["data_return_max"],
+        "transitions": results.get("transitions"), "rollout_cache": results.get("rollout_cache"),
+        "wall_time_s": round(time.time() - start), "command": " ".join(command[1:]),
+    }  # fmt: skip
+
+
+def print_table(records: list[dict]) -> None:
+    from report import bootstrap, iqm_and_mean, probability_of_improvement
+
+    runs = {}
+    for r in records:
+        runs.setdefault((r["maze"], r["method"]), []).append(np.array(r["scores"]))
+    print("| maze | method | best | last three | mean raw target (outside; warned, diverged) | "
+          "seeds | the paper | CORL best / last |\n| --- | --- | --- | --- | --- | --- | --- | --- |")  # fmt: skip
+    for (maze, method), scores in sorted(runs.items()):
+        rows = [r for r in records if (r["maze"], r["method"]) == (maze, method)]
+        best = [s.max() for s in scores]
+        last = [s[-3:].mean() for s in scores]
+        target = np.mean([r["mean_raw_target"] for r in rows])
+        outside = np.mean([r["target_outside_fraction"] for r in rows])
+        warned = sum(r["warned_at"] is not None for r in rows)
+        diverged = sum(r["diverged"] for r in rows)
+        paper, corl = PAPER[maze.split("-")[1]][method], CORL[maze.split("-")[1]].get(method, "")
+        print(f"| {maze} | {method} | {np.mean(best):.1f} ± {np.std(best):.1f} | "
+              f"{np.mean(last):.1f} ± {np.std(last):.1f} | {target:.1f} ({outside:.2%}; "
+              f"{warned}/{len(rows)}, {diverged}/{len(rows)}) | {len(rows)} | {paper} | {corl} |")  # fmt: skip
+    for dwm, twin in (("DWM-TD3BC", "TD3+BC"), ("DWM-IQL", "IQL")):
+        mazes = sorted({m for m, x in runs if x == dwm} & {m for m, x in runs if x == twin})
+        seeds = min((len(runs[m, x]) for m in mazes for x in (dwm, twin)), default=0)
+        if not mazes or seeds == 0:
+            continue
+        last = {x: np.array([[s[-3:].mean() for s in runs[m, x][:seeds]] for m in mazes]).T
+                for x in (dwm, twin)}  # fmt: skip  # (seeds, mazes)
+        (iqm_dwm, _), (low, high) = bootstrap(iqm_and_mean, last[dwm])
+        (iqm_twin, _), (low_t, high_t) = bootstrap(iqm_and_mean, last[twin])
+        p, (p_low, p_high) = bootstrap(probability_of_improvement, last[dwm], last[twin])
+        print(f"\n{dwm} against {twin} on {', '.join(mazes)} ({seeds} seeds, last three): IQM "
+              f"{iqm_dwm:.1f} [{low[0]:.1f}, {high[0]:.1f}] against {iqm_twin:.1f} "
+              f"[{low_t[0]:.1f}, {high_t[0]:.1f}]; P({dwm} > {twin}) = {float(np.ravel(p)[0]):.2f} "
+              f"[{float(np.ravel(p_low)[0]):.2f}, {float(np.ravel(p_high)[0]):.2f}]")  # fmt: skip
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    record = ROOT / args.record
+    records = json.loads(record.read_text())["runs"] if record.exists() else []
+    if args.table:
+        print_table([r for r in records if "failed" not in r])
+        sys.exit(0)
+    done = {(r["maze"], r["method"], r["seed"]) for r in records if "failed" not in r}
+
+    def order(task: tuple) -> tuple:
+        """Maze by maze; in each, the first DWM run (it samples the maze's cache), the model-free runs
+        beside it, then the DWM runs that load the cache."""
+        maze, method, seed = task
+        return args.mazes.index(maze), "DWM" in method and (method, seed) != ("DWM-TD3BC", 1), seed
+
+    tasks = itertools.product(args.mazes, args.methods, args.seeds)
+    todo = [t for t in sorted(tasks, key=order) if (f"maze2d-{t[0]}-local", *t[1:]) not in done]
+    print(f"{len(todo)} runs to go, {args.jobs} at a time; records in {record}")
+
+    def run_and_record(task: tuple) -> None:
+        entry = run(args, *task)
+        records.append(entry)  # one thread appends at a time: list.append is atomic in CPython
+        save_atomically({"what": __doc__.splitlines()[0], "runs": records}, record)
+        print(f"{task}: {'failed ' + str(entry['failed']) if 'failed' in entry else entry['scores']}",
+              flush=True)  # fmt: skip
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        list(pool.map(run_and_record, todo))

@@ -1,0 +1,38 @@
+"""benchmarks/maze_long.py: the long maze table from its records, on hand-computed numbers."""
+
+import sys
+
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import maze_long
+
+
+def record(method, seed, scores, warned_at=None):
+    return {
+        "maze": "maze2d-umaze-local", "method": method, "seed": seed, "scores": scores,
+        "iterations": [5000 * (i + 1) for i in range(len(scores))], "mean_raw_target": 10.0 * seed,
+        "target_outside_fraction": 0.0, "warned_at": warned_at, "diverged": False,
+    }  # fmt: skip
+
+
+def test_best_and_last_three_per_method_and_the_improvement_probability(capsys):
+    records = [
+        record("DWM-TD3BC", 1, [10.0, 90.0, 40.0, 50.0, 60.0]),  # best 90, last three 50
+        record("DWM-TD3BC", 2, [20.0, 70.0, 60.0, 70.0, 80.0], warned_at=5000),  # 80, 70
+        record("TD3+BC", 1, [0.0, 5.0, 10.0, 20.0, 30.0]),  # 30, 20
+        record("TD3+BC", 2, [0.0, 5.0, 20.0, 30.0, 40.0]),  # 40, 30
+    ]
+    maze_long.print_table(records)
+    printed = capsys.readouterr().out
+    assert (
+        "| maze2d-umaze-local | DWM-TD3BC | 85.0 ± 5.0 | 60.0 ± 10.0 | 15.0 (0.00%; 1/2, 0/2) | 2 "
+        "| 36 |  |" in printed
+    )
+    twin_row = (
+        "| maze2d-umaze-local | TD3+BC | 35.0 ± 5.0 | 25.0 ± 5.0 | 15.0 (0.00%; 0/2, 0/2) | 2 "
+    )
+    assert twin_row + "| 5 | 99 / 29 |" in printed
+    # every DWM run's last three above every TD3+BC run's: P(DWM-TD3BC > TD3+BC) = 1
+    assert "P(DWM-TD3BC > TD3+BC) = 1.00" in printed
+    assert "DWM-IQL against" not in printed  # no runs of it: no line
