@@ -459,13 +459,10 @@ class WaypointController:
 
 
 def maze_returns(env_id: str, policy, episodes: int, seed: int) -> list[float]:
-    """Undiscounted returns on the evaluation env, episode i reset with seed + i, the goal fixed at
-    the goal cell's centre as the scripts evaluate (gymnasium-robotics jitters it at every reset)."""
+    """Undiscounted returns on the evaluation env, episode i reset with seed + i."""
     env, returns = make_maze_env(env_id, evaluation=True), []
-    goal = env.unwrapped.maze.cell_rowcol_to_xy(np.array(MAZES[env_id][2]))
     for episode in range(episodes):
         obs, _ = env.reset(seed=seed + episode)
-        env.unwrapped.goal = obs["desired_goal"] = goal.copy()
         total, done = 0.0, False
         while not done:
             obs, reward, terminated, truncated, _ = env.step(policy(obs))
