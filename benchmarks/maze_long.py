@@ -16,6 +16,7 @@ best and last three evaluations (CORL's columns), rliable's IQM and P(DWM-X > X)
 import itertools
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -100,7 +101,8 @@ def run(args: Args, maze: str, method: str, seed: int) -> dict:
         "target_outside_fraction": results["target_outside_fraction"],
         "warned_at": results["warned_at"], "diverged": results["diverged"],
         "data_return_max": results["data_return_max"],
-        "transitions": results.get("transitions"), "rollout_cache": results.get("rollout_cache"),
+        "transitions": int(re.search(r"\((\d+) transitions\)", log.read_text()).group(1)),
+        "rollout_cache": results.get("rollout_cache"),
         "wall_time_s": round(time.time() - start), "command": " ".join(command[1:]),
     }  # fmt: skip
 
