@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import importlib.util
 import io
 import itertools
@@ -86,7 +87,7 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per pair once, before RL (rollout cache); 0: in every iteration"""
+    """M > 0: M futures per pair, sampled once into {output-dir}/rollout_cache; 0: each iteration"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU: as many as its memory holds)"""
     num_samples: int = 4
@@ -889,14 +890,18 @@ class TargetWatch:
 
 
 # --- copied block: rollout-cache (keep identical in every script) ---
-def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple:
-    """Sample M futures per dataset pair once, before RL, for Diff-MVE to reuse (the rollout cache).
-
-    A DWM future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
-    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a
-    tuple of per-pair tensors; the cache holds each as (N, M, ...) on the device of `data`.
-    """
-    device, num_pairs, m = data.rewards.device, len(data.rewards), futures_per_pair
+@torch.random.fork_rng()  # the run's RNG is put back after: it draws the same, cache sampled or not
+def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args) -> tuple:
+    """M futures per dataset pair for Diff-MVE to reuse (the rollout cache). A DWM future depends on
+    (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2; only the bootstrap at s_hat_{t+H}
+    needs the networks): one file, named by a hash of the checkpoint's bytes, the pairs and `key`
+    (all else that decides them), serves every run of it, whatever its seed or algorithm. `rollout`
+    maps Transitions to a tuple of per-pair tensors, cached as (N, M, ...)."""
+    device, num_pairs, m = data.rewards.device, len(data.rewards), args.futures_per_pair
+    parts = [checkpoint.read_bytes(), json.dumps(key | {"M": m}, sort_keys=True).encode()]
+    digest = hashlib.sha256(b"".join(parts + [x.cpu().numpy().tobytes() for x in data])).hexdigest()
+    path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}.pt"
+    torch.manual_seed(int(digest[:15], 16))  # the cache's own seed, apart from the run's
     one = rollout(Transitions(*(column[:1] for column in data)))
     needed = 2 * num_pairs * m * sum(x.nbytes for x in one)  # the chunks, then their concatenation
     meminfo = Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
@@ -905,17 +910,18 @@ def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size:
     else:  # Linux's MemAvailable (free and reclaimable); not checked where there is none
         free = int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if meminfo else math.inf
     size = f"needs {needed / 2**30:.2f} GiB and {device} has {free / 2**30:.1f} GiB free"
-    print(f"the rollout cache of {m} futures per pair {size}")
     require(needed <= free, f"the rollout cache of --futures-per-pair {m} {size}; lower it, or 0")
-    chunks, start, pairs_per_call = [], time.time(), max(batch_size // m, 1)
-    for first in range(0, num_pairs, pairs_per_call):
-        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=device)
-        batch = Transitions(*(column[index].repeat_interleave(m, 0) for column in data))
-        chunks.append([x.reshape(len(index), m, *x.shape[1:]) for x in rollout(batch)])
-        speed = (first + len(index)) / (time.time() - start)
-        print(f"\rcaching futures: {first + len(index)}/{num_pairs} pairs, {speed:.0f}/s", end="")
-    print(f"\ncached {m} futures per pair in {time.time() - start:.1f} s")
-    return tuple(torch.cat(parts) for parts in zip(*chunks))
+    start, source, chunks = time.time(), "loaded" if path.exists() else "sampled", []
+    if source == "loaded":
+        futures = torch.load(path, map_location=device, weights_only=True)["futures"]
+    else:
+        for index in torch.arange(num_pairs, device=device).split(args.cache_batch_size // m or 1):
+            chunks.append(rollout(Transitions(*(x[index].repeat_interleave(m, 0) for x in data))))
+            print(f"\rcaching futures: {index[-1] + 1}/{num_pairs} pairs", end="")
+        futures = [torch.cat(parts).unflatten(0, (num_pairs, m)) for parts in zip(*chunks)]
+        save_atomically({"key": key | {"M": m}, "futures": futures}, path)
+    print(f"\r{source} {m} futures per pair in {time.time() - start:.1f} s ({size}): {path}")
+    return tuple(futures), {"path": str(path), "source": source, "seconds": time.time() - start}
 
 
 # --- end copied block ---
@@ -972,11 +978,14 @@ if __name__ == "__main__":
     continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
     data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
+    reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
 
-    reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
+    def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:  # penalized, in learner units
+        return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
+
     bound = args.target_bound == "data"
     watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
     actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
@@ -991,14 +1000,12 @@ if __name__ == "__main__":
     setting = f"{setting}, kappa = {args.kappa}" if world_model else "dataset transitions"
     size = f"{len(data.rewards)} transitions"
     print(f"{algorithm} on {dataset.name} ({size}), {setting}, device {device}")
-    start_time, cache = time.time(), None
-    if world_model and args.futures_per_pair > 0:
-
-        def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
-            return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
-
-        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
-    cache_build_s = time.time() - start_time
+    start_time, cache, cache_report = time.time(), None, None
+    if world_model and args.futures_per_pair > 0:  # the penalty's settings key a cache of its own
+        key = {"rtg": rtg, "kappa": args.kappa, "guidance": args.guidance, "horizon": args.horizon,
+               "sampling_steps": args.sampling_steps, "temperature": args.temperature,
+               "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
 
     exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # pql, no model
     run_name = f"{dataset.name}__{exp_name}__{args.seed}__{int(time.time())}"
@@ -1026,8 +1033,7 @@ if __name__ == "__main__":
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
                 rewards, continues, last_obs = (x[index, choice] for x in cache)
             elif world_model:
-                rollout = imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
-                rewards, continues, last_obs = rollout
+                rewards, continues, last_obs = rollout(batch)
             else:  # no model: the dataset's own next state, unpenalized
                 rewards, continues = batch.rewards[:, None] * reward_scale, batch.continues[:, None]
                 last_obs = normalize(batch.next_observations)
@@ -1107,7 +1113,7 @@ if __name__ == "__main__":
                 "config": vars(args) | {"rtg": rtg},
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
                 "iterations_done": iteration, "evaluations": evaluations,
-                "iterations_per_second": iteration / train_time, "cache_build_s": cache_build_s,
+                "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
                 "wall_time_s": time.time() - start_time, **watch.report(),
             }  # fmt: skip
             save_atomically(results, run_dir / "results.json")

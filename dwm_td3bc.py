@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import importlib.util
 import io
 import itertools
@@ -84,7 +85,7 @@ class Args:
     temperature: float = 0.5
     """noise temperature alpha of sampling (the paper's value)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per pair once, before RL (rollout cache); 0: in every iteration"""
+    """M > 0: M futures per pair, sampled once into {output-dir}/rollout_cache; 0: each iteration"""
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU: as many as its memory holds)"""
     # --- TD3+BC (paper App. D, Table D.1) ---
@@ -189,17 +190,12 @@ def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.T
     return target
 
 
-def imagined_rollout(model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args):
-    """DWM futures of the dataset's (s_t, a_t): r_t..r_{t+H-1}, their continues and s_hat_{t+H}.
-
-    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated its continues are 0, so the target never bootstraps through a terminal.
-    """
-    g_eval = torch.full((len(batch.actions),), rtg, device=batch.actions.device)
-    futures = sample_futures(model, batch.observations, batch.actions, g_eval, args.guidance,
-                             args.sampling_steps, args.temperature)  # fmt: skip
-    continues = 1.0 - futures.terminals[:, : args.horizon].float()
-    return futures.rewards[:, : args.horizon], continues, futures.states[:, args.horizon]
+def target_steps(futures: Futures, horizon: int):
+    """r_t..r_{t+H-1}, their continues and s_hat_{t+H} of DWM futures, sampled now or cached. The
+    DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
+    terminated its continues are 0, so the target never bootstraps through a terminal."""
+    continues = 1.0 - futures.terminals[:, :horizon].float()
+    return futures.rewards[:, :horizon], continues, futures.states[:, horizon]
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
@@ -842,14 +838,18 @@ class TargetWatch:
 
 
 # --- copied block: rollout-cache (keep identical in every script) ---
-def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple:
-    """Sample M futures per dataset pair once, before RL, for Diff-MVE to reuse (the rollout cache).
-
-    A DWM future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
-    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a
-    tuple of per-pair tensors; the cache holds each as (N, M, ...) on the device of `data`.
-    """
-    device, num_pairs, m = data.rewards.device, len(data.rewards), futures_per_pair
+@torch.random.fork_rng()  # the run's RNG is put back after: it draws the same, cache sampled or not
+def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args) -> tuple:
+    """M futures per dataset pair for Diff-MVE to reuse (the rollout cache). A DWM future depends on
+    (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2; only the bootstrap at s_hat_{t+H}
+    needs the networks): one file, named by a hash of the checkpoint's bytes, the pairs and `key`
+    (all else that decides them), serves every run of it, whatever its seed or algorithm. `rollout`
+    maps Transitions to a tuple of per-pair tensors, cached as (N, M, ...)."""
+    device, num_pairs, m = data.rewards.device, len(data.rewards), args.futures_per_pair
+    parts = [checkpoint.read_bytes(), json.dumps(key | {"M": m}, sort_keys=True).encode()]
+    digest = hashlib.sha256(b"".join(parts + [x.cpu().numpy().tobytes() for x in data])).hexdigest()
+    path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}.pt"
+    torch.manual_seed(int(digest[:15], 16))  # the cache's own seed, apart from the run's
     one = rollout(Transitions(*(column[:1] for column in data)))
     needed = 2 * num_pairs * m * sum(x.nbytes for x in one)  # the chunks, then their concatenation
     meminfo = Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
@@ -858,17 +858,18 @@ def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size:
     else:  # Linux's MemAvailable (free and reclaimable); not checked where there is none
         free = int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if meminfo else math.inf
     size = f"needs {needed / 2**30:.2f} GiB and {device} has {free / 2**30:.1f} GiB free"
-    print(f"the rollout cache of {m} futures per pair {size}")
     require(needed <= free, f"the rollout cache of --futures-per-pair {m} {size}; lower it, or 0")
-    chunks, start, pairs_per_call = [], time.time(), max(batch_size // m, 1)
-    for first in range(0, num_pairs, pairs_per_call):
-        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=device)
-        batch = Transitions(*(column[index].repeat_interleave(m, 0) for column in data))
-        chunks.append([x.reshape(len(index), m, *x.shape[1:]) for x in rollout(batch)])
-        speed = (first + len(index)) / (time.time() - start)
-        print(f"\rcaching futures: {first + len(index)}/{num_pairs} pairs, {speed:.0f}/s", end="")
-    print(f"\ncached {m} futures per pair in {time.time() - start:.1f} s")
-    return tuple(torch.cat(parts) for parts in zip(*chunks))
+    start, source, chunks = time.time(), "loaded" if path.exists() else "sampled", []
+    if source == "loaded":
+        futures = torch.load(path, map_location=device, weights_only=True)["futures"]
+    else:
+        for index in torch.arange(num_pairs, device=device).split(args.cache_batch_size // m or 1):
+            chunks.append(rollout(Transitions(*(x[index].repeat_interleave(m, 0) for x in data))))
+            print(f"\rcaching futures: {index[-1] + 1}/{num_pairs} pairs", end="")
+        futures = [torch.cat(parts).unflatten(0, (num_pairs, m)) for parts in zip(*chunks)]
+        save_atomically({"key": key | {"M": m}, "futures": futures}, path)
+    print(f"\r{source} {m} futures per pair in {time.time() - start:.1f} s ({size}): {path}")
+    return tuple(futures), {"path": str(path), "source": source, "seconds": time.time() - start}
 
 
 # --- end copied block ---
@@ -929,6 +930,10 @@ if __name__ == "__main__":
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
 
+    def rollout(batch: Transitions) -> Futures:  # the whole futures (T steps): DWM-IQL's too
+        return sample_futures(world_model, *batch[:2], torch.full_like(batch.rewards, rtg),
+                              args.guidance, args.sampling_steps, args.temperature)  # fmt: skip
+
     watch = TargetWatch(data.rewards, dataset.episode_ends, args.gamma, args.target_bound == "data")
     actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
     actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
@@ -940,14 +945,11 @@ if __name__ == "__main__":
     setting = setting if world_model else "dataset transitions"
     size = f"{len(data.rewards)} transitions"
     print(f"{algorithm} on {dataset.name} ({size}), {setting}, device {device}")
-    start_time, cache = time.time(), None
-    if world_model and args.futures_per_pair > 0:
-
-        def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
-            return imagined_rollout(world_model, batch, rtg, args)
-
-        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
-    cache_build_s = time.time() - start_time
+    start_time, cache, cache_report = time.time(), None, None
+    if world_model and args.futures_per_pair > 0:  # DWM-IQL's key too: one file for both
+        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
+               "temperature": args.temperature}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
 
     exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: td3bc
     run_name = f"{dataset.name}__{exp_name}__{args.seed}__{int(time.time())}"
@@ -973,9 +975,9 @@ if __name__ == "__main__":
             # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
             if cache:  # one of the M cached futures of each pair
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
-                rewards, continues, last_obs = (x[index, choice] for x in cache)
-            elif world_model:
-                rewards, continues, last_obs = imagined_rollout(world_model, batch, rtg, args)
+            if world_model:  # a cached future and a fresh one go to the target alike
+                futures = Futures(*(x[index, choice] for x in cache)) if cache else rollout(batch)
+                rewards, continues, last_obs = target_steps(futures, args.horizon)
             else:  # model-free TD3+BC: the dataset's own next state
                 rewards, continues = batch.rewards[:, None], batch.continues[:, None]
                 last_obs = batch.next_observations
@@ -1055,7 +1057,7 @@ if __name__ == "__main__":
                 "config": vars(args) | {"rtg": rtg},
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
                 "iterations_done": iteration, "evaluations": evaluations,
-                "iterations_per_second": iteration / train_time, "cache_build_s": cache_build_s,
+                "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
                 "wall_time_s": time.time() - start_time, **watch.report(),
             }  # fmt: skip
             save_atomically(results, run_dir / "results.json")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import hashlib
 import importlib.util
 import io
 import json
@@ -103,7 +104,7 @@ class Args:
     rtg: float | None = None
     """the RTG the Transformer is conditioned on, over the RTG scale (None: DT's target return)"""
     futures_per_pair: int = 0
-    """M > 0: sample M futures per pair once, before RL (rollout cache); 0: in every iteration"""
+    """M > 0: M futures per pair, sampled once into {output-dir}/rollout_cache; 0: each iteration"""
     cache_batch_size: int = 4096
     """futures per Transformer rollout while the cache is built (on a GPU: as many as fit)"""
     lam: float = 0.95
@@ -969,14 +970,18 @@ class TargetWatch:
 
 
 # --- copied block: rollout-cache (keep identical in every script) ---
-def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size: int) -> tuple:
-    """Sample M futures per dataset pair once, before RL, for Diff-MVE to reuse (the rollout cache).
-
-    A DWM future depends on (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2); only the
-    bootstrap at s_hat_{t+H} needs the current networks. `rollout` maps a batch of Transitions to a
-    tuple of per-pair tensors; the cache holds each as (N, M, ...) on the device of `data`.
-    """
-    device, num_pairs, m = data.rewards.device, len(data.rewards), futures_per_pair
+@torch.random.fork_rng()  # the run's RNG is put back after: it draws the same, cache sampled or not
+def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args) -> tuple:
+    """M futures per dataset pair for Diff-MVE to reuse (the rollout cache). A DWM future depends on
+    (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2; only the bootstrap at s_hat_{t+H}
+    needs the networks): one file, named by a hash of the checkpoint's bytes, the pairs and `key`
+    (all else that decides them), serves every run of it, whatever its seed or algorithm. `rollout`
+    maps Transitions to a tuple of per-pair tensors, cached as (N, M, ...)."""
+    device, num_pairs, m = data.rewards.device, len(data.rewards), args.futures_per_pair
+    parts = [checkpoint.read_bytes(), json.dumps(key | {"M": m}, sort_keys=True).encode()]
+    digest = hashlib.sha256(b"".join(parts + [x.cpu().numpy().tobytes() for x in data])).hexdigest()
+    path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}.pt"
+    torch.manual_seed(int(digest[:15], 16))  # the cache's own seed, apart from the run's
     one = rollout(Transitions(*(column[:1] for column in data)))
     needed = 2 * num_pairs * m * sum(x.nbytes for x in one)  # the chunks, then their concatenation
     meminfo = Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
@@ -985,17 +990,18 @@ def cache_futures(rollout, data: Transitions, futures_per_pair: int, batch_size:
     else:  # Linux's MemAvailable (free and reclaimable); not checked where there is none
         free = int(meminfo[meminfo.index("MemAvailable:") + 1]) * 1024 if meminfo else math.inf
     size = f"needs {needed / 2**30:.2f} GiB and {device} has {free / 2**30:.1f} GiB free"
-    print(f"the rollout cache of {m} futures per pair {size}")
     require(needed <= free, f"the rollout cache of --futures-per-pair {m} {size}; lower it, or 0")
-    chunks, start, pairs_per_call = [], time.time(), max(batch_size // m, 1)
-    for first in range(0, num_pairs, pairs_per_call):
-        index = torch.arange(first, min(first + pairs_per_call, num_pairs), device=device)
-        batch = Transitions(*(column[index].repeat_interleave(m, 0) for column in data))
-        chunks.append([x.reshape(len(index), m, *x.shape[1:]) for x in rollout(batch)])
-        speed = (first + len(index)) / (time.time() - start)
-        print(f"\rcaching futures: {first + len(index)}/{num_pairs} pairs, {speed:.0f}/s", end="")
-    print(f"\ncached {m} futures per pair in {time.time() - start:.1f} s")
-    return tuple(torch.cat(parts) for parts in zip(*chunks))
+    start, source, chunks = time.time(), "loaded" if path.exists() else "sampled", []
+    if source == "loaded":
+        futures = torch.load(path, map_location=device, weights_only=True)["futures"]
+    else:
+        for index in torch.arange(num_pairs, device=device).split(args.cache_batch_size // m or 1):
+            chunks.append(rollout(Transitions(*(x[index].repeat_interleave(m, 0) for x in data))))
+            print(f"\rcaching futures: {index[-1] + 1}/{num_pairs} pairs", end="")
+        futures = [torch.cat(parts).unflatten(0, (num_pairs, m)) for parts in zip(*chunks)]
+        save_atomically({"key": key | {"M": m}, "futures": futures}, path)
+    print(f"\r{source} {m} futures per pair in {time.time() - start:.1f} s ({size}): {path}")
+    return tuple(futures), {"path": str(path), "source": source, "seconds": time.time() - start}
 
 
 # --- end copied block ---
@@ -1081,6 +1087,9 @@ if __name__ == "__main__":
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
 
+    def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:  # as the learner sees them
+        return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
+
     critic = Critic(obs_dim, act_dim).to(device)
     critic_target = copy.deepcopy(critic)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
@@ -1096,14 +1105,11 @@ if __name__ == "__main__":
     algorithm = {"td3bc": "T-TD3BC", "iql": "T-IQL", "pql": "T-PQL"}[args.algo]
     print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), Transformer "
           f"{model_path}, H = {args.horizon}, g_eval = {rtg:.2f}, device {device}")  # fmt: skip
-    start_time, cache = time.time(), None
-    if args.futures_per_pair > 0:
-
-        def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:
-            return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
-
-        cache = cache_futures(rollout, data, args.futures_per_pair, args.cache_batch_size)
-    cache_build_s = time.time() - start_time
+    start_time, cache, cache_report = time.time(), None, None
+    if args.futures_per_pair > 0:  # the Transformer's targets, keyed by all that decides them
+        key = {"algo": args.algo, "rtg": rtg, "horizon": args.horizon, "kappa": args.kappa,
+               "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, model_path, key, args)
 
     run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = Path(args.output_dir) / run_name
@@ -1130,8 +1136,7 @@ if __name__ == "__main__":
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
                 rewards, continues, future_obs = (x[index, choice] for x in cache)
             else:
-                rollout = imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
-                rewards, continues, future_obs = rollout
+                rewards, continues, future_obs = rollout(batch)
             last_obs = future_obs[:, -1]
             # the DWM scripts' targets, bounded: TD3+BC's and PQL's H-step Diff-MVE, IQL's
             # lambda-return
@@ -1232,9 +1237,8 @@ if __name__ == "__main__":
                 "algorithm": algorithm, "dataset": dataset.name,
                 "config": vars(args) | {"rtg": rtg},
                 "model_checkpoint": str(model_path), "dwm_checkpoint": None,
-                "cache_build_s": cache_build_s,
                 "iterations_done": iteration, "evaluations": evaluations,
-                "iterations_per_second": iteration / train_time,
+                "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
                 "wall_time_s": time.time() - start_time, **watch.report(),
             }  # fmt: skip
             save_atomically(results, run_dir / "results.json")

@@ -145,7 +145,7 @@ def test_vectorized_evaluation_equals_episodes_one_by_one():
         assert np.isclose(returns[episode], total, rtol=1e-5), episode
 
 
-def test_cache_holds_m_futures_of_every_pair_in_order():
+def test_cache_holds_m_futures_of_every_pair_in_order(tmp_path):
     n, m = 10, 3
     data = dwm_td3bc.Transitions(
         torch.arange(n * 2.0).reshape(n, 2),
@@ -160,7 +160,10 @@ def test_cache_holds_m_futures_of_every_pair_in_order():
         calls.append(len(batch.rewards))
         return batch.rewards[:, None] + torch.rand(len(batch.rewards), 4) * 0.1, batch.observations
 
-    rewards, states = dwm_td3bc.cache_futures(rollout, data, futures_per_pair=m, batch_size=12)
+    checkpoint = tmp_path / "model.pt"
+    checkpoint.write_bytes(b"stands in for a checkpoint: its bytes go into the cache's hash")
+    args = dwm_td3bc.Args(futures_per_pair=m, cache_batch_size=12, output_dir=str(tmp_path))
+    (rewards, states), _ = dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)
     assert rewards.shape == (n, m, 4) and states.shape == (n, m, 2)
     assert calls == [
         1,
@@ -181,10 +184,12 @@ def test_dwm_td3bc_with_the_rollout_cache(dwm_checkpoint, hopper_file, tmp_path)
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     (results_path,) = tmp_path.glob("*/results.json")
-    assert json.loads(results_path.read_text())["config"]["futures_per_pair"] == 2
+    results = json.loads(results_path.read_text())
+    assert results["config"]["futures_per_pair"] == 2
+    assert results["rollout_cache"]["source"] == "sampled"
     assert (
         "caching futures: 1500/1500 pairs" in result.stdout
-        and "cached 2 futures per pair" in result.stdout
+        and "sampled 2 futures per pair" in result.stdout
     )
 
 
@@ -306,7 +311,7 @@ def test_alarm_on_a_diverging_run_with_the_bound_on_or_off(
         assert critic_loss > 2 * width**2
 
 
-def test_a_cached_future_is_a_fresh_one_in_distribution(dwm_checkpoint, hopper_file):
+def test_a_cached_future_is_a_fresh_one_in_distribution(dwm_checkpoint, hopper_file, tmp_path):
     """The cache's M futures of a pair and futures sampled on the fly for it are draws of one distribution."""
     dataset = dwm_td3bc.load_dataset("hopper-medium-v2", str(hopper_file), "unused", "Hopper-v4")
     model = dwm_td3bc.load_dwm_checkpoint(dwm_checkpoint, dataset, torch.device("cpu"))
@@ -315,20 +320,22 @@ def test_a_cached_future_is_a_fresh_one_in_distribution(dwm_checkpoint, hopper_f
         *(torch.as_tensor(x[pairs]) for x in (dataset.observations, dataset.actions, dataset.rewards)),
         torch.as_tensor(dataset.next_observations[pairs]), torch.ones(len(pairs)),
     )  # fmt: skip
-    args, m = dwm_td3bc.Args(horizon=5), 400
+    m = 400
+    args = dwm_td3bc.Args(futures_per_pair=m, cache_batch_size=1000, output_dir=str(tmp_path))
 
     def rollout(batch):
-        return dwm_td3bc.imagined_rollout(model, batch, 0.7, args)
+        g_eval = torch.full_like(batch.rewards, 0.7)
+        return dwm_td3bc.sample_futures(model, batch.observations, batch.actions, g_eval, 1.2)
 
-    torch.manual_seed(0)
-    cached_rewards, _, cached_states = dwm_td3bc.cache_futures(
-        rollout, data, futures_per_pair=m, batch_size=1000
-    )
+    cache, _ = dwm_td3bc.rollout_cache(rollout, data, dwm_checkpoint, {}, args)
+    per_pair = [dwm_td3bc.Futures(*(x[i] for x in cache)) for i in range(len(pairs))]
+    steps = [dwm_td3bc.target_steps(futures, 5) for futures in per_pair]  # as the loop reads them
+    cached_rewards, _, cached_states = (torch.stack(parts) for parts in zip(*steps))
     for i in range(len(pairs)):  # on the fly: m draws for pair i alone
         alone = dwm_td3bc.Transitions(
             *(column[i : i + 1].expand(m, *column.shape[1:]) for column in data)
         )
-        rewards, _, states = rollout(alone)
+        rewards, _, states = dwm_td3bc.target_steps(rollout(alone), 5)
         for cached, fresh in ((cached_rewards[i], rewards), (cached_states[i], states)):
             tolerance = 5 * ((cached.var(0) + fresh.var(0)) / m).sqrt() + 1e-5
             assert ((cached.mean(0) - fresh.mean(0)).abs() <= tolerance).all()
