@@ -90,7 +90,7 @@ def rl_kind(name: str, count: int, iterations: int, folder: Path, eval_every: in
     (results_path,) = folder.glob("*/results.json")
     results = json.loads(results_path.read_text())
     train_s = results["iterations_done"] / results["iterations_per_second"]
-    cache_s = results.get("cache_build_s", 0.0) + results.get("model_s", 0.0)
+    cache_s = (results.get("rollout_cache") or {}).get("seconds", 0.0) + results.get("model_s", 0.0)
     evaluation_s = max(results["wall_time_s"] - train_s - cache_s, 0.0)
     evaluations = -(-iterations // eval_every)
     return Kind(

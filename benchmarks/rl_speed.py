@@ -121,7 +121,7 @@ if __name__ == "__main__":
             "script": script, "on_the_fly_it_s": speed["on the fly"], "cache_it_s": speed["cache"],
             "none_it_s": speed["none"], "cache_over_none": speed["cache"] / speed["none"],
             "on_the_fly_over_none": speed["on the fly"] / speed["none"],
-            "cache_build_s": results["cache"]["cache_build_s"],
+            "cache_build_s": results["cache"]["rollout_cache"]["seconds"],  # sampled: a new folder
         })  # fmt: skip
     sampling, _ = sampling_seconds(args, compiled=False)
     compiled_sampling, compiled_difference = (

@@ -16,7 +16,8 @@ def write_probe(folder, **results):
 
 def test_an_rl_probe_becomes_a_task_cost(tmp_path):
     # 50 iterations at 10 it/s (5 s), a 30 s cache, one 25 s evaluation: wall 60 s
-    write_probe(tmp_path, iterations_done=50, iterations_per_second=10.0, cache_build_s=30.0,
+    cache = {"path": "rollout_cache/hopper-a1b2.pt", "source": "sampled", "seconds": 30.0}
+    write_probe(tmp_path, iterations_done=50, iterations_per_second=10.0, rollout_cache=cache,
                 wall_time_s=60.0)  # fmt: skip
     kind = grid_cost["rl_kind"]("DWM-TD3BC", 12, 36_000, tmp_path, 5_000)
     assert (kind.speed, kind.fixed_s, kind.evaluation_s, kind.evaluations) == (
