@@ -125,3 +125,22 @@ def test_the_cache_draws_nothing_from_the_run_s_random_numbers(tmp_path):
         assert torch.equal(after, torch.rand(3))  # the run's generator is where it was
     # the cache's own seed comes from its hash: the same futures whichever run samples them
     assert torch.equal(caches[0], caches[1]) and torch.equal(caches[1], caches[2])
+
+
+def test_other_checkpoint_bytes_pairs_key_or_m_make_another_file(tmp_path):
+    def rollout(batch):
+        return (torch.rand(len(batch.rewards)),)
+
+    checkpoint, other = tmp_path / "model.pt", tmp_path / "other" / "model.pt"
+    checkpoint.write_bytes(b"a checkpoint")
+    other.parent.mkdir()
+    other.write_bytes(b"a checkpoinT")  # one byte apart, and the same name
+    data, args = tiny_data(5), dwm_td3bc.Args(futures_per_pair=2, output_dir=str(tmp_path))
+    settings = [(data, checkpoint, {"rtg": 0.7}), (data, other, {"rtg": 0.7}),
+                (tiny_data(5), checkpoint, {"rtg": 0.7}),
+                (data, checkpoint, {"rtg": 0.6})]  # fmt: skip
+    reports = [dwm_td3bc.rollout_cache(rollout, *given, args)[1] for given in settings]
+    args.futures_per_pair = 3
+    reports.append(dwm_td3bc.rollout_cache(rollout, *settings[0], args)[1])
+    assert [report["source"] for report in reports] == ["sampled"] * 5
+    assert len({report["path"] for report in reports}) == 5
