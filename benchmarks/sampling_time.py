@@ -104,7 +104,7 @@ def autoregressive_rollout(
 ):
     """AD's H-step rollout: one sampler call per step, from the last imagined state and the policy's action.
 
-    Returns r_t..r_{t+H-1}, continues and s_hat_{t+H} as the DWM scripts' `imagined_rollout` does, so the same
+    Returns r_t..r_{t+H-1}, continues and s_hat_{t+H} as DWM-TD3BC's `target_steps` does, so the same
     Diff-MVE target reads either. A sampled terminal ends the future: continues stay 0 from it on, and the
     state stays the terminal state (absorbing, as the DWM's training windows are padded).
     """
