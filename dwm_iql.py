@@ -891,7 +891,7 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
         for index in torch.arange(num_pairs, device=device).split(args.cache_batch_size // m or 1):
             chunks.append(rollout(Transitions(*(x[index].repeat_interleave(m, 0) for x in data))))
             print(f"\rcaching futures: {index[-1] + 1}/{num_pairs} pairs", end="")
-        futures = [torch.cat(parts).unflatten(0, (num_pairs, m)) for parts in zip(*chunks)]
+        futures = [torch.cat(pieces).unflatten(0, (num_pairs, m)) for pieces in zip(*chunks)]
         save_atomically({"key": key | {"M": m}, "futures": futures}, path)
     print(f"\r{source} {m} futures per pair in {time.time() - start:.1f} s ({size}): {path}")
     return tuple(futures), {"path": str(path), "source": source, "seconds": time.time() - start}
