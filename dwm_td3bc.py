@@ -418,46 +418,6 @@ def normalized_score(task: str, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def make_eval_envs(eval_env: str, num_envs: int) -> gym.vector.VectorEnv:
-    """The evaluation envs: a MuJoCo task as gymnasium has it, or a point maze as D4RL evaluates it
-    (the goal fixed, no termination at it), its observation the data's [x, y, vx, vy]."""
-    require(eval_env != "", NO_ANTMAZE_ENV)
-    spec = TASKS[task_of("", eval_env)]
-    if "goal_cell" not in spec:
-        with warnings.catch_warnings():  # gymnasium calls v4 out of date at every make; for D4RL's
-            # v2 data it is the right env, the MuJoCo model of D4RL's gym v3 (TASKS)
-            warnings.filterwarnings("ignore", ".*-v4 is out of date", DeprecationWarning)
-            return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync")
-    with contextlib.redirect_stderr(io.StringIO()):  # its import prints a note on its Adroit envs
-        import gymnasium_robotics  # registers the mazes (imported only where a maze is evaluated)
-
-    gym.register_envs(gymnasium_robotics)
-    maze_map = [list(row) for row in gym.spec(eval_env).kwargs["maze_map"]]
-    maze_map[spec["goal_cell"][0]][spec["goal_cell"][1]] = "g"
-
-    def wrap(env: gym.Env) -> gym.Env:  # the data's [x, y, vx, vy], the goal where the data pays
-        env = gym.wrappers.FlattenObservation(gym.wrappers.FilterObservation(env, ["observation"]))
-        return FixedGoal(env, spec["goal_cell"], spec.get("goal", (0.0, 0.0, 0.45)))
-
-    return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync", wrappers=[wrap],
-                        maze_map=maze_map, continuing_task=True, reset_target=False)  # fmt: skip
-
-
-class FixedGoal(gym.Wrapper):
-    """D4RL's evaluation goal, fixed where the data's rewards are (gymnasium-robotics jitters it by
-    up to 0.25 at every reset): a reward of 1 where a step ends within the radius of that point."""
-
-    def __init__(self, env: gym.Env, cell: tuple, goal: tuple):  # goal: (shift x, shift y, radius)
-        super().__init__(env)
-        self.goal = env.unwrapped.maze.cell_rowcol_to_xy(np.array(cell)) + goal[:2]
-        self.radius = goal[2]
-
-    def step(self, action):
-        observation, _, terminated, truncated, info = self.env.step(action)
-        reward = float(np.linalg.norm(observation[:2] - self.goal) <= self.radius)
-        return observation, reward, terminated, truncated, info
-
-
 def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
     return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
 
@@ -898,6 +858,46 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
 
 
 # --- copied block: evaluation (keep identical in every script) ---
+def make_eval_envs(eval_env: str, num_envs: int) -> gym.vector.VectorEnv:
+    """The evaluation envs: a MuJoCo task as gymnasium has it, or a point maze as D4RL evaluates it
+    (the goal fixed, no termination at it), its observation the data's [x, y, vx, vy]."""
+    require(eval_env != "", NO_ANTMAZE_ENV)
+    spec = TASKS[task_of("", eval_env)]
+    if "goal_cell" not in spec:
+        with warnings.catch_warnings():  # gymnasium calls v4 out of date at every make; for D4RL's
+            # v2 data it is the right env, the MuJoCo model of D4RL's gym v3 (TASKS)
+            warnings.filterwarnings("ignore", ".*-v4 is out of date", DeprecationWarning)
+            return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync")
+    with contextlib.redirect_stderr(io.StringIO()):  # its import prints a note on its Adroit envs
+        import gymnasium_robotics  # registers the mazes (imported only where a maze is evaluated)
+
+    gym.register_envs(gymnasium_robotics)
+    maze_map = [list(row) for row in gym.spec(eval_env).kwargs["maze_map"]]
+    maze_map[spec["goal_cell"][0]][spec["goal_cell"][1]] = "g"
+
+    def wrap(env: gym.Env) -> gym.Env:  # the data's [x, y, vx, vy], the goal where the data pays
+        env = gym.wrappers.FlattenObservation(gym.wrappers.FilterObservation(env, ["observation"]))
+        return FixedGoal(env, spec["goal_cell"], spec.get("goal", (0.0, 0.0, 0.45)))
+
+    return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync", wrappers=[wrap],
+                        maze_map=maze_map, continuing_task=True, reset_target=False)  # fmt: skip
+
+
+class FixedGoal(gym.Wrapper):
+    """D4RL's evaluation goal, fixed where the data's rewards are (gymnasium-robotics jitters it by
+    up to 0.25 at every reset): a reward of 1 where a step ends within the radius of that point."""
+
+    def __init__(self, env: gym.Env, cell: tuple, goal: tuple):  # goal: (shift x, shift y, radius)
+        super().__init__(env)
+        self.goal = env.unwrapped.maze.cell_rowcol_to_xy(np.array(cell)) + goal[:2]
+        self.radius = goal[2]
+
+    def step(self, action):
+        observation, _, terminated, truncated, info = self.env.step(action)
+        reward = float(np.linalg.norm(observation[:2] - self.goal) <= self.radius)
+        return observation, reward, terminated, truncated, info
+
+
 def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
     """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env.
 

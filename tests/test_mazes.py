@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, run_script
 
+import dwm_td3bc
 import train_dwm as dwm
 
 BUILD = ("--env", "PointMaze_UMaze-v3", "--maze-size", "3000", "--reference-episodes", "2")
@@ -52,7 +53,7 @@ def test_the_loader_knows_the_maze(maze_file):
     assert (dataset.task, dataset.eval_env) == ("maze2d-umaze", "PointMaze_UMaze-v3")
     assert dataset.observations.shape[1:] == (4,) and dataset.actions.shape[1:] == (2,)
     assert len(dataset.episode_ends) == int(h5py.File(maze_file)["timeouts"][()].sum())
-    envs = dwm.make_eval_envs(dataset.eval_env, 2)
+    envs = dwm_td3bc.make_eval_envs(dataset.eval_env, 2)  # the evaluating scripts' copied block
     obs, _ = envs.reset(seed=0)
     assert obs.shape == (2, 4)  # the data's [x, y, vx, vy], not gymnasium-robotics' dict
     goal = envs.envs[0].unwrapped.goal  # D4RL's fixed goal, up to gymnasium-robotics' jitter
@@ -192,7 +193,7 @@ def test_a_policy_parked_where_the_data_pays_is_rewarded_at_every_step(maze_file
     write_d4rl_way(maze_file, tmp_path / "maze2d-umaze-sparse-v1.hdf5")
     for name, path in (("maze2d-umaze-local", maze_file),
                        ("maze2d-umaze-v1", tmp_path / "maze2d-umaze-sparse-v1.hdf5")):  # fmt: skip
-        dataset = dwm.load_dataset(name, str(path), "unused", None)
+        dataset = dwm_td3bc.load_dataset(name, str(path), "unused", None)  # sets the goal
         if name == "maze2d-umaze-local":
             parked = centre + [0.4, 0.0]  # the build's rule: paid within 0.45 of the centre
             assert np.linalg.norm(parked - centre) <= report["goal_radius"]
@@ -200,7 +201,7 @@ def test_a_policy_parked_where_the_data_pays_is_rewarded_at_every_step(maze_file
             parked = centre + [0.2, -0.2] + [0.4, 0.0]
             d4rl_xy = to_d4rl_frame(np.r_[parked, 0.0, 0.0][None])[0, :2]
             assert np.linalg.norm(d4rl_xy - np.array(dwm.TASKS["maze2d-umaze"]["goal_cell"])) <= 0.5
-        envs = dwm.make_eval_envs(dataset.eval_env, 10)
+        envs = dwm_td3bc.make_eval_envs(dataset.eval_env, 10)
         obs, _ = envs.reset(seed=0)
         for env in envs.envs:
             env.unwrapped.point_env.set_state(parked, np.zeros(2))
@@ -269,7 +270,7 @@ def test_making_the_evaluation_envs_prints_nothing():
     """gymnasium's v4 deprecation (v4 is D4RL's v2 data's env) and gymnasium-robotics' note on its Adroit
     envs are silenced where the envs are made; any other warning still shows."""
     code = (
-        "import warnings; warnings.simplefilter('always'); import train_dwm as d; "
+        "import warnings; warnings.simplefilter('always'); import dwm_td3bc as d; "
         "d.make_eval_envs('Hopper-v4', 1).close(); d.make_eval_envs('PointMaze_UMaze-v3', 1).close()"
     )
     result = subprocess.run(
