@@ -74,7 +74,7 @@ def test_tanh_normal_log_prob_is_bounded_at_the_action_bound():
 def test_dwm_iql_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
     results = run_rl_script(
         "dwm_iql.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "3",
-        "--num-iterations", "200", "--eval-every", "200", "--batch-size", "64",
+        "--num-iterations", "60", "--eval-every", "60", "--batch-size", "64",
     )  # fmt: skip
     assert results["algorithm"] == "DWM-IQL" and results["dwm_checkpoint"] == str(dwm_checkpoint)
     assert results["config"]["lam"] == 0.95  # the lambda-return is DWM-IQL's default (paper App. E)

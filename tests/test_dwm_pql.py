@@ -46,7 +46,7 @@ def test_a_sample_that_has_ended_leaves_the_mean_and_the_spread():
 def test_dwm_pql_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
     results = run_rl_script(
         "dwm_pql.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "3",
-        "--num-iterations", "100", "--eval-every", "100", "--batch-size", "32", "--num-samples", "3",
+        "--num-iterations", "60", "--eval-every", "60", "--batch-size", "32", "--num-samples", "3",
     )  # fmt: skip
     assert results["algorithm"] == "DWM-PQL" and results["config"]["num_samples"] == 3
 

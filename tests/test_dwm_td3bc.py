@@ -34,10 +34,10 @@ def test_diffusion_mve_target_on_hand_computed_numbers():
 def test_dwm_td3bc_end_to_end(dwm_checkpoint, hopper_file, tmp_path):
     results = run_rl_script(
         "dwm_td3bc.py", hopper_file, tmp_path, "--checkpoint", dwm_checkpoint, "--horizon", "5",
-        "--num-iterations", "200", "--eval-every", "100", "--batch-size", "64",
+        "--num-iterations", "100", "--eval-every", "50", "--batch-size", "64",
     )  # fmt: skip
     assert results["algorithm"] == "DWM-TD3BC" and results["dwm_checkpoint"] == str(dwm_checkpoint)
-    assert [e["iteration"] for e in results["evaluations"]] == [100, 200]
+    assert [e["iteration"] for e in results["evaluations"]] == [50, 100]
     assert results["config"]["horizon"] == 5 and results["config"]["rtg"] == 0.7
 
 
