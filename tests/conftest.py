@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
+from filelock import FileLock
 
 ROOT = Path(__file__).resolve().parents[1]
 # pytest-xdist runs a test per core (pyproject's -n auto): a torch of one thread in each, and in the
@@ -74,10 +76,35 @@ def write_d4rl_file(
 
 
 @pytest.fixture(scope="session")
-def hopper_file(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("data") / "hopper-tiny-v2.hdf5"
-    write_d4rl_file(path, "Hopper-v4", num_steps=1500, max_episode_steps=60, seed=0)
-    return path
+def made_once(tmp_path_factory, worker_id):
+    """`made_once(name, make)`: the folder `name` that `make(folder)` fills, made once per test run in
+    a folder every xdist worker shares (pytest-xdist's recipe: a lock, then the first worker makes it
+    and the others read it). The tests only read what is in it; those that write beside a model
+    share an xdist_group."""
+    root = tmp_path_factory.getbasetemp()
+    root = root.parent if worker_id != "master" else root
+
+    def once(name: str, make) -> Path:
+        folder = root / name
+        with FileLock(f"{folder}.lock"):
+            if not (folder / ".made").exists():
+                shutil.rmtree(folder, ignore_errors=True)
+                folder.mkdir()
+                make(folder)
+                (folder / ".made").touch()
+        return folder
+
+    return once
+
+
+@pytest.fixture(scope="session")
+def hopper_file(made_once) -> Path:
+    def write(folder: Path) -> None:
+        write_d4rl_file(
+            folder / "hopper-tiny-v2.hdf5", "Hopper-v4", 1500, max_episode_steps=60, seed=0
+        )
+
+    return made_once("data", write) / "hopper-tiny-v2.hdf5"
 
 
 def run_script(script: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -93,15 +120,17 @@ def run_script(script: str, *args: str, timeout: float = 300) -> subprocess.Comp
 
 
 @pytest.fixture(scope="session")
-def dwm_checkpoint(hopper_file, tmp_path_factory) -> Path:
+def dwm_checkpoint(hopper_file, made_once) -> Path:
     """A tiny DWM trained for a few iterations by the real CLI (small preset)."""
-    output_dir = tmp_path_factory.mktemp("dwm_runs")
-    result = run_script(
-        "train_dwm.py", "--dataset-path", hopper_file, "--eval-env", "Hopper-v4", "--output-dir", output_dir,
-        "--preset", "small", "--num-iterations", "30", "--log-every", "10", "--holdout-fraction", "0.2",
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    return output_dir / "dwm" / "hopper-tiny-v2.pt"
+
+    def train(output_dir: Path) -> None:
+        result = run_script(
+            "train_dwm.py", "--dataset-path", hopper_file, "--eval-env", "Hopper-v4", "--output-dir", output_dir,
+            "--preset", "small", "--num-iterations", "30", "--log-every", "10", "--holdout-fraction", "0.2",
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+
+    return made_once("dwm_runs", train) / "dwm" / "hopper-tiny-v2.pt"
 
 
 def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) -> dict:
@@ -147,25 +176,29 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
 
 
 @pytest.fixture(scope="session")
-def transformer_checkpoint(hopper_file, tmp_path_factory) -> Path:
+def transformer_checkpoint(hopper_file, made_once) -> Path:
     """A tiny Transformer world model trained for a few iterations by the real CLI, on the DWM's held-out split."""
-    output_dir = tmp_path_factory.mktemp("transformer_runs")
-    result = run_script(
-        "transformer_mve.py", "--dataset-path", hopper_file, "--output-dir", output_dir, "--preset", "small",
-        "--model-iterations", "20", "--model-batch-size", "16", "--warmup-steps", "5", "--log-every", "10",
-        "--holdout-fraction", "0.2", "--model-only",
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr
-    return output_dir / "transformer" / "hopper-tiny-v2.pt"
+
+    def train(output_dir: Path) -> None:
+        result = run_script(
+            "transformer_mve.py", "--dataset-path", hopper_file, "--output-dir", output_dir, "--preset", "small",
+            "--model-iterations", "20", "--model-batch-size", "16", "--warmup-steps", "5", "--log-every", "10",
+            "--holdout-fraction", "0.2", "--model-only",
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr
+
+    return made_once("transformer_runs", train) / "transformer" / "hopper-tiny-v2.pt"
 
 
 @pytest.fixture(scope="session")
-def onestep_checkpoint(hopper_file, tmp_path_factory) -> Path:
+def onestep_checkpoint(hopper_file, made_once) -> Path:
     """A tiny one-step model trained by the real CLI on the DWM's held-out split, with a short OneStep-TD3BC run."""
-    output_dir = tmp_path_factory.mktemp("onestep")
-    results = run_rl_script(
-        "onestep_mve.py", hopper_file, output_dir, "--algo", "td3bc", "--model-iterations", "200",
-        "--holdout-fraction", "0.2", "--num-iterations", "100", "--eval-every", "100", "--batch-size", "64",
-    )  # fmt: skip
-    assert results["algorithm"] == "OneStep-TD3BC"
-    return output_dir / "onestep" / "hopper-tiny-v2.pt"
+
+    def train(output_dir: Path) -> None:
+        results = run_rl_script(
+            "onestep_mve.py", hopper_file, output_dir, "--algo", "td3bc", "--model-iterations", "200",
+            "--holdout-fraction", "0.2", "--num-iterations", "100", "--eval-every", "100", "--batch-size", "64",
+        )  # fmt: skip
+        assert results["algorithm"] == "OneStep-TD3BC"
+
+    return made_once("onestep", train) / "onestep" / "hopper-tiny-v2.pt"

@@ -9,6 +9,8 @@ from conftest import run_script
 from test_bad_input import SAMPLER, run_in_process
 
 SCRIPT = "benchmarks/prediction_error.py"
+# these tests write their studies beside the session's shared models (conftest's made_once)
+pytestmark = pytest.mark.xdist_group("beside-models")
 
 
 def test_the_models_share_the_dwm_windows_and_report_draws_them(

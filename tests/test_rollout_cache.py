@@ -68,21 +68,24 @@ def test_later_runs_of_any_seed_algorithm_or_horizon_load_the_one_cache(
     assert again["mean_raw_target"] == first["mean_raw_target"]
 
 
-def test_another_dwm_g_eval_m_or_dwm_pql_samples_a_cache_of_its_own(
-    output_dir, dwm_checkpoint, hopper_file
+@pytest.mark.parametrize("case", ["another DWM", "another g_eval", "DWM-PQL"])
+def test_another_dwm_g_eval_or_dwm_pql_samples_a_cache_of_its_own(
+    case, output_dir, dwm_checkpoint, hopper_file
 ):
-    checkpoint = torch.load(dwm_checkpoint, weights_only=True)
-    weight = next(name for name in checkpoint["model"] if name.startswith("unet."))
-    checkpoint["model"][weight] += 1e-3  # another DWM: its weights differ, not its file's name
-    other = output_dir.parent / "other" / dwm_checkpoint.name
-    other.parent.mkdir()
-    torch.save(checkpoint, other)
-    runs = [run("dwm_td3bc.py", hopper_file, output_dir, other, "other_dwm")]
-    for name, flags in (("rtg", ["--rtg", "0.6"]), ("M3", ["--futures-per-pair", "3"])):
-        runs.append(run("dwm_td3bc.py", hopper_file, output_dir, dwm_checkpoint, name, *flags))
-    runs.append(run("dwm_pql.py", hopper_file, output_dir, dwm_checkpoint, "pql"))  # same settings
-    assert [results["rollout_cache"]["source"] for results in runs] == ["sampled"] * 4
-    assert len(cache_files(output_dir)) == 5  # the first run's and these four
+    """(Another M: the block's own hash, tested on its own below.)"""
+    checkpoint, script, flags = dwm_checkpoint, "dwm_td3bc.py", []
+    if case == "another DWM":
+        state = torch.load(dwm_checkpoint, weights_only=True)
+        weight = next(name for name in state["model"] if name.startswith("unet."))
+        state["model"][weight] += 1e-3  # another DWM: its weights differ, not its file's name
+        checkpoint = output_dir.parent / "other" / dwm_checkpoint.name
+        checkpoint.parent.mkdir()
+        torch.save(state, checkpoint)
+    flags = ["--rtg", "0.6"] if case == "another g_eval" else flags
+    script = "dwm_pql.py" if case == "DWM-PQL" else script  # the same settings, other content
+    results = run(script, hopper_file, output_dir, checkpoint, "case", *flags)
+    assert results["rollout_cache"]["source"] == "sampled"
+    assert len(cache_files(output_dir)) == 2  # the first run's and this one's
 
 
 def tiny_data(pairs: int) -> dwm_td3bc.Transitions:

@@ -420,6 +420,7 @@ def test_cli_writes_a_checkpoint_that_loads_and_samples(dwm_checkpoint, hopper_f
     assert (futures.states[:, 1:] <= torch.as_tensor(highest) + 1e-4).all()
 
 
+@pytest.mark.xdist_group("beside-models")  # it writes beside the shared DWM (conftest's made_once)
 def test_prediction_error_writes_per_step_mse(dwm_checkpoint, hopper_file):
     result = run_script(
         "train_dwm.py", "--dataset-path", hopper_file, "--output-dir", dwm_checkpoint.parents[1],
