@@ -67,7 +67,7 @@ class Args:
     env: str | None = None
     """D4RL name, Minari id (mujoco/hopper/medium-v0); None: the file's task or hopper-medium-v2"""
     dataset_path: str | None = None
-    """a D4RL-format HDF5 file instead of the download (named after the file: a task's name)"""
+    """a D4RL-format HDF5 file, not the download; its name (maze2d-umaze-local) gives its task"""
     data_dir: str = "~/.d4rl/datasets"
     """where D4RL files are found or downloaded to (D4RL's own cache)"""
     eval_env: str | None = None
