@@ -149,13 +149,14 @@ def print_table(records: list[dict]) -> None:
         dwm_rows = rows["DWM-TD3BC"] + rows["DWM-IQL"]
         sampled = sum(r["rollout_cache"]["seconds"] for r in dwm_rows
                       if r["rollout_cache"]["source"] == "sampled")  # fmt: skip
+        cache = (f"the shared cache sampled in {sampled:.0f} s" if sampled else
+                 "its cache sampled by a run not recorded: not in the ratio")  # fmt: skip
         for unit in ("wall_time_s", "cpu_time_s"):  # CPU time: the runs' own, whatever ran beside
             if all(unit in r for v in rows.values() for r in v):
                 total = {x: sum(r[unit] for r in v) for x, v in rows.items()}
                 ratio = (total["DWM-TD3BC"] + total["DWM-IQL"]) / (total["TD3+BC"] + total["IQL"])
                 print(f"\n{maze}: DWM-TD3BC + DWM-IQL, {len(rows['IQL'])} seeds each, cost "
-                      f"{ratio:.2f}x TD3+BC + IQL in {unit} (the shared cache sampled in "
-                      f"{sampled:.0f} s)")  # fmt: skip
+                      f"{ratio:.2f}x TD3+BC + IQL in {unit} ({cache})")  # fmt: skip
     for dwm, twin in (
         ("DWM-TD3BC", "TD3+BC"),
         ("DWM-IQL", "IQL"),

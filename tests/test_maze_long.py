@@ -56,6 +56,9 @@ def test_the_whole_run_cost_of_the_dwm_runs_against_their_twins(capsys):
     for unit in ("wall_time_s", "cpu_time_s"):  # (2 * 300 + 2 * 200) / (2 * 150 + 2 * 100) = 2.00
         assert (f"maze2d-umaze-local: DWM-TD3BC + DWM-IQL, 2 seeds each, cost 2.00x TD3+BC + IQL "
                 f"in {unit} (the shared cache sampled in 90 s)") in printed  # fmt: skip
+    records[0]["rollout_cache"]["source"] = "loaded"  # sampled by a run that was not recorded
+    maze_long.print_table(records)
+    assert "(its cache sampled by a run not recorded: not in the ratio)" in capsys.readouterr().out
     maze_long.print_table(records[:-1])  # one run short: no cost line
     assert "cost" not in capsys.readouterr().out
 
