@@ -66,7 +66,7 @@ class Args:
     """RL iterations of every run but DD's"""
     dd_iterations: int = 2_000
     """DD's training iterations: it trains its own T = 32 U-Net (2.5 it/s here) and plans at every
-    evaluation step (75-86 ms an action), so 2,000 and one evaluation fit a sitting of 2 cores"""
+    evaluation step (about 75 ms an action), so 2,000 and one evaluation fit a sitting of 2 cores"""
     eval_every: int = 5_000
     """evaluations every this many iterations"""
     futures_per_pair: int = 4
