@@ -439,20 +439,18 @@ TASKS = {
                       "expert": 415.94, "rtg_scale": 100.0, "goal_cell": (6, 6), "cells": (8, 8)},
     "maze2d-large": {"eval_env": "PointMaze_Large-v3", "dims": (4, 2), "random": 5.71,
                      "expert": 559.39, "rtg_scale": 100.0, "goal_cell": (7, 9), "cells": (9, 12)},
-}  # fmt: skip
-TASKS |= {f"antmaze-{env.lower()}": {"eval_env": f"AntMaze_{env}-v5", "dims": (29, 8),
-          "random": 0.0, "expert": 1.0, "rtg_scale": 100.0, "goal_cell": goal, "reset_cell": reset}
-          for env, goal, reset in (("UMaze", (1, 1), (3, 1)), ("Medium", (6, 6), (1, 1)),
-                                   ("Large", (7, 9), (1, 1)))}  # fmt: skip
+} | {f"antmaze-{env.lower()}": {"eval_env": f"AntMaze_{env}-v5", "dims": (29, 8),
+     "random": 0.0, "expert": 1.0, "rtg_scale": 100.0, "goal_cell": goal, "reset_cell": reset}
+     for env, goal, reset in (("UMaze", (1, 1), (3, 1)), ("Medium", (6, 6), (1, 1)),
+                              ("Large", (7, 9), (1, 1)))}  # fmt: skip
 # D4RL's files: gym_mujoco_v2/hopper_medium-v2.hdf5 for hopper-medium-v2, ...; maze2d/
 # maze2d-umaze-sparse-v1.hdf5 for maze2d-umaze-v1, ...; antmaze-umaze-v2's own name
-D4RL_FILES = {
-    f"{task}-{split}-v2": f"gym_mujoco_v2/{task}_{split.replace('-', '_')}-v2.hdf5"
-    for task in ("hopper", "walker2d", "halfcheetah")
-    for split in D4RL_SPLITS
-} | {f"{task}-v1": f"maze2d/{task}-sparse-v1.hdf5" for task in TASKS if "cells" in TASKS[task]}
+D4RL_FILES = {f"{t}-{split}-v2": f"gym_mujoco_v2/{t}_{split.replace('-', '_')}-v2.hdf5"
+              for t in ("hopper", "walker2d", "halfcheetah") for split in D4RL_SPLITS}  # fmt: skip
+D4RL_FILES |= {f"{t}-v1": f"maze2d/{t}-sparse-v1.hdf5" for t in TASKS if "cells" in TASKS[t]}
 D4RL_FILES["antmaze-umaze-v2"] = "ant_maze_v2/Ant_maze_u-maze_noisy_multistart_False_multigoal_" \
     "False_sparse_fixed.hdf5"  # fmt: skip
+D4RL_NAMES = {Path(file).name: name for name, file in D4RL_FILES.items()}  # D4RL's file: its name
 
 
 def task_of(env: str, eval_env: str | None) -> str:
@@ -464,7 +462,7 @@ def task_of(env: str, eval_env: str | None) -> str:
 
 
 class Dataset(NamedTuple):
-    name: str  # D4RL name, the file's stem for --dataset-path, or the Minari id with - for /
+    name: str  # D4RL's name (of its file too), another file's stem, the Minari id with - for /
     task: str  # a key of TASKS
     eval_env: str
     observations: np.ndarray  # (N, obs_dim) float32
@@ -474,6 +472,7 @@ class Dataset(NamedTuple):
     terminals: np.ndarray  # (N,) bool: the transition ends the episode in a true terminal state
     episode_ends: np.ndarray  # (episodes,) one past each episode's last transition
     flags: str  # the command-line flags that load this data again (for the hints of errors)
+    evaluation: dict  # its task's TASKS entry as this data has it: eval env, references, goal
 
 
 def download_d4rl(name: str, path: Path) -> None:
@@ -492,9 +491,8 @@ def download_d4rl(name: str, path: Path) -> None:
 
 def load_minari(dataset_id: str, eval_env: str | None) -> Dataset:
     """A Minari dataset (downloaded when missing, with Minari's progress) as D4RL's transitions,
-    evaluated on the env it recovers, a maze's as make_eval_envs makes it (Minari's umaze evaluation
-    map is mirrored, Minari issue #304). Its metadata's ref_min_score, ref_max_score (nan where it
-    has none, and so are its scores) replace its task's D4RL references in TASKS for this run."""
+    evaluated on the env it recovers, a maze's as make_eval_envs makes it (Minari's umaze map is
+    mirrored, Minari issue #304), scored by its metadata's ref_min_score, ref_max_score (or nan)."""
     found = importlib.util.find_spec("minari") is not None
     require(found, f"{dataset_id} is a Minari id; it needs minari: pip install 'minari[hdf5,hf]'")
     import minari  # only here: a D4RL run does not need it
@@ -530,18 +528,18 @@ def load_minari(dataset_id: str, eval_env: str | None) -> Dataset:
         low = high = math.nan
         print(f"note: {dataset_id} has no ref_min_score, ref_max_score in its metadata: its "
               "normalized scores are nan; read its returns")  # fmt: skip
-    TASKS[task] = TASKS[task] | {"random": float(low), "expert": float(high)}
+    evaluation = TASKS[task] | {"eval_env": eval_env, "random": float(low), "expert": float(high)}
     terminals = np.concatenate([e.terminations for e in episodes]).astype(bool)
     ends = np.cumsum([len(e) for e in episodes])
-    name = dataset_id.replace("/", "-")  # mujoco-hopper-medium-v0: a file or folder name
-    return Dataset(name, task, eval_env, *columns, terminals, ends, f"--env {dataset_id}")
+    name, flags = dataset_id.replace("/", "-"), f"--env {dataset_id}"  # name: a file's, a folder's
+    return Dataset(name, task, eval_env, *columns, terminals, ends, flags, evaluation)
 
 
 def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_env: str | None):
     """Read a D4RL-format HDF5 file (downloaded when missing) or a Minari dataset (an id with a `/`,
     load_minari); every problem is a one-line error. Without --env, a file named after its task
-    (maze2d-umaze-local.hdf5) is that task's, any other data hopper-medium-v2."""
-    stem = Path(dataset_path).stem if dataset_path else ""
+    (maze2d-umaze-local.hdf5, D4RL's walker2d_medium-v2.hdf5) is its task's, others hopper's."""
+    stem = D4RL_NAMES.get(Path(dataset_path).name, Path(dataset_path).stem) if dataset_path else ""
     env = env or (stem if task_of(stem, None) else "hopper-medium-v2")
     if dataset_path is None and "/" in env:  # mujoco/hopper/medium-v0, ...
         return load_minari(env, eval_env)
@@ -552,7 +550,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     if dataset_path is None and not path.exists():
         download_d4rl(env, path)
     require(path.exists(), f"no dataset file at {path}; check --dataset-path")
-    name, task = (env if dataset_path is None else path.stem), task_of(env, eval_env)
+    name, task = (env if dataset_path is None else stem), task_of(env, eval_env)
     known = ", ".join(spec["eval_env"] for spec in TASKS.values() if spec["eval_env"])
     require(task or eval_env is None, f"--eval-env {eval_env} is not one of {known}")
     require(task, f"cannot tell the task of {env!r}; name it by --eval-env, e.g. Hopper-v4")
@@ -589,23 +587,26 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
         arrays["timeouts"] = np.roll(arrays["timeouts"], -1)
         arrays = {key: array[keep] for key, array in arrays.items()}
         require(keep.any(), f"{path} holds no transition with a next observation")
-        n = int(keep.sum())
     same = arrays["observations"].shape == arrays["next_observations"].shape
     require(same, f"{path}: next_observations and observations have different shapes")
-    dims = arrays["observations"].shape[1:] + arrays["actions"].shape[1:]
-    d4rl = path.name in [Path(f).name for f in D4RL_FILES.values()]  # its ant: NO_ANTMAZE_ENV
-    eval_env = "" if d4rl and "reset_cell" in TASKS[task] else eval_env or TASKS[task]["eval_env"]
-    sizes = f"{eval_env or task} has (obs, act) sizes {TASKS[task]['dims']} but {path} has {dims}"
-    require(dims == TASKS[task]["dims"], f"{sizes}; name the file's task with --env or --eval-env")
-    d4rl_maze = "cells" in TASKS[task] and d4rl
-    if "cells" in TASKS[task]:  # where the data pays, make_eval_envs fixes the goal (FixedGoal)
-        TASKS[task] = TASKS[task] | {"goal": (0.2, -0.2, 0.5) if d4rl_maze else (0.0, 0.0, 0.45)}
-    if d4rl_maze:
+    dims, spec = arrays["observations"].shape[1:] + arrays["actions"].shape[1:], TASKS[task]
+    sizes = f"{eval_env or task} has (obs, act) sizes {spec['dims']} but {path} has {dims}"
+    require(dims == spec["dims"], f"{sizes}; name the file's task with --env or --eval-env")
+    # What a file holds decides D4RL's frame (its name must agree): D4RL's maze2d positions are all
+    # positive (the point mazes centre the maze at 0); its antmaze files lack next_observations.
+    maze = "cells" in spec  # a point maze; its rewards: 1 at the goal, else 0 (D4RL's sparse files)
+    d4rl = (arrays["observations"][:, :2] > 0).all() if maze else derive_next
+    require(d4rl or not maze or name not in D4RL_FILES, f"{path} does not hold D4RL's {name}")
+    dense = maze and not np.isin(arrays["rewards"], (0, 1)).all()  # D4RL's dense: exp(-distance)
+    require(not dense, f"{path} pays rewards other than 0 and 1: take D4RL's sparse maze2d file")
+    eval_env = "" if d4rl and "reset_cell" in spec else eval_env or spec["eval_env"]
+    evaluation = spec | {"eval_env": eval_env}  # a maze's goal: FixedGoal's shift x, y and radius
+    if d4rl and maze:
         # D4RL's maze2d frame to gymnasium-robotics': D4RL's position is the particle's offset from
         # (1.2, 1.2), cell (row, col) centred at (row + 1, col + 1) (D4RL's maze_model.py); the
         # point mazes centre the maze at 0, x along the columns, y up the rows. D4RL's relabelling
         # pays within 0.5 of the goal cell's index: (0.2, -0.2) from its centre in this frame.
-        rows, cols = TASKS[task]["cells"]
+        rows, cols, evaluation["goal"] = *spec["cells"], (0.2, -0.2, 0.5)
         for key in ("observations", "next_observations"):
             x, y, vx, vy = arrays[key].T
             arrays[key] = np.stack([y + 0.2 - (cols - 1) / 2, (rows - 1) / 2 - 0.2 - x, vy, -vx], 1)
@@ -616,15 +617,14 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     # such as the join of medium-expert's two parts; the original IQL code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
-    ends = np.union1d(np.union1d(flagged + 1, seams + 1), [n])
+    ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])
     columns = [arrays[key].astype(np.float32) for key in D4RL_KEYS[:4]]
     again = f"--dataset-path {path} --eval-env {eval_env}" if dataset_path else f"--env {env}"
-    return Dataset(name, task, eval_env, *columns, arrays["terminals"].astype(bool), ends, again)
+    return Dataset(name, task, eval_env, *columns, arrays["terminals"] > 0, ends, again, evaluation)
 
 
-def normalized_score(task: str, episode_return: float) -> float:
-    """D4RL's normalized score, 0 random to 100 expert (the paper's tables divide it by 100)."""
-    spec = TASKS[task]
+def normalized_score(spec: dict, episode_return: float) -> float:
+    """D4RL's normalized score of the references in spec (Dataset.evaluation), 0 random to 100."""
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
@@ -778,11 +778,11 @@ NO_ANTMAZE_ENV = "D4RL's antmaze file has no evaluation env here: its ant needs 
 0.x (AntMaze_UMaze-v5 is another ant: Minari's D4RL/antmaze/umaze-v1); train_dwm.py trains on it"
 
 
-def make_eval_envs(eval_env: str, num_envs: int) -> gym.vector.VectorEnv:
-    """The evaluation envs: a MuJoCo task as gymnasium has it, or a maze as D4RL evaluates it (the
-    goal fixed; the point goes on at it, the ant starts at its reset cell and stops there), its
-    observation the data's: the point's [x, y, vx, vy], the ant's x, y and 27 more (D4RL's 29)."""
-    spec = TASKS[task_of("", eval_env)]
+def make_eval_envs(spec: dict, num_envs: int) -> gym.vector.VectorEnv:
+    """The envs of spec (Dataset.evaluation): a MuJoCo task as gymnasium has it, or a maze as D4RL
+    evaluates it (the goal fixed; the point goes on at it, the ant starts at its reset cell, stops
+    there), its observation the data's: the point's [x, y, vx, vy], the ant's x, y, 27 more (29)."""
+    eval_env = spec["eval_env"]
     if "goal_cell" not in spec:
         with warnings.catch_warnings():  # gymnasium calls v4 out of date at every make; for D4RL's
             # v2 data it is the right env, the MuJoCo model of D4RL's gym v3 (TASKS)
@@ -810,7 +810,7 @@ class FixedGoal(gym.Wrapper):
     def __init__(self, env: gym.Env, spec: dict):  # spec["goal"]: (shift x, shift y, radius)
         keys = ["achieved_goal"] * ("reset_cell" in spec) + ["observation"]
         super().__init__(gym.wrappers.FlattenObservation(gym.wrappers.FilterObservation(env, keys)))
-        *shift, self.radius = spec.get("goal", (0.0, 0.0, 0.45))
+        *shift, self.radius = spec.get("goal", (0.0, 0.0, 0.45))  # our builds': the cell's centre
         self.goal = env.unwrapped.maze.cell_rowcol_to_xy(np.array(spec["goal_cell"])) + shift
         self.stops = "reset_cell" in spec  # the ant: D4RL's antmaze episode ends at the goal
 
@@ -820,11 +820,11 @@ class FixedGoal(gym.Wrapper):
         return observation, reward, terminated or (self.stops and reward > 0), truncated, info
 
 
-def evaluate(actor, eval_env: str, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
-    """Returns of `episodes` episodes of the deterministic policy, side by side in a vector env:
-    episode i is reset with seed + i; a finished episode's env resets itself on its next step, and
-    what it does after that no longer counts."""
-    envs = make_eval_envs(eval_env, episodes)
+def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> np.ndarray:
+    """Returns of `episodes` episodes of the deterministic policy on the envs of spec (the data's
+    evaluation), side by side: episode i is reset with seed + i; a finished episode's env resets
+    itself on its next step, and what it does after that no longer counts."""
+    envs = make_eval_envs(spec, episodes)
     obs, _ = envs.reset(seed=seed)
     returns, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
     while not done.all():
@@ -990,9 +990,9 @@ if __name__ == "__main__":
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(actor, dataset.eval_env, args.eval_episodes, args.seed, obs_mean,
+            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
                                obs_std)  # fmt: skip
-            scores = np.array([normalized_score(dataset.task, r) for r in returns])
+            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()),
@@ -1006,10 +1006,11 @@ if __name__ == "__main__":
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
             # The policy and results.json after every evaluation: an interrupted run keeps them.
             policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
-                      "obs_std": obs_std, "eval_env": dataset.eval_env}  # fmt: skip
+                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {
                 "algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
+                "evaluation": dataset.evaluation,
                 "model_checkpoint": str(model_path) if model else None, "dwm_checkpoint": None,
                 "synthetic_size": len(buffer.rewards) - len(data.rewards),
                 "real_fraction": real_fraction, "model_s": model_s, "iterations_done": iteration,

@@ -96,7 +96,7 @@ def imagined(args: Args, data_path: str) -> dict:
     dataset = load_dataset(None, data_path, "~/.d4rl/datasets", None)
     checkpoint = Path(data_path).with_suffix(".dwm.pt")
     model = load_dwm_checkpoint(checkpoint, dataset, torch.device("cpu"))
-    goal = make_eval_envs(dataset.eval_env, 1).envs[0].goal  # FixedGoal's rewarded point
+    goal = make_eval_envs(dataset.evaluation, 1).envs[0].goal  # FixedGoal's rewarded point
     ends = np.repeat(dataset.episode_ends, np.diff(dataset.episode_ends, prepend=0))
     fits = np.flatnonzero(np.arange(len(ends)) + args.horizon <= ends)  # H data steps in episode
     pairs = np.sort(np.random.default_rng(0).choice(fits, args.pairs, replace=False))
@@ -197,7 +197,7 @@ def value_runs(args: Args, data_path: str, save) -> list:
         actor, critic = dwm_td3bc.Actor(obs_dim, act_dim), dwm_td3bc.Critic(obs_dim, act_dim)
         actor.load_state_dict(policy["actor"])
         critic.load_state_dict(policy["critic"])
-        envs = make_eval_envs(dataset.eval_env, count)
+        envs = make_eval_envs(dataset.evaluation, count)
         obs, _ = envs.reset(seed=0)
         for env, start in zip(envs.envs, starts):  # the point mass at s: [x, y] and [vx, vy]
             env.unwrapped.point_env.set_state(

@@ -172,7 +172,7 @@ def td3bc_episodes(
         returns.append(
             dwm_td3bc.evaluate(
                 timed,
-                args.eval_env,
+                dataset.evaluation,
                 1,
                 args.seed + episode,
                 obs_mean.to(device),
@@ -201,7 +201,7 @@ def dd_episodes(args: Args, dataset, device: torch.device) -> tuple[np.ndarray, 
     for episode in range(args.episodes):
         start = time.perf_counter()
         episode_return, episode_s, action_s = decision_diffuser.evaluate_planner(
-            planner, args.eval_env, 1, args.seed + episode
+            planner, dataset.evaluation, 1, args.seed + episode
         )
         wall.append(time.perf_counter() - start)
         returns.append(episode_return)

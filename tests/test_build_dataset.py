@@ -119,7 +119,9 @@ def test_splits_load_and_match_the_simulator(built, split):
     )
     returns = [data["rewards"][b:e].sum(dtype=np.float64) for b, e in episodes(data)[:complete]]
     assert np.isclose(report["return_mean"], np.mean(returns))
-    assert np.isclose(report["normalized_score"], dwm.normalized_score("hopper", np.mean(returns)))
+    assert np.isclose(
+        report["normalized_score"], dwm.normalized_score(dwm.TASKS["hopper"], np.mean(returns))
+    )
 
 
 def test_medium_expert_is_medium_then_expert(built):
@@ -209,7 +211,9 @@ def test_shipped_file_matches_its_report():
     assert np.isclose(np.mean(returns), report["return_mean"]) and np.isclose(
         np.std(returns), report["return_std"]
     )
-    assert np.isclose(dwm.normalized_score("hopper", np.mean(returns)), report["normalized_score"])
+    assert np.isclose(
+        dwm.normalized_score(dwm.TASKS["hopper"], np.mean(returns)), report["normalized_score"]
+    )
     assert path.stat().st_size < 8 * 2**20
 
 
@@ -259,7 +263,7 @@ def test_the_ant_maze_build_is_d4rl_s_layout_and_starts_where_the_evaluation_doe
     distance = np.linalg.norm(data["next_observations"][:, :2] - [-4.0, 4.0], axis=1)
     assert np.array_equal(data["rewards"], (distance <= 0.45).astype(np.float32))
     # the data's first episode starts where the scripts' evaluation of the ant maze starts
-    envs = dwm_td3bc.make_eval_envs("AntMaze_UMaze-v5", 1)
+    envs = dwm_td3bc.make_eval_envs(dwm_td3bc.TASKS["antmaze-umaze"], 1)
     assert np.allclose(envs.reset(seed=2)[0][0], data["observations"][0], atol=1e-6)
     envs.close()
     dataset = dwm.load_dataset(None, str(path), "unused", None)  # the file's name: its task

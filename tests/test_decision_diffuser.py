@@ -70,7 +70,7 @@ def test_a_plan_starts_at_s_t_and_every_step_replans(hopper_file):
     assert actions.shape == (5, 3) and actions.abs().max() <= 1 and len(planner.seconds) == 1
     torch.manual_seed(1)
     returns, per_episode, per_action = decision_diffuser.evaluate_planner(
-        planner, "Hopper-v4", 2, 0
+        planner, decision_diffuser.TASKS["hopper"], 2, 0
     )
     # replay the same episodes step by step with the same noise: one plan per environment step, timed per episode
     torch.manual_seed(1)

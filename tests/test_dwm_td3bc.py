@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, run_rl_script, run_script
+from conftest import ROOT, run_rl_script, run_script, write_d4rl_file
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import dwm_td3bc
@@ -57,16 +57,31 @@ def test_the_readme_loads_and_scores_a_trained_policy(hopper_file, tmp_path):
     snippet = (
         readme.split("### Loading a trained policy")[1].split("```python\n")[1].split("```")[0]
     )
-    assert "runs/quickstart/RUN/policy.pt" in snippet and '"walker2d"' in snippet
-    snippet = snippet.replace("runs/quickstart/RUN/policy.pt", str(policy_path)).replace(
-        '"walker2d"', '"hopper"'
-    )
+    assert "runs/quickstart/RUN/policy.pt" in snippet and 'policy["evaluation"]' in snippet
+    snippet = snippet.replace("runs/quickstart/RUN/policy.pt", str(policy_path))
     result = subprocess.run(
         [sys.executable, "-c", snippet], cwd=ROOT, capture_output=True, text=True, check=False
     )
     assert result.returncode == 0, result.stderr
     episode_return, score = map(float, result.stdout.split())
-    assert np.isclose(score, dwm_td3bc.normalized_score("hopper", episode_return))
+    assert np.isclose(score, dwm_td3bc.normalized_score(dwm_td3bc.TASKS["hopper"], episode_return))
+
+
+def test_d4rl_s_own_file_names_give_the_task_and_its_settings(hopper_file, tmp_path):
+    """D4RL's files are named hopper_medium_expert-v2.hdf5, walker2d_medium-v2.hdf5: the task, the
+    name and the per-dataset settings (the paper's g_eval for medium-expert) are those of
+    hopper-medium-expert-v2, walker2d-medium-v2."""
+    walker = tmp_path / "walker2d_medium-v2.hdf5"
+    write_d4rl_file(walker, "Walker2d-v4", 200, max_episode_steps=60, seed=0)
+    dataset = dwm_td3bc.load_dataset(None, str(walker), "unused", None)
+    assert (dataset.name, dataset.task, dataset.eval_env) == (
+        "walker2d-medium-v2", "walker2d", "Walker2d-v4"
+    )  # fmt: skip
+    expert = tmp_path / "hopper_medium_expert-v2.hdf5"
+    expert.write_bytes(hopper_file.read_bytes())
+    results = run_rl_script("dwm_td3bc.py", expert, tmp_path / "runs", "--world-model", "none",
+                            "--num-iterations", "50", "--eval-every", "50")  # fmt: skip
+    assert results["dataset"] == "hopper-medium-expert-v2" and results["config"]["rtg"] == 0.8
 
 
 def test_an_interrupted_run_keeps_its_policy_and_results(hopper_file, tmp_path):
@@ -133,7 +148,7 @@ def test_vectorized_evaluation_equals_episodes_one_by_one():
     torch.manual_seed(0)
     actor = dwm_td3bc.Actor(11, 3)
     obs_mean, obs_std = torch.zeros(11), torch.ones(11)
-    returns = dwm_td3bc.evaluate(actor, "Hopper-v4", 3, 7, obs_mean, obs_std)
+    returns = dwm_td3bc.evaluate(actor, dwm_td3bc.TASKS["hopper"], 3, 7, obs_mean, obs_std)
     env = gym.make("Hopper-v4")
     for episode in range(3):
         obs, _ = env.reset(seed=7 + episode)

@@ -10,6 +10,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 from conftest import ROOT, run_script
 
 import dwm_td3bc
@@ -53,7 +54,7 @@ def test_the_loader_knows_the_maze(maze_file):
     assert (dataset.task, dataset.eval_env) == ("maze2d-umaze", "PointMaze_UMaze-v3")
     assert dataset.observations.shape[1:] == (4,) and dataset.actions.shape[1:] == (2,)
     assert len(dataset.episode_ends) == int(h5py.File(maze_file)["timeouts"][()].sum())
-    envs = dwm_td3bc.make_eval_envs(dataset.eval_env, 2)  # the evaluating scripts' copied block
+    envs = dwm_td3bc.make_eval_envs(dataset.evaluation, 2)  # the evaluating scripts' copied block
     obs, _ = envs.reset(seed=0)
     assert obs.shape == (2, 4)  # the data's [x, y, vx, vy], not gymnasium-robotics' dict
     goal = envs.envs[0].unwrapped.goal  # D4RL's fixed goal, up to gymnasium-robotics' jitter
@@ -105,11 +106,78 @@ def test_d4rl_s_maze_file_loads_without_next_observations_in_the_point_maze_s_fr
     assert np.array_equal(dataset.rewards, data["rewards"][keep])
     # an episode ends where a dropped row was, and the file's other episodes are all there
     assert len(dataset.episode_ends) == int(data["timeouts"].sum())
-    # the same file under another name is taken as it is, in the point maze's frame
-    local = tmp_path / "maze2d-umaze-mine.hdf5"
-    path.rename(local)
-    mine = dwm.load_dataset("maze2d-umaze-mine", str(local), "unused", None)
-    assert np.allclose(mine.observations, d4rl_rows[keep])
+    assert dataset.evaluation["goal"] == (0.2, -0.2, 0.5)  # D4RL's: within 0.5 of the cell's index
+
+
+def test_a_d4rl_maze_file_is_known_by_what_it_holds_whatever_its_name(maze_file, tmp_path):
+    """D4RL's frame under a name of its own is still D4RL's frame and goal; a dense file (D4RL's
+    maze2d-*-dense-v1 pay exp(-distance to the goal)) is refused, whatever its name; a file named as
+    D4RL's that holds the point maze's own frame is refused."""
+    d4rl_path, mine_path = (
+        tmp_path / "maze2d-umaze-sparse-v1.hdf5",
+        tmp_path / "maze2d-umaze-mine.hdf5",
+    )
+    data = write_d4rl_way(maze_file, d4rl_path)
+    mine_path.write_bytes(d4rl_path.read_bytes())
+    d4rl = dwm.load_dataset(None, str(d4rl_path), "unused", None)
+    mine = dwm.load_dataset(None, str(mine_path), "unused", None)
+    assert (d4rl.name, mine.name, mine.task) == (
+        "maze2d-umaze-v1",
+        "maze2d-umaze-mine",
+        "maze2d-umaze",
+    )
+    keep = ~data["timeouts"].astype(bool)
+    keep[-1] = False
+    assert np.allclose(mine.observations, data["observations"][keep], atol=1e-5)  # mapped
+    assert mine.evaluation == d4rl.evaluation and mine.evaluation["goal"] == (0.2, -0.2, 0.5)
+    local = dwm.load_dataset(None, str(maze_file), "unused", None)  # the point maze's own frame
+    assert np.array_equal(local.observations, h5py.File(maze_file)["observations"][()])
+    assert "goal" not in local.evaluation  # FixedGoal's own: the goal cell's centre, within 0.45
+    dense_path = tmp_path / "maze2d-umaze-dense-v1.hdf5"
+    with h5py.File(mine_path, "r+") as file:
+        distance = np.linalg.norm(file["observations"][:, :2] - [1.0, 1.0], axis=1)
+        file["rewards"][...] = np.exp(-distance)
+    dense_path.write_bytes(mine_path.read_bytes())
+    for path in (mine_path, dense_path):
+        result = run_script("dwm_td3bc.py", "--dataset-path", path, "--world-model", "none", *RL,
+                            "--output-dir", tmp_path)  # fmt: skip
+        message = f"error: {path} pays rewards other than 0 and 1: take D4RL's sparse maze2d file"
+        assert result.returncode == 1 and result.stderr.strip() == message
+    named = tmp_path / "local" / "maze2d-umaze-sparse-v1.hdf5"  # D4RL's name, not its frame
+    named.parent.mkdir()
+    named.write_bytes(maze_file.read_bytes())
+    with pytest.raises(SystemExit, match=f"{named} does not hold D4RL's maze2d-umaze-v1"):
+        dwm.load_dataset(None, str(named), "unused", None)
+
+
+def test_each_load_and_a_reloaded_policy_are_evaluated_at_their_own_goal(maze_file, tmp_path):
+    """The goal, its radius and the references belong to the loaded data (Dataset.evaluation), go
+    into policy.pt and results.json, and are read from there: no load changes what another load, or
+    a policy saved from it, is scored on (the README's recipe for loading a policy)."""
+    d4rl_path = tmp_path / "maze2d-umaze-sparse-v1.hdf5"
+    write_d4rl_way(maze_file, d4rl_path)
+    result = run_script("dwm_td3bc.py", "--dataset-path", d4rl_path, "--world-model", "none", *RL,
+                        "--output-dir", tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    d4rl = dwm_td3bc.load_dataset(None, str(d4rl_path), "unused", None)
+    local = dwm_td3bc.load_dataset(None, str(maze_file), "unused", None)  # the later load
+    centre = np.array(json.loads(maze_file.with_suffix(".json").read_text())["evaluation_goal_xy"])
+    (run_dir,) = tmp_path.glob("maze2d-umaze-v1__td3bc__1__*")
+    policy = torch.load(run_dir / "policy.pt", weights_only=True)
+    results = json.loads((run_dir / "results.json").read_text())
+    assert policy["evaluation"] == d4rl.evaluation
+    assert results["evaluation"]["goal"] == [0.2, -0.2, 0.5]
+    for evaluation, goal, radius in ((d4rl.evaluation, centre + [0.2, -0.2], 0.5),
+                                     (local.evaluation, centre, 0.45),
+                                     (policy["evaluation"], centre + [0.2, -0.2], 0.5)):  # fmt: skip
+        envs = dwm_td3bc.make_eval_envs(evaluation, 1)
+        assert np.allclose(envs.envs[0].goal, goal) and envs.envs[0].radius == radius
+        envs.close()
+    actor = dwm_td3bc.Actor(len(policy["obs_mean"]), policy["act_dim"])
+    actor.load_state_dict(policy["actor"])
+    returns = dwm_td3bc.evaluate(actor, policy["evaluation"], 1, 1, policy["obs_mean"],
+                                 policy["obs_std"])  # fmt: skip
+    assert returns[0] == results["evaluations"][-1]["return_mean"]  # the run's own evaluation
 
 
 @pytest.fixture(scope="module")
@@ -193,7 +261,7 @@ def test_a_policy_parked_where_the_data_pays_is_rewarded_at_every_step(maze_file
     write_d4rl_way(maze_file, tmp_path / "maze2d-umaze-sparse-v1.hdf5")
     for name, path in (("maze2d-umaze-local", maze_file),
                        ("maze2d-umaze-v1", tmp_path / "maze2d-umaze-sparse-v1.hdf5")):  # fmt: skip
-        dataset = dwm_td3bc.load_dataset(name, str(path), "unused", None)  # sets the goal
+        dataset = dwm_td3bc.load_dataset(name, str(path), "unused", None)  # with its goal
         if name == "maze2d-umaze-local":
             parked = centre + [0.4, 0.0]  # the build's rule: paid within 0.45 of the centre
             assert np.linalg.norm(parked - centre) <= report["goal_radius"]
@@ -201,7 +269,7 @@ def test_a_policy_parked_where_the_data_pays_is_rewarded_at_every_step(maze_file
             parked = centre + [0.2, -0.2] + [0.4, 0.0]
             d4rl_xy = to_d4rl_frame(np.r_[parked, 0.0, 0.0][None])[0, :2]
             assert np.linalg.norm(d4rl_xy - np.array(dwm.TASKS["maze2d-umaze"]["goal_cell"])) <= 0.5
-        envs = dwm_td3bc.make_eval_envs(dataset.eval_env, 10)
+        envs = dwm_td3bc.make_eval_envs(dataset.evaluation, 10)
         obs, _ = envs.reset(seed=0)
         for env in envs.envs:
             env.unwrapped.point_env.set_state(parked, np.zeros(2))
@@ -228,12 +296,12 @@ def test_d4rl_s_maze_files_are_fetched_from_d4rl_s_maze2d_folder(tmp_path, monke
     assert list(tmp_path.iterdir()) == []  # no half-written file left behind
 
 
-def test_d4rl_s_antmaze_file_trains_a_dwm_and_the_rl_scripts_say_what_is_missing(tmp_path):
-    """D4RL's antmaze-umaze-v2 layout: the ant's qpos and qvel (29), 8 actions, no next_observations;
-    written here from real AntMaze_UMaze-v5 steps."""
+def write_d4rl_ant(path: Path, env_id: str) -> None:
+    """D4RL's antmaze layout: the ant's qpos and qvel (29), 8 actions, no next_observations; written
+    from 120 real steps of a gymnasium-robotics ant maze, in two episodes."""
     import gymnasium_robotics  # noqa: F401 (registers the mazes)
 
-    env = dwm.gym.make("AntMaze_UMaze-v5", continuing_task=True)
+    env = dwm.gym.make(env_id, continuing_task=True)
     env.reset(seed=0)
     env.action_space.seed(0)
     ant, rows, actions, rewards = env.unwrapped.ant_env.unwrapped, [], [], []
@@ -243,8 +311,7 @@ def test_d4rl_s_antmaze_file_trains_a_dwm_and_the_rl_scripts_say_what_is_missing
         rewards.append(env.step(actions[-1])[1])
     env.close()
     timeouts = np.zeros(120, bool)
-    timeouts[[59, 119]] = True  # two episodes
-    path = tmp_path / Path(dwm.D4RL_FILES["antmaze-umaze-v2"]).name
+    timeouts[[59, 119]] = True
     with h5py.File(path, "w") as file:
         file["observations"], file["actions"] = np.array(rows), np.array(actions)
         file["rewards"], file["terminals"], file["timeouts"] = (
@@ -252,6 +319,11 @@ def test_d4rl_s_antmaze_file_trains_a_dwm_and_the_rl_scripts_say_what_is_missing
             np.zeros(120, bool),
             timeouts,
         )
+
+
+def test_d4rl_s_antmaze_file_trains_a_dwm_and_the_rl_scripts_say_what_is_missing(tmp_path):
+    path = tmp_path / Path(dwm.D4RL_FILES["antmaze-umaze-v2"]).name
+    write_d4rl_ant(path, "AntMaze_UMaze-v5")
     dataset = dwm.load_dataset("antmaze-umaze-v2", str(path), "unused", None)
     assert dataset.task == "antmaze-umaze" and dataset.observations.shape == (118, 29)
     assert np.array_equal(dataset.episode_ends, [59, 118])
@@ -267,12 +339,27 @@ def test_d4rl_s_antmaze_file_trains_a_dwm_and_the_rl_scripts_say_what_is_missing
     assert result.stderr.strip() == f"error: {dwm_td3bc.NO_ANTMAZE_ENV}"
 
 
+def test_every_d4rl_antmaze_file_is_refused_evaluation_whatever_its_name(tmp_path):
+    """D4RL's medium ant maze, under its own D4RL name or another: D4RL's ant, not gymnasium-robotics'
+    AntMaze_Medium-v5 in its frame; the file's contents (no next_observations) say so."""
+    for name in ("Ant_maze_big-maze_noisy_multistart_True_multigoal_True_sparse_fixed", "mine"):
+        path = tmp_path / f"{name}.hdf5"
+        write_d4rl_ant(path, "AntMaze_Medium-v5")
+        dataset = dwm.load_dataset("antmaze-medium-diverse-v2", str(path), "unused", None)
+        assert (dataset.task, dataset.eval_env) == ("antmaze-medium", "")
+        result = run_script("dwm_td3bc.py", "--env", "antmaze-medium-diverse-v2", "--dataset-path",
+                            path, "--world-model", "none", *RL, "--output-dir", tmp_path)  # fmt: skip
+        assert result.returncode == 1
+        assert result.stderr.strip() == f"error: {dwm_td3bc.NO_ANTMAZE_ENV}"
+
+
 def test_making_the_evaluation_envs_prints_nothing():
     """gymnasium's v4 deprecation (v4 is D4RL's v2 data's env) and gymnasium-robotics' note on its Adroit
     envs are silenced where the envs are made; any other warning still shows."""
     code = (
         "import warnings; warnings.simplefilter('always'); import dwm_td3bc as d; "
-        "d.make_eval_envs('Hopper-v4', 1).close(); d.make_eval_envs('PointMaze_UMaze-v3', 1).close()"
+        "d.make_eval_envs(d.TASKS['hopper'], 1).close(); "
+        "d.make_eval_envs(d.TASKS['maze2d-umaze'], 1).close()"
     )
     result = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=False

@@ -63,7 +63,6 @@ def offline(minari_root, monkeypatch):
     """Minari looks only in the test's root, and the hub is never asked (the network is off)."""
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root[0]))
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    monkeypatch.setattr(dwm, "TASKS", dict(dwm.TASKS))  # a Minari set's references are this run's
 
 
 def test_the_loader_gives_the_collected_transitions_and_episodes(minari_root):
@@ -83,14 +82,17 @@ def test_the_loader_gives_the_collected_transitions_and_episodes(minari_root):
 
 
 def test_the_metadata_references_normalize_and_their_absence_is_said(capsys):
-    dwm.load_dataset("mujoco/hopper/test-v0", None, "unused", None)
+    dataset = dwm.load_dataset("mujoco/hopper/test-v0", None, "unused", None)
     assert "note:" not in capsys.readouterr().out
-    assert dwm.normalized_score("hopper", -5.0) == 0.0
-    assert dwm.normalized_score("hopper", 500.0) == 50.0
-    dwm.load_dataset("mujoco/hopper/norefs-v0", None, "unused", None)
+    assert dwm.normalized_score(dataset.evaluation, -5.0) == 0.0
+    assert dwm.normalized_score(dataset.evaluation, 500.0) == 50.0
+    norefs = dwm.load_dataset("mujoco/hopper/norefs-v0", None, "unused", None)
     note = capsys.readouterr().out
     assert note.startswith("note: mujoco/hopper/norefs-v0 has no ref_min_score, ref_max_score")
-    assert np.isnan(dwm.normalized_score("hopper", 500.0))  # raw returns only, no D4RL score
+    assert np.isnan(dwm.normalized_score(norefs.evaluation, 500.0))  # raw returns only
+    # each load keeps its own references; D4RL's stay D4RL's
+    assert dwm.normalized_score(dataset.evaluation, 500.0) == 50.0
+    assert dwm.TASKS["hopper"]["random"] == -20.272305
 
 
 def test_train_dwm_and_dwm_td3bc_end_to_end(tmp_path):
@@ -111,7 +113,9 @@ def test_train_dwm_and_dwm_td3bc_end_to_end(tmp_path):
     score = 100 * (evaluation["return_mean"] + 5) / 1010  # the metadata's references
     assert evaluation["normalized_mean"] == pytest.approx(score)
     policy = torch.load(results_path.parent / "policy.pt", weights_only=False)
-    assert policy["eval_env"] == "Hopper-v5"
+    assert results["evaluation"]["random"] == -5.0  # results.json says what scored it
+    assert policy["evaluation"]["eval_env"] == "Hopper-v5"
+    assert (policy["evaluation"]["random"], policy["evaluation"]["expert"]) == (-5.0, 1005.0)
 
 
 def test_an_unknown_id_without_network_is_one_line(tmp_path):
@@ -212,7 +216,7 @@ def test_a_maze_s_dictionary_observations_load_in_d4rl_s_layout(mazes):
     assert np.allclose(point.observations, mazes["point"], atol=1e-6)
     assert np.allclose(point.next_observations[inner], mazes["point"][inner + 1], atol=1e-6)
     assert point.episode_ends.tolist() == [40, 80, 120] and not point.terminals.any()
-    assert dwm.normalized_score("maze2d-umaze", 110.0) == 50.0  # the metadata's references
+    assert dwm.normalized_score(point.evaluation, 110.0) == 50.0  # the metadata's references
     ant = dwm.load_dataset("D4RL/antmaze/test-v0", None, "unused", None)
     assert (ant.task, ant.eval_env) == ("antmaze-umaze", "AntMaze_UMaze-v5")
     # D4RL's 29: the ant's qpos (x, y first) and qvel, as D4RL's antmaze files hold them
@@ -221,15 +225,15 @@ def test_a_maze_s_dictionary_observations_load_in_d4rl_s_layout(mazes):
     assert np.allclose(ant.next_observations[inner], mazes["ant"][inner + 1], atol=1e-6)
     assert ant.episode_ends.tolist() == [40, 80, 120] and not ant.terminals.any()
     # the success rate, not the metadata's references (returns of episodes that go on)
-    assert dwm.normalized_score("antmaze-umaze", 1.0) == 100.0
-    assert dwm.normalized_score("antmaze-umaze", 0.0) == 0.0
+    assert dwm.normalized_score(ant.evaluation, 1.0) == 100.0
+    assert dwm.normalized_score(ant.evaluation, 0.0) == 0.0
 
 
 def test_the_ant_is_evaluated_from_the_data_s_start_and_stops_with_1_at_the_goal(mazes):
     import dwm_td3bc
 
     ant = dwm.load_dataset("D4RL/antmaze/test-v0", None, "unused", None)
-    envs = dwm_td3bc.make_eval_envs(ant.eval_env, 1)
+    envs = dwm_td3bc.make_eval_envs(ant.evaluation, 1)
     # the data's maze, not its metadata's mirrored one: reset with the seed of the data's second
     # episode, the env starts where that episode starts, in the data's layout
     observation, _ = envs.reset(seed=21)
@@ -285,9 +289,10 @@ MAZE_RUNS = {
 @pytest.mark.parametrize("script", list(MAZE_RUNS))
 def test_every_rl_script_runs_on_minari_s_mazes(maze_dwms, tmp_path, script, maze):
     checkpoint = ("--checkpoint", maze_dwms[maze]) if script.startswith("dwm_") else ()
+    target = ("--rtg", "0.5") if (script, maze) == ("transformer_mve.py", "ant") else ()
     result = run_script(script, "--env", MAZE_IDS[maze], "--num-iterations", "20", "--eval-every",
                         "20", "--eval-episodes", "2", "--log-every", "10", "--batch-size", "16",
-                        *MAZE_RUNS[script], *checkpoint, "--output-dir", tmp_path)  # fmt: skip
+                        *MAZE_RUNS[script], *checkpoint, *target, "--output-dir", tmp_path)  # fmt: skip
     assert result.returncode == 0, (script, result.stderr)
     (path,) = tmp_path.glob("D4RL-*-test-v0__*/results.json")
     (evaluation,) = json.loads(path.read_text())["evaluations"]
@@ -298,3 +303,15 @@ def test_every_rl_script_runs_on_minari_s_mazes(maze_dwms, tmp_path, script, maz
         assert 0 <= evaluation["return_mean"] <= 300, script
         score = 100 * (evaluation["return_mean"] - 10) / 200
         assert evaluation["normalized_mean"] == pytest.approx(score), script
+
+
+def test_the_transformer_asks_for_its_target_return_on_antmaze(mazes, tmp_path):
+    """antmaze's reference is a success rate (1.0): over the RTG scale (100) it is no return to
+    condition the Transformer on. Asked for before any training."""
+    result = run_script("transformer_mve.py", "--env", MAZE_IDS["ant"], *MAZE_RUNS["transformer_mve.py"],
+                        "--output-dir", tmp_path)  # fmt: skip
+    assert result.returncode == 1
+    expected = "error: antmaze scores success, not a return: give the Transformer's --rtg"
+    # (what the last line follows is gymnasium-robotics' note on its Adroit envs, printed on import)
+    assert result.stderr.strip().splitlines()[-1] == expected and "Traceback" not in result.stderr
+    assert not (tmp_path / "transformer").exists()  # nothing trained

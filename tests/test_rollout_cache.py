@@ -147,3 +147,24 @@ def test_other_checkpoint_bytes_pairs_key_or_m_make_another_file(tmp_path):
     reports.append(dwm_td3bc.rollout_cache(rollout, *settings[0], args)[1])
     assert [report["source"] for report in reports] == ["sampled"] * 5
     assert len({report["path"] for report in reports}) == 5
+
+
+def test_a_cache_cut_short_on_disk_is_sampled_again_in_its_place(tmp_path, capsys):
+    def rollout(batch):
+        return (torch.rand(len(batch.rewards)),)
+
+    data, checkpoint = tiny_data(5), tmp_path / "model.pt"
+    checkpoint.write_bytes(b"a checkpoint")
+    args = dwm_td3bc.Args(futures_per_pair=2, output_dir=str(tmp_path))
+    (sampled,), report = dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)
+    path = Path(report["path"])
+    whole = path.read_bytes()
+    path.write_bytes(whole[: len(whole) // 2])  # a disk that filled, a copy that stopped
+    capsys.readouterr()
+    (again,), report = dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)
+    printed = capsys.readouterr().out
+    assert printed.startswith(f"warning: the rollout cache {path} cannot be read (")
+    assert "sampling it again" in printed and "Traceback" not in printed
+    assert report["source"] == "sampled again" and torch.equal(again, sampled)  # its own seed
+    assert path.read_bytes() == whole  # replaced by the whole file, which later runs load
+    assert dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)[1]["source"] == "loaded"
