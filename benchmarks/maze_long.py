@@ -8,12 +8,14 @@ share one rollout cache per maze (`{output-dir}/rollout_cache`). Each finished r
 `--record` (atomically) with its evaluations, the mean raw target and the alarm, the data's size,
 the wall time and whether its cache was sampled or loaded: a run already recorded is skipped, so a
 table too long for one sitting is finished later from the records. `--table` prints the table:
-best and last three evaluations (CORL's columns), rliable's IQM and P(DWM-X > X) over the runs.
+best and last three evaluations (CORL's columns), rliable's IQM and P(DWM-X > X) over the runs;
+`--figure` draws the learning curves from them.
 
     python benchmarks/maze_long.py --jobs 2                  # run what is not recorded yet
     python benchmarks/maze_long.py --table                   # the table from the records
     python benchmarks/maze_long.py --table --seeds 1 2       # of seeds 1 and 2 alone
     python benchmarks/maze_long.py --table --mazes umaze     # of one maze
+    python benchmarks/maze_long.py --figure docs/maze2d/long_curves.png   # the curves
 """
 
 import itertools
@@ -79,6 +81,8 @@ class Args:
     """the records, one per finished run"""
     table: bool = False
     """print the table from the records instead of running"""
+    figure: str | None = None
+    """draw the learning curves from the records into this PNG instead of running"""
 
 
 def run(args: Args, maze: str, method: str, seed: int) -> dict:
@@ -178,10 +182,49 @@ def print_table(records: list[dict]) -> None:
               f"[{float(np.ravel(p_low)[0]):.2f}, {float(np.ravel(p_high)[0]):.2f}]")  # fmt: skip
 
 
+def draw_curves(records: list[dict], path: Path) -> None:
+    """DWM-X against X on every maze (a panel each), normalized score against RL iterations: the
+    seeds' mean and, shaded, their lowest and highest."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mazes = sorted({r["maze"] for r in records}, key=lambda m: ["umaze", "medium", "large"].index(
+        m.split("-")[1]))  # fmt: skip
+    pairs = (("DWM-TD3BC", "TD3+BC"), ("DWM-IQL", "IQL"))
+    figure, axes = plt.subplots(2, len(mazes), figsize=(4 * len(mazes), 6.5), squeeze=False)
+    for (row, pair), (column, maze) in itertools.product(enumerate(pairs), enumerate(mazes)):
+        ax = axes[row, column]
+        for method, color in zip(pair, ("tab:red", "tab:blue")):
+            runs = [r for r in records if (r["maze"], r["method"]) == (maze, method)]
+            if not runs:
+                continue
+            scores = np.array([r["scores"] for r in runs])  # (seeds, evaluations)
+            x = np.array(runs[0]["iterations"]) / 1000
+            ax.plot(x, scores.mean(0), color=color, label=f"{method} ({len(runs)} seeds)")
+            ax.fill_between(x, scores.min(0), scores.max(0), color=color, alpha=0.2)
+        ax.axhline(0, color="gray", lw=0.5)
+        ax.set_title(maze, fontsize=10)
+        ax.set_xlabel("RL iterations (thousands)")
+        if column == 0:
+            ax.set_ylabel("normalized score")
+        ax.legend(fontsize=8, loc="upper right")
+    figure.suptitle("The local mazes at 100,000 iterations: the seeds' mean and range "
+                    "(docs/maze2d/long.json)", fontsize=10)  # fmt: skip
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=110)
+    print(f"wrote {path}")
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     record = ROOT / args.record
     records = json.loads(record.read_text())["runs"] if record.exists() else []
+    if args.figure:
+        draw_curves([r for r in records if "failed" not in r], ROOT / args.figure)
+        sys.exit(0)
     if args.table:  # of the runs that --mazes and --seeds name (--seeds 1 2: before seed 3 is in)
         named = [f"maze2d-{maze}-local" for maze in args.mazes]
         print_table([r for r in records if "failed" not in r and r["seed"] in args.seeds
