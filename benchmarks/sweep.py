@@ -8,10 +8,15 @@ DA-TD3BC / -IQL wait for the transition model of `data_augmentation.py --model-o
 DWM-IQL without lambda, for the DWM.
 Every run writes into `{output-dir}/{dataset}/{method}/{setting}/seed{seed}/`. A run whose results.json covers
 all its iterations is skipped, so an interrupted sweep continues where it stopped. A failed run is reported
-with the tail of its log and does not stop the others.
+with the tail of its log and does not stop the others. A grid with a `record_dir` writes each finished run's
+record there (its evaluations, mean raw target, alarm, wall and CPU time, command line: one JSON file a run, to
+commit as it ends) and skips a run that has one, so that a study too long for one machine's life is finished
+over several sittings; its models may be shipped files (`dwm_checkpoints`, `onestep_checkpoints`), and its DWM
+runs of a dataset may share one rollout cache (`shared_cache`).
 
     python benchmarks/sweep.py --grid local --output-dir runs/sweep            # Ray on this machine
     python benchmarks/sweep.py --grid paper --address auto --gpus-per-run 0.25  # on a Ray cluster
+    python benchmarks/sweep.py --grid local-horizon --output-dir runs/horizon   # records in docs/horizon/
 
 The maze grids (`paper-mazes` on D4RL's maze2d files, `local-mazes` on the local ones) run the paper's
 sparse-reward table; `local-mazes` first builds the medium and large files into data/ when missing.
@@ -22,6 +27,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,6 +102,14 @@ class Grid:
     da_flags: tuple[str, ...] = ()  # data_augmentation.py's transition model: its budget and preset
     # DWM-IQL(R) (dwm_iql_relabel.py) and its baseline DWM-IQL without lambda at these H, on the fly
     relabel_horizons: tuple[int, ...] = ()
+    # shipped models (dataset: path under the repository), trained once for every sitting: no task
+    dwm_checkpoints: dict[str, str] = dataclasses.field(default_factory=dict)
+    onestep_checkpoints: dict[str, str] = dataclasses.field(default_factory=dict)
+    # one rollout cache for the DWM runs of a dataset: the first not yet done samples it, the others
+    # wait for it and load it ({output-dir}/{dataset}/rollout_cache)
+    shared_cache: bool = False
+    # a folder (under the repository) for one record per finished run; a run with a record is done
+    record_dir: str = ""
 
 
 PAPER = Grid(  # the paper's protocol (App. D): 5 seeds, its budgets, H in {1, 3, 5, 7} and its RTG search
@@ -135,6 +149,8 @@ LOCAL = Grid(
     rl_flags=("--eval-every", "2000"),
     futures_per_pair=4,
 )
+HORIZONS = (1, 3, 7, 15, 31)  # the paper's table "rollout_length": up to T - 1 of a T = 32 DWM
+LOCAL_HORIZON_DATA = ("walker2d-medium-local", "maze2d-umaze-local")
 GRIDS = {
     "paper": PAPER,
     # the long-horizon study: a T = 32 DWM, H up to 31 (the paper's figure of return against H)
@@ -205,6 +221,28 @@ GRIDS = {
         dwm_flags=("--preset", "small", "--num-iterations", "5000", "--holdout-fraction", "0.05"),
         dwm_rl_iterations=5_000,
         rl_flags=("--eval-every", "1000"),
+    ),
+    # the paper's central experiment on the shipped files (issue 42): return against H up to 31 with
+    # a T = 32 DWM (its figure "one_step_compare", its table "rollout_length"), DWM-TD3BC and DWM-IQL
+    # against OneStep-TD3BC and OneStep-IQL at the same H, the model-free twins as the reference; the
+    # DWMs and one-step models shipped in data/ (small preset, 95% of the episodes, the shipped
+    # budgets); one rollout cache per file; 20,000 RL iterations evaluated every 2,000; a record per
+    # run in docs/horizon/
+    "local-horizon": dataclasses.replace(
+        LOCAL,
+        datasets=LOCAL_HORIZON_DATA,
+        dwm_horizons=HORIZONS,
+        onestep_horizons=HORIZONS,
+        transformer_algorithms=(),
+        sequence_length=32,
+        dwm_rl_iterations=20_000,
+        onestep_rl_iterations=20_000,
+        model_free_iterations=20_000,
+        rl_flags=("--eval-every", "2000"),
+        dwm_checkpoints={name: f"data/{name}.t32.dwm.pt" for name in LOCAL_HORIZON_DATA},
+        onestep_checkpoints={name: f"data/{name}.onestep.pt" for name in LOCAL_HORIZON_DATA},
+        shared_cache=True,
+        record_dir="docs/horizon",
     ),
     # a handful of tiny runs, for the test
     "smoke": Grid(
@@ -301,11 +339,43 @@ def dwm_done(checkpoint: Path, iterations: int) -> bool:
     )
 
 
+def write_record(record: dict, command: list[str], wall: float, cpu: float) -> None:
+    """A finished run's record (`record`: its path, run folder, dataset, method, H and seed), from its
+    results.json, written atomically: what the study's tables read once runs/ is gone."""
+    results_path = max(Path(record["folder"]).glob("*/results.json"), key=os.path.getmtime)
+    results = json.loads(results_path.read_text())
+    keys = ("mean_raw_target", "target_outside_fraction", "target_bound", "warned_at", "diverged",
+            "diverged_at", "data_return_max", "iterations_per_second", "rollout_cache")  # fmt: skip
+    entry = {key: record[key] for key in ("dataset", "method", "horizon", "seed")}
+    entry |= {"evaluations": results["evaluations"], **{key: results.get(key) for key in keys}}
+    entry["rollout_cache"] = entry[
+        "rollout_cache"
+    ] and {  # the file is the machine's, not the record's
+        key: entry["rollout_cache"][key] for key in ("source", "seconds")
+    }
+    shown = [Path(part).relative_to(ROOT).as_posix() if part.startswith(str(ROOT)) else part
+             for part in command[1:]]  # fmt: skip
+    entry |= {"wall_time_s": round(wall), "cpu_time_s": round(cpu), "command": " ".join(shown)}
+    path = Path(record["path"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(handle, "w") as out:
+        json.dump(entry, out, indent=1)
+    os.replace(tmp, path)
+
+
 @ray.remote
 def run_task(
-    name: str, command: list[str], log: str, done: bool, threads: int, *models: dict
+    name: str,
+    command: list[str],
+    log: str,
+    done: bool,
+    threads: int,
+    record: dict | None,
+    *models: dict,
 ) -> dict:
-    """Run one command line, its output into `log`, unless it is already complete; after the model tasks it needs."""
+    """Run one command line, its output into `log`, unless it is already complete; after the model tasks it needs.
+    With `record`, a finished run's record is written (write_record)."""
     failed = [model["name"] for model in models if model["status"] == "failed"]
     if failed:
         return {
@@ -322,10 +392,11 @@ def run_task(
         out.write(" ".join(command) + "\n")
         out.flush()
         env = os.environ | {"OMP_NUM_THREADS": str(threads)}
-        result = subprocess.run(
-            command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env, check=False
-        )
-    status = "done" if result.returncode == 0 else "failed"
+        child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
+        _, exit_status, usage = os.wait4(child.pid, 0)  # its own CPU time, whatever runs beside it
+    status = "done" if os.waitstatus_to_exitcode(exit_status) == 0 else "failed"
+    if status == "done" and record:
+        write_record(record, command, time.time() - start, usage.ru_utime + usage.ru_stime)
     tail = "\n".join(log_path.read_text().splitlines()[-5:]) if status == "failed" else ""
     return {"name": name, "status": status, "seconds": time.time() - start, "log": tail}
 
@@ -334,11 +405,12 @@ def submit(grid: Grid, args: Args) -> list:
     """Both stages of the grid as Ray tasks; an RL task receives its model task's ref, so Ray runs it after."""
     out, python, threads = Path(args.output_dir), sys.executable, max(1, int(args.cpus_per_run))
     task = run_task.options(num_cpus=args.cpus_per_run, num_gpus=args.gpus_per_run)
-    refs = []
+    refs, queue = [], []  # the models' tasks; the runs (seed, dataset, its flags, the run)
     for dataset in grid.datasets:
         data = dataset_flags(dataset)
         models = out / dataset / "models"
-        dwm = models / f"dwm-T{grid.sequence_length}.pt"
+        shipped_dwm = grid.dwm_checkpoints.get(dataset)
+        dwm = ROOT / shipped_dwm if shipped_dwm else models / f"dwm-T{grid.sequence_length}.pt"
         dwm_command = [
             python,
             str(ROOT / "train_dwm.py"),
@@ -350,9 +422,9 @@ def submit(grid: Grid, args: Args) -> list:
         dwm_command += ["--resume"] if dwm.with_suffix(".resume.pt").exists() else []
         iterations = flag_value(grid.dwm_flags, "--num-iterations", 2_000_000)
         dwm_ref = None
-        if grid.dwm_algorithms or grid.relabel_horizons:
+        if (grid.dwm_algorithms or grid.relabel_horizons) and not shipped_dwm:
             log, done = str(dwm.with_suffix(".log")), dwm_done(dwm, iterations)
-            dwm_ref = task.remote(f"{dataset} DWM", dwm_command, log, done, threads)
+            dwm_ref = task.remote(f"{dataset} DWM", dwm_command, log, done, threads, None)
         da_model = models / "da.pt"
         da_command = [python, str(ROOT / "data_augmentation.py"), *data, *grid.da_flags]
         da_command += ["--model-only", "--model-checkpoint", str(da_model)]
@@ -360,9 +432,10 @@ def submit(grid: Grid, args: Args) -> list:
         if grid.da_algorithms:
             log = str(da_model.with_suffix(".log"))
             da_ref = task.remote(
-                f"{dataset} transition model", da_command, log, da_model.exists(), threads
+                f"{dataset} transition model", da_command, log, da_model.exists(), threads, None
             )
-        onestep = models / "onestep.pt"
+        shipped_onestep = grid.onestep_checkpoints.get(dataset)
+        onestep = ROOT / shipped_onestep if shipped_onestep else models / "onestep.pt"
         onestep_command = [
             python,
             str(ROOT / "onestep_mve.py"),
@@ -372,10 +445,10 @@ def submit(grid: Grid, args: Args) -> list:
         ]
         onestep_command += [str(onestep), "--model-iterations", str(grid.onestep_model_iterations)]
         onestep_ref = None
-        if grid.onestep_algorithms:
+        if grid.onestep_algorithms and not shipped_onestep:
             log = str(onestep.with_suffix(".log"))
             onestep_ref = task.remote(
-                f"{dataset} one-step model", onestep_command, log, onestep.exists(), threads
+                f"{dataset} one-step model", onestep_command, log, onestep.exists(), threads, None
             )
         transformer = models / f"transformer-T{grid.sequence_length}.pt"
         transformer_command = [python, str(ROOT / "transformer_mve.py"), *data, "--model-only"]
@@ -389,7 +462,12 @@ def submit(grid: Grid, args: Args) -> list:
         if grid.transformer_algorithms:
             log = str(transformer.with_suffix(".log"))
             transformer_ref = task.remote(
-                f"{dataset} Transformer", transformer_command, log, transformer.exists(), threads
+                f"{dataset} Transformer",
+                transformer_command,
+                log,
+                transformer.exists(),
+                threads,
+                None,
             )
         refs += [ref for ref in (dwm_ref, onestep_ref, transformer_ref, da_ref) if ref]
 
@@ -491,24 +569,34 @@ def submit(grid: Grid, args: Args) -> list:
                         None,
                     )
                 )
-        for method, setting, command, iterations, model_ref in runs:
-            for seed in grid.seeds:
-                folder = out / dataset / method / setting / f"seed{seed}"
-                command_line = [
-                    *command,
-                    *data,
-                    "--seed",
-                    str(seed),
-                    "--num-iterations",
-                    str(iterations),
-                ]
-                command_line += [*grid.rl_flags, "--output-dir", str(folder)]
-                name = f"{dataset} {method} {setting} seed {seed}"
-                models = [model_ref] if model_ref else []
-                log = str(folder / "log.txt")
-                refs.append(
-                    task.remote(name, command_line, log, completed(folder), threads, *models)
-                )
+        queue += [(seed, dataset, data, *run) for run in runs for seed in grid.seeds]
+    cache_refs = {}  # dataset: the run that samples its shared cache
+    for seed, dataset, data, method, setting, command, iterations, model_ref in sorted(
+        queue, key=lambda run: run[0]
+    ):  # seed by seed: a sitting that stops early leaves whole seeds, not whole methods
+        folder = out / dataset / method / setting / f"seed{seed}"
+        command_line = [*command, *data, "--seed", str(seed), "--num-iterations", str(iterations)]
+        command_line += [*grid.rl_flags, "--output-dir", str(folder)]
+        name = f"{dataset} {method} {setting} seed {seed}"
+        record = None
+        if grid.record_dir:
+            path = ROOT / grid.record_dir / f"{dataset}__{method}__{setting}__seed{seed}.json"
+            horizon = int(setting[1:]) if setting.startswith("H") else None
+            record = {"path": str(path), "folder": str(folder), "dataset": dataset,
+                      "method": method, "horizon": horizon, "seed": seed}  # fmt: skip
+        done = completed(folder) or bool(record) and Path(record["path"]).exists()
+        models = [model_ref] if model_ref else []
+        if grid.shared_cache and method.startswith("DWM-"):
+            (out / dataset / "rollout_cache").mkdir(parents=True, exist_ok=True)
+            folder.mkdir(parents=True, exist_ok=True)
+            if not (folder / "rollout_cache").is_symlink():
+                (folder / "rollout_cache").symlink_to(out / dataset / "rollout_cache")
+            models += [cache_refs[dataset]] if dataset in cache_refs else []
+        ref = task.remote(name, command_line, str(folder / "log.txt"), done, threads, record,
+                          *models)  # fmt: skip
+        if grid.shared_cache and method.startswith("DWM-") and not done:
+            cache_refs.setdefault(dataset, ref)
+        refs.append(ref)
     return refs
 
 
