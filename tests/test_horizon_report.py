@@ -1,0 +1,58 @@
+"""benchmarks/horizon_report.py: the long-horizon study's table, the paper's gain and the figure, from
+hand-made records whose numbers are known."""
+
+import json
+import subprocess
+import sys
+
+from conftest import ROOT
+
+
+def record(method: str, horizon, seed: int, last_three: float) -> dict:
+    """A run whose evaluations end in three of `last_three` after a best of last_three + 10."""
+    scores = [0.0, last_three + 10, last_three, last_three, last_three]
+    evaluations = [{"iteration": 2000 * (i + 1), "normalized_mean": s, "return_mean": s}
+                   for i, s in enumerate(scores)]  # fmt: skip
+    cache = {"source": "sampled" if (method, horizon, seed) == ("DWM-TD3BC", 1, 1) else "loaded",
+             "seconds": 30.0} if method.startswith("DWM") else None  # fmt: skip
+    return {"dataset": "walker2d-medium-local", "method": method, "horizon": horizon, "seed": seed,
+            "evaluations": evaluations, "mean_raw_target": 100.0 * seed, "target_outside_fraction": 0.0,
+            "warned_at": 4000 if seed == 2 and method == "OneStep-TD3BC" else None,
+            "diverged": False, "iterations_per_second": 50.0, "rollout_cache": cache,
+            "wall_time_s": 60, "cpu_time_s": 55, "command": "..."}  # fmt: skip
+
+
+def test_the_report_gives_the_table_the_gain_at_the_best_h_and_the_figure(tmp_path):
+    lasts = {("DWM-TD3BC", 1): (10, 20), ("DWM-TD3BC", 3): (30, 40),  # best H 3: 35
+             ("OneStep-TD3BC", 1): (20, 30), ("OneStep-TD3BC", 3): (5, 15),  # best H 1: 25
+             ("TD3BC", None): (12, 14)}  # fmt: skip
+    folder = tmp_path / "records"
+    folder.mkdir()
+    for (method, horizon), values in lasts.items():
+        for seed, value in enumerate(values, 1):
+            path = folder / f"walker2d-medium-local__{method}__H{horizon}__seed{seed}.json"
+            path.write_text(json.dumps(record(method, horizon, seed, value)))
+    figure = tmp_path / "figure.png"
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "horizon_report.py"), "--records", str(folder),
+         "--figure", str(figure)], capture_output=True, text=True, cwd=ROOT, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert "10 runs recorded" in out
+    # best (the last three + 10) and last three, mean ± std over the two seeds; the paper's H = 3
+    assert (
+        "| walker2d-medium-local | DWM-TD3BC | 3 | 45.0 ± 5.0 | 35.0 ± 5.0 | 150.0 | 0.00% | 0/2, 0/2 | 2 | 74 |"
+        in out
+    )
+    assert (
+        "| walker2d-medium-local | OneStep-TD3BC | 1 | 35.0 ± 5.0 | 25.0 ± 5.0 | 150.0 | 0.00% | 1/2, 0/2 | 2 |  |"
+        in out
+    )
+    assert "| walker2d-medium-local | TD3BC | - | 23.0 ± 1.0 | 13.0 ± 1.0 |" in out
+    # each side at its best H: 35 against 25, the paper's way: 35 / 25 - 1
+    assert "35.0 against 25.0, +40% [" in out
+    assert (
+        "| walker2d-medium-local | DWM-TD3BC | 1 | 50.0 | 55 | sampled in 30 s, loaded 1x |" in out
+    )
+    assert figure.stat().st_size > 10_000
