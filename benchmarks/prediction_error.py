@@ -16,6 +16,9 @@ model's with the DWM's curves and a PNG of both; `benchmarks/report.py DIR` draw
         --dwm-checkpoint runs/held-out/dwm/hopper-medium-v2.pt \
         --onestep-checkpoint runs/held-out/onestep/hopper-medium-v2.pt \
         --transformer-checkpoint runs/held-out/transformer/hopper-medium-v2.pt
+
+The long-horizon study's figure (a T = 32 DWM over 31 steps, with the T = 8 DWM on the first 8 of the
+same windows): `--dwm-checkpoint` the T = 32 one, `--short-dwm-checkpoint` the T = 8 one.
 """
 
 import math
@@ -45,6 +48,9 @@ class Args:
     """the one-step model of onestep_mve.py, compared with the DWM; writes {checkpoint}.study.json and .study.png"""
     transformer_checkpoint: str | None = None
     """the Transformer of transformer_mve.py; writes {checkpoint}.study.json"""
+    short_dwm_checkpoint: str | None = None
+    """a DWM of a shorter T holding out the same episodes, on the first T steps of the same windows
+    (beside the one-step model's study)"""
     env: str = "hopper-medium-v2"
     """D4RL dataset name, e.g. hopper-medium-v2; selects the file and the evaluation env (the scripts' --env)"""
     dataset_path: str | None = None
@@ -87,7 +93,8 @@ def check_args(args: Args) -> None:
         sys.exit(
             "error: name a model to compare with the DWM: --onestep-checkpoint, --transformer-checkpoint or both"
         )
-    for flag in ("dwm_checkpoint", "onestep_checkpoint", "transformer_checkpoint"):
+    for flag in ("dwm_checkpoint", "onestep_checkpoint", "transformer_checkpoint",
+                 "short_dwm_checkpoint"):  # fmt: skip
         path = getattr(args, flag)
         if path is not None and not Path(path).is_file():
             sys.exit(
@@ -122,10 +129,12 @@ def mse_curves(
     }  # fmt: skip
 
 
-def onestep_against_dwm(dynamics, dwm, windows: train_dwm.Windows, args: Args) -> dict:
+def onestep_against_dwm(
+    dynamics, dwm, windows: train_dwm.Windows, args: Args, short_dwm=None
+) -> dict:
     """Both models on the same windows: the DWM samples the window in one call from s_t, the true a_t and the
     window's RTG; the one-step model steps from its own predictions with the data's true actions. Step 1 is s_t
-    (error 0) and r_t."""
+    (error 0) and r_t. A shorter DWM samples its own T steps from the same s_t, a_t and RTG."""
     chosen = choose_windows(
         windows, dwm.config["heldout_episodes"], args.prediction_windows, args.seed
     )
@@ -153,6 +162,16 @@ def onestep_against_dwm(dynamics, dwm, windows: train_dwm.Windows, args: Args) -
         one_step_states, torch.stack(predicted_rewards, 1), true_states, true_rewards
     )
     report["dwm"] = mse_curves(futures.states, futures.rewards, true_states, true_rewards)
+    if short_dwm is not None:
+        short = train_dwm.sample_futures(
+            short_dwm, true_states[:, 0], true_actions[:, 0],
+            torch.as_tensor(windows.rtg[rows[:, 0]], device=device),
+            args.guidance, args.sampling_steps, args.temperature,
+        )  # fmt: skip
+        length = short_dwm.horizon
+        report["dwm_short"] = mse_curves(
+            short.states, short.rewards, true_states[:, :length], true_rewards[:, :length]
+        ) | {"T": length}
     return report
 
 
@@ -191,8 +210,13 @@ def plot_onestep_against_dwm(report: dict, path: Path) -> None:
     for axis, key, title in zip(
         axes, ("observation_mse", "reward_mse"), ("observation MSE", "reward MSE")
     ):
-        for name, label in (("one_step", "one-step model"), ("dwm", "DWM")):
-            axis.plot(report["steps"], report[name][key], marker="o", label=label)
+        curves = [("one_step", "one-step model"), ("dwm", f"DWM, T = {len(report['steps'])}")]
+        curves += (
+            [("dwm_short", f"DWM, T = {report['dwm_short']['T']}")] if "dwm_short" in report else []
+        )
+        for name, label in curves:
+            steps = report["steps"][: len(report[name][key])]
+            axis.plot(steps, report[name][key], marker="o", markersize=3, label=label)
         axis.set(xlabel="prediction step", ylabel=title, title=f"{title}, {report['dataset']}")
         axis.legend()
     figure.tight_layout()
@@ -235,8 +259,20 @@ if __name__ == "__main__":
         windows = train_dwm.build_windows(
             dataset, dwm.horizon, dwm.config["gamma"]
         )  # the DWM's RTG
-        report = onestep_against_dwm(dynamics, dwm, windows, args)
-        report |= {"dwm_checkpoint": str(dwm_path), "model_checkpoint": str(model_path)}
+        short_dwm = None
+        if args.short_dwm_checkpoint:
+            with torch.random.fork_rng():  # built without a draw from the study's generator
+                short_dwm = train_dwm.load_dwm_checkpoint(
+                    Path(args.short_dwm_checkpoint), dataset, device
+                )
+            refuse_other_episodes("shorter DWM", short_dwm, dwm, dwm_path)
+            if short_dwm.horizon >= dwm.horizon:
+                sys.exit(
+                    f"error: --short-dwm-checkpoint has T = {short_dwm.horizon}, not below the DWM's {dwm.horizon}"
+                )
+        report = onestep_against_dwm(dynamics, dwm, windows, args, short_dwm)
+        report |= {"dwm_checkpoint": str(dwm_path), "model_checkpoint": str(model_path),
+                   "short_dwm_checkpoint": args.short_dwm_checkpoint}  # fmt: skip
         study_path = model_path.with_suffix(".study.json")
         train_dwm.save_atomically(report, study_path)
         plot_onestep_against_dwm(report, study_path.with_suffix(".png"))

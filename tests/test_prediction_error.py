@@ -147,6 +147,38 @@ def test_a_bad_input_is_one_line_with_nothing_written(flags, message, places, ho
     assert sorted(path for folder in folders for path in folder.iterdir()) == before
 
 
+def test_a_shorter_dwm_is_measured_on_the_first_steps_of_the_same_windows(
+    hopper_file, dwm_checkpoint, onestep_checkpoint, tmp_path
+):
+    """The long-horizon study's figure: a T = 8 DWM's 8 steps beside a longer one's and the one-step
+    model's, on the same windows; the other two curves are those of the study without it."""
+    short = tmp_path / "short.pt"  # T = 4, the same held-out episodes (the same --holdout-fraction)
+    result = run_script("train_dwm.py", "--dataset-path", hopper_file, "--eval-env", "Hopper-v4",
+                        "--preset", "small", "--num-iterations", "5", "--sequence-length", "4",
+                        "--holdout-fraction", "0.2", "--checkpoint", short, "--output-dir", tmp_path)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    models = ["--dwm-checkpoint", dwm_checkpoint, "--onestep-checkpoint", onestep_checkpoint]
+    studies = []
+    for extra in ([], ["--short-dwm-checkpoint", short]):
+        result = run_script(SCRIPT, "--dataset-path", hopper_file, *models, *extra,
+                            "--prediction-windows", "10")  # fmt: skip
+        assert result.returncode == 0, result.stderr
+        studies.append(json.loads(onestep_checkpoint.with_suffix(".study.json").read_text()))
+    alone, beside = studies
+    assert (beside["one_step"], beside["dwm"]) == (alone["one_step"], alone["dwm"])
+    curves = beside["dwm_short"]
+    assert curves["T"] == 4 and len(curves["observation_mse"]) == len(curves["reward_mse"]) == 4
+    assert curves["observation_mse"][0] == 0.0 and curves["observation_mse"][-1] > 0
+    assert beside["short_dwm_checkpoint"] == str(short) and "dwm_short" not in alone
+    result = run_script(SCRIPT, "--dataset-path", hopper_file, "--dwm-checkpoint", short,
+                        "--onestep-checkpoint", onestep_checkpoint, "--short-dwm-checkpoint",
+                        dwm_checkpoint)  # fmt: skip
+    assert result.returncode == 1
+    assert result.stderr.strip() == (
+        "error: --short-dwm-checkpoint has T = 8, not below the DWM's 4"
+    )
+
+
 def test_the_dwm_is_required(hopper_file, places, capsys):
     code, printed = run_in_process(
         SCRIPT, ["--dataset-path", str(hopper_file), "--onestep-checkpoint", "x.pt"], capsys
