@@ -884,21 +884,19 @@ def make_eval_envs(spec: dict, num_envs: int) -> gym.vector.VectorEnv:
     """The envs of spec (Dataset.evaluation): a MuJoCo task as gymnasium has it, or a maze as D4RL
     evaluates it (the goal fixed; the point goes on at it, the ant starts at its reset cell, stops
     there), its observation the data's: the point's [x, y, vx, vy], the ant's x, y, 27 more (29)."""
-    eval_env = spec["eval_env"]
     if "goal_cell" not in spec:
         with warnings.catch_warnings():  # gymnasium calls v4 out of date at every make; for D4RL's
             # v2 data it is the right env, the MuJoCo model of D4RL's gym v3 (TASKS)
             warnings.filterwarnings("ignore", ".*-v4 is out of date", DeprecationWarning)
-            return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync")
+            return gym.make_vec(spec["eval_env"], num_envs=num_envs, vectorization_mode="sync")
     with contextlib.redirect_stderr(io.StringIO()):  # its import prints a note on its Adroit envs
         import gymnasium_robotics  # registers the mazes (imported only where a maze is evaluated)
-
     gym.register_envs(gymnasium_robotics)
-    maze_map = [list(row) for row in gym.spec(eval_env).kwargs["maze_map"]]
+    maze_map = [list(row) for row in gym.spec(spec["eval_env"]).kwargs["maze_map"]]
     ant = "reset_cell" in spec  # from its reset cell; v5 adds contact forces to Minari's 27 numbers
     for (row, col), letter in [(spec["goal_cell"], "g")] + [(spec.get("reset_cell"), "r")] * ant:
         maze_map[row][col] = letter
-    return gym.make_vec(eval_env, num_envs=num_envs, vectorization_mode="sync",
+    return gym.make_vec(spec["eval_env"], num_envs=num_envs, vectorization_mode="sync",
                         wrappers=[lambda env: FixedGoal(env, spec)], maze_map=maze_map,
                         continuing_task=True, reset_target=False,
                         **({"include_cfrc_ext_in_observation": False} if ant else {}))  # fmt: skip
