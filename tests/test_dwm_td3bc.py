@@ -103,7 +103,7 @@ def test_an_interrupted_run_keeps_its_policy_and_results(hopper_file, tmp_path):
         and results["evaluations"][-1]["iteration"] == results["iterations_done"]
     )
     policy = torch.load(results_path.parent / "policy.pt", weights_only=False)
-    assert set(policy) == {"actor", "act_dim", "obs_mean", "obs_std", "eval_env", "critic"}
+    assert set(policy) == {"actor", "act_dim", "obs_mean", "obs_std", "evaluation", "critic"}
     critic = dwm_td3bc.Critic(11, 3)
     critic.load_state_dict(policy["critic"])  # the twin Q networks, whole
 
