@@ -32,7 +32,7 @@ def toy_dataset(rewards_per_episode, terminal_per_episode, obs_dim=3, act_dim=2)
     observations = np.arange(n * obs_dim, dtype=np.float32).reshape(n, obs_dim)
     return dwm.Dataset(
         "toy", "hopper", "Hopper-v4", observations, np.full((n, act_dim), 0.5, np.float32), rewards,
-        observations + 1000, terminals, ends, "--env toy",
+        observations + 1000, terminals, ends, "--env toy", dwm.TASKS["hopper"],
     )  # fmt: skip
 
 
