@@ -590,7 +590,7 @@ def submit(grid: Grid, args: Args) -> list:
             (out / dataset / "rollout_cache").mkdir(parents=True, exist_ok=True)
             folder.mkdir(parents=True, exist_ok=True)
             if not (folder / "rollout_cache").is_symlink():
-                (folder / "rollout_cache").symlink_to(out / dataset / "rollout_cache")
+                (folder / "rollout_cache").symlink_to((out / dataset / "rollout_cache").absolute())
             models += [cache_refs[dataset]] if dataset in cache_refs else []
         ref = task.remote(name, command_line, str(folder / "log.txt"), done, threads, record,
                           *models)  # fmt: skip

@@ -160,7 +160,9 @@ def test_a_recorded_study_ships_its_models_shares_one_cache_and_resumes_from_its
         dwm_checkpoints={"hopper-medium-local": str(models / "dwm-T4.pt")},
         onestep_checkpoints={"hopper-medium-local": str(models / "onestep.pt")},
     )  # fmt: skip
-    args = sweep["Args"](grid="smoke", output_dir=str(tmp_path / "runs"))
+    # a relative --output-dir, as a user gives it (the runs' cwd is the repository, as this test's)
+    args = sweep["Args"](grid="smoke", output_dir=os.path.relpath(tmp_path / "runs", ROOT))
+    monkeypatch.chdir(ROOT)
     ray.init(num_cpus=2, include_dashboard=False)
     try:
         first = ray.get(sweep["submit"](grid, args))
