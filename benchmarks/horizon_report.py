@@ -11,7 +11,7 @@ one-step model as the paper computes its 44% (each method at its best H, average
 families: sum of DWM over sum of one-step, minus 1) with a 95% stratified-bootstrap interval (rliable,
 over the seeds); and the cost of each H (RL iterations per second, CPU seconds a run, the shared cache).
 
-    python benchmarks/horizon_report.py                                   # docs/horizon/*.json
+    python benchmarks/horizon_report.py                          # docs/horizon/*__seed*.json
     python benchmarks/horizon_report.py --records DIR --figure PNG
 """
 
@@ -189,7 +189,7 @@ def draw(grouped: dict[tuple, list[dict]], path: Path) -> None:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     folder = ROOT / args.records
-    records = [json.loads(path.read_text()) for path in sorted(folder.glob("*.json"))]
+    records = [json.loads(path.read_text()) for path in sorted(folder.glob("*__seed*.json"))]
     if not records:
         sys.exit(
             f"error: no records in {folder}; run `python benchmarks/sweep.py --grid local-horizon`"
