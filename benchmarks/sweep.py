@@ -345,14 +345,11 @@ def write_record(record: dict, command: list[str], wall: float, cpu: float) -> N
     results_path = max(Path(record["folder"]).glob("*/results.json"), key=os.path.getmtime)
     results = json.loads(results_path.read_text())
     keys = ("mean_raw_target", "target_outside_fraction", "target_bound", "warned_at", "diverged",
-            "diverged_at", "data_return_max", "iterations_per_second", "rollout_cache")  # fmt: skip
+            "diverged_at", "data_return_max", "iterations_per_second")  # fmt: skip
     entry = {key: record[key] for key in ("dataset", "method", "horizon", "seed")}
     entry |= {"evaluations": results["evaluations"], **{key: results.get(key) for key in keys}}
-    entry["rollout_cache"] = entry[
-        "rollout_cache"
-    ] and {  # the file is the machine's, not the record's
-        key: entry["rollout_cache"][key] for key in ("source", "seconds")
-    }
+    cache = results.get("rollout_cache")  # its path is the machine's, not the record's
+    entry["rollout_cache"] = {key: cache[key] for key in ("source", "seconds")} if cache else None
     shown = [Path(part).relative_to(ROOT).as_posix() if part.startswith(str(ROOT)) else part
              for part in command[1:]]  # fmt: skip
     entry |= {"wall_time_s": round(wall), "cpu_time_s": round(cpu), "command": " ".join(shown)}
