@@ -106,7 +106,7 @@ class Grid:
     dwm_checkpoints: dict[str, str] = dataclasses.field(default_factory=dict)
     onestep_checkpoints: dict[str, str] = dataclasses.field(default_factory=dict)
     # one rollout cache for the DWM runs of a dataset: the first not yet done samples it, the others
-    # wait for it and load it ({output-dir}/{dataset}/rollout_cache)
+    # load it ({output-dir}/{dataset}/rollout_cache), and the dataset's later runs wait for it
     shared_cache: bool = False
     # a folder (under the repository) for one record per finished run; a run with a record is done
     record_dir: str = ""
@@ -588,7 +588,10 @@ def submit(grid: Grid, args: Args) -> list:
             folder.mkdir(parents=True, exist_ok=True)
             if not (folder / "rollout_cache").is_symlink():
                 (folder / "rollout_cache").symlink_to((out / dataset / "rollout_cache").absolute())
-            models += [cache_refs[dataset]] if dataset in cache_refs else []
+        if grid.shared_cache and dataset in cache_refs:  # every later run of the dataset waits for
+            # its cache, not only the DWM runs: Ray starts a task whose inputs came late after those
+            # that had theirs, so the DWM runs would otherwise go after every other run of the grid
+            models.append(cache_refs[dataset])
         ref = task.remote(name, command_line, str(folder / "log.txt"), done, threads, record,
                           *models)  # fmt: skip
         if grid.shared_cache and method.startswith("DWM-") and not done:
