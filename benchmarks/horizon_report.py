@@ -129,6 +129,30 @@ def gain(grouped: dict[tuple, list[dict]]) -> list[str]:
     return [line]
 
 
+def holds(grouped: dict[tuple, list[dict]]) -> list[str]:
+    """Whether a method keeps its return from H = 1 to H = 31: the seeds' mean of the last three at
+    H = 1, at its best H and at H = 31, and H = 31's difference from each with a 95% bootstrap
+    interval (each side's seeds resampled on their own: they are different runs)."""
+    lines = ["| data | method | H = 1 | best H | H = 31 | H = 31 - H = 1 [95% CI] | H = 31 - best H [95% CI] |",
+             "| --- " * 7 + "|"]  # fmt: skip
+    for dataset, method in sorted({(d, m) for d, m, h in grouped if h == 31}):
+        scores = {h: np.array([[last_three(r)] for r in runs])
+                  for (d, m, h), runs in grouped.items() if (d, m) == (dataset, method)}  # fmt: skip
+        if 1 not in scores:
+            continue
+        best_h = max(scores, key=lambda h: scores[h].mean())
+        differences = []
+        for other in (1, best_h):
+            point, (low, high) = bootstrap(
+                lambda a, b: a.mean() - b.mean(), scores[31], scores[other]
+            )
+            differences.append(f"{float(np.ravel(point)[0]):+.1f} [{float(np.ravel(low)[0]):+.1f}, "
+                               f"{float(np.ravel(high)[0]):+.1f}]")  # fmt: skip
+        lines.append(f"| {dataset} | {method} | {scores[1].mean():.1f} | {scores[best_h].mean():.1f} "
+                     f"(H {best_h}) | {scores[31].mean():.1f} | {' | '.join(differences)} |")  # fmt: skip
+    return lines
+
+
 def cost(grouped: dict[tuple, list[dict]]) -> list[str]:
     lines = ["| data | method | H | RL it/s | CPU s a run | its cache |", "| --- " * 6 + "|"]
     for (dataset, method, horizon), runs in sorted(
@@ -200,6 +224,8 @@ if __name__ == "__main__":
         "\n".join(table(grouped))
         + "\n\n"
         + "\n".join(gain(grouped))
+        + "\n\n"
+        + "\n".join(holds(grouped))
         + "\n\n"
         + "\n".join(cost(grouped))
     )
