@@ -92,10 +92,11 @@ def table(grouped: dict[tuple, list[dict]]) -> list[str]:
     return lines
 
 
-def gain(grouped: dict[tuple, list[dict]]) -> list[str]:
-    """The paper's 44%: each method at its best H (the seeds' mean of the last three), summed over the
-    files and families, DWM over one-step, minus 1. Its interval resamples each side's seeds (rliable's
-    stratified bootstrap: a side's every H must have the same number of seeds)."""
+def gain(grouped: dict[tuple, list[dict]], most_h: int) -> list[str]:
+    """The paper's 44%: each method at its best H up to most_h (the seeds' mean of the last three),
+    summed over the files and families, DWM over one-step, minus 1. Its interval resamples each side's
+    seeds (rliable's stratified bootstrap: a side's every H must have the same number of seeds)."""
+    grouped = {key: runs for key, runs in grouped.items() if (key[2] or 0) <= most_h}
     groups = sorted({(d, family_of(m)) for d, m, _ in grouped if m.startswith("OneStep")})
     groups = [g for g in groups if any((g[0], f"DWM-{g[1]}") == (d, m) for d, m, _ in grouped)]
     matrices, sizes = {}, {}
@@ -122,7 +123,7 @@ def gain(grouped: dict[tuple, list[dict]]) -> list[str]:
     dwm, onestep = at_best_h(matrices["DWM"], "DWM"), at_best_h(matrices["OneStep"], "OneStep")
     named = ", ".join(f"{d} {f}" for d, f in groups)
     seeds = f"{len(matrices['DWM'])} and {len(matrices['OneStep'])} seeds"
-    line = (f"The DWM's gain over the one-step model, each at its best H ({named}; {seeds}, last three): "
+    line = (f"The DWM's gain over the one-step model, each at its best H up to {most_h} ({named}; {seeds}, last three): "
             f"{dwm.mean():.1f} against {onestep.mean():.1f}, {float(np.ravel(point)[0]):+.0%} "
             f"[{float(np.ravel(low)[0]):+.0%}, {float(np.ravel(high)[0]):+.0%}] (the paper: +44% on "
             "D4RL's 9 tasks, H in 1-7)")  # fmt: skip
@@ -143,6 +144,9 @@ def holds(grouped: dict[tuple, list[dict]]) -> list[str]:
         best_h = max(scores, key=lambda h: scores[h].mean())
         differences = []
         for other in (1, best_h):
+            if other == 31:  # H = 31 is the best: against itself, 0
+                differences.append("0 (the best)")
+                continue
             point, (low, high) = bootstrap(
                 lambda a, b: a.mean() - b.mean(), scores[31], scores[other]
             )
@@ -223,7 +227,7 @@ if __name__ == "__main__":
     print(
         "\n".join(table(grouped))
         + "\n\n"
-        + "\n".join(gain(grouped))
+        + "\n".join(gain(grouped, 31) + gain(grouped, 7))  # 7: the paper's range for its 44%
         + "\n\n"
         + "\n".join(holds(grouped))
         + "\n\n"

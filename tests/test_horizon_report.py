@@ -24,7 +24,7 @@ def record(method: str, horizon, seed: int, last_three: float) -> dict:
 
 def test_the_report_gives_the_table_the_gain_at_the_best_h_and_the_figure(tmp_path):
     lasts = {("DWM-TD3BC", 1): (10, 20), ("DWM-TD3BC", 3): (30, 40),  # best H 3: 35
-             ("DWM-TD3BC", 31): (20, 30),
+             ("DWM-TD3BC", 31): (40, 50),  # best H up to 31: 45
              ("OneStep-TD3BC", 1): (20, 30), ("OneStep-TD3BC", 3): (5, 15),  # best H 1: 25
              ("TD3BC", None): (12, 14)}  # fmt: skip
     folder = tmp_path / "records"
@@ -51,11 +51,18 @@ def test_the_report_gives_the_table_the_gain_at_the_best_h_and_the_figure(tmp_pa
         in out
     )
     assert "| walker2d-medium-local | TD3BC | - | 23.0 ± 1.0 | 13.0 ± 1.0 |" in out
-    # each side at its best H: 35 against 25, the paper's way: 35 / 25 - 1
-    assert "35.0 against 25.0, +40% [" in out
-    # H = 31 (25) against H = 1 (15) and the best H (3: 35); OneStep-TD3BC has no H = 31
-    assert "| walker2d-medium-local | DWM-TD3BC | 15.0 | 35.0 (H 3) | 25.0 | +10.0 [" in out
-    assert "] | -10.0 [" in out and "| OneStep-TD3BC | 25.0 |" not in out
+    # each side at its best H, the paper's way: 45 / 25 - 1 and, up to H = 7 (the paper's range), 35 / 25 - 1
+    assert (
+        "best H up to 31 (walker2d-medium-local TD3BC; 2 and 2 seeds, last three): 45.0 against 25.0, +80% ["
+        in out
+    )
+    assert (
+        "best H up to 7 (walker2d-medium-local TD3BC; 2 and 2 seeds, last three): 35.0 against 25.0, +40% ["
+        in out
+    )
+    # H = 31 (45) against H = 1 (15) and the best H (31 itself); OneStep-TD3BC has no H = 31
+    assert "| walker2d-medium-local | DWM-TD3BC | 15.0 | 45.0 (H 31) | 45.0 | +30.0 [" in out
+    assert "] | 0 (the best) |" in out and "| OneStep-TD3BC | 25.0 |" not in out
     assert (
         "| walker2d-medium-local | DWM-TD3BC | 1 | 50.0 | 55 | sampled in 30 s, loaded 1x |" in out
     )
