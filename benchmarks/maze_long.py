@@ -42,9 +42,15 @@ METHODS = {
     "DWM-IQL": ("dwm_iql.py", ("--horizon", "7")),
     "IQL": ("dwm_iql.py", ("--world-model", "none")),
     "DD": ("decision_diffuser.py", ("--preset", "small")),  # its own U-Net, at --dd-iterations
-    # less behaviour cloning (BENCHMARKS.md, DWM-TD3BC's fall): not run unless --methods names them
+    # the settings' arms (issue 44), not run unless --methods names them: less behaviour cloning
+    # (BENCHMARKS.md, DWM-TD3BC's fall), and DWM-IQL's target without the lambda-return's mix of
+    # imagined steps (lambda 1: the H-step return alone) or with one imagined step (H 1: IQL's own)
     "DWM-TD3BC alpha 10": ("dwm_td3bc.py", ("--horizon", "7", "--alpha", "10")),
     "TD3+BC alpha 10": ("dwm_td3bc.py", ("--world-model", "none", "--alpha", "10")),
+    "DWM-TD3BC alpha 5": ("dwm_td3bc.py", ("--horizon", "7", "--alpha", "5")),
+    "TD3+BC alpha 5": ("dwm_td3bc.py", ("--world-model", "none", "--alpha", "5")),
+    "DWM-IQL lambda 1": ("dwm_iql.py", ("--horizon", "7", "--lam", "1")),
+    "DWM-IQL H 1": ("dwm_iql.py", ("--horizon", "1")),
 }
 # the paper's numbers on D4RL's files (its sparse-reward table, 0-1 times 100) and CORL's last
 # scores on D4RL's maze2d files: other data, other references
@@ -61,7 +67,7 @@ class Args:
     mazes: tuple[str, ...] = ("umaze", "medium", "large")
     """the local mazes to run (maze2d-{maze}-local)"""
     methods: tuple[str, ...] = ("DWM-TD3BC", "TD3+BC", "DWM-IQL", "IQL", "DD")
-    """of METHODS (DD's runs after the others: the slowest per iteration; the alpha arms last)"""
+    """of METHODS (DD's runs after the others: the slowest per iteration; the settings' arms last)"""
     seeds: tuple[int, ...] = (1, 2, 3)
     """seeds of every method"""
     num_iterations: int = 100_000
@@ -162,11 +168,7 @@ def print_table(records: list[dict]) -> None:
                 ratio = (total["DWM-TD3BC"] + total["DWM-IQL"]) / (total["TD3+BC"] + total["IQL"])
                 print(f"\n{maze}: DWM-TD3BC + DWM-IQL, {len(rows['IQL'])} seeds each, cost "
                       f"{ratio:.2f}x TD3+BC + IQL in {unit} ({cache})")  # fmt: skip
-    for dwm, twin in (
-        ("DWM-TD3BC", "TD3+BC"),
-        ("DWM-IQL", "IQL"),
-        ("DWM-TD3BC alpha 10", "TD3+BC alpha 10"),
-    ):
+    for dwm, twin in ((x, twin_of(x)) for x in METHODS if x.startswith("DWM-")):
         mazes = sorted({m for m, x in runs if x == dwm} & {m for m, x in runs if x == twin})
         seeds = min((len(runs[m, x]) for m in mazes for x in (dwm, twin)), default=0)
         if not mazes or seeds == 0:
@@ -180,6 +182,34 @@ def print_table(records: list[dict]) -> None:
               f"{iqm_dwm:.1f} [{low[0]:.1f}, {high[0]:.1f}] against {iqm_twin:.1f} "
               f"[{low_t[0]:.1f}, {high_t[0]:.1f}]; P({dwm} > {twin}) = {float(np.ravel(p)[0]):.2f} "
               f"[{float(np.ravel(p_low)[0]):.2f}, {float(np.ravel(p_high)[0]):.2f}]")  # fmt: skip
+
+
+def twin_of(method: str) -> str:
+    """The model-free run a DWM run is held against: at the same alpha (TD3+BC alpha 10 for DWM-TD3BC
+    alpha 10), else the family's default (IQL for every DWM-IQL arm)."""
+    twin = method.replace("DWM-TD3BC", "TD3+BC").replace("DWM-IQL", "IQL")
+    return twin if twin in METHODS else twin.split(" ")[0]
+
+
+def print_best_settings(records: list[dict]) -> None:
+    """Each method at its own best setting per maze (the paper's protocol: the best mean of the last
+    three over the settings run for all its seeds), DWM-X against X."""
+    last = {}
+    for r in records:
+        last.setdefault((r["maze"], r["method"]), []).append(np.mean(r["scores"][-3:]))
+    for maze, family, twin in sorted({(m, x.split(" ")[0], twin_of(x.split(" ")[0]))
+                                      for m, x in last if x.startswith("DWM-")}):  # fmt: skip
+        best = {}
+        for side in (family, twin):
+            arms = [x for m, x in last if m == maze and x.split(" ")[0] == side]
+            seeds = max(len(last[maze, x]) for x in arms)
+            best[side] = max((x for x in arms if len(last[maze, x]) == seeds),
+                             key=lambda x: np.mean(last[maze, x]))  # fmt: skip
+        (dwm, dwm_scores), (other, other_scores) = ((x, last[maze, x]) for x in best.values())
+        print(f"\n{maze}: each at its best setting, {dwm} {np.mean(dwm_scores):.1f} ± "
+              f"{np.std(dwm_scores):.1f} against {other} {np.mean(other_scores):.1f} ± "
+              f"{np.std(other_scores):.1f} (last three): "
+              f"{np.mean(dwm_scores) - np.mean(other_scores):+.1f}")  # fmt: skip
 
 
 def draw_curves(records: list[dict], path: Path) -> None:
@@ -227,18 +257,20 @@ if __name__ == "__main__":
         sys.exit(0)
     if args.table:  # of the runs that --mazes and --seeds name (--seeds 1 2: before seed 3 is in)
         named = [f"maze2d-{maze}-local" for maze in args.mazes]
-        print_table([r for r in records if "failed" not in r and r["seed"] in args.seeds
-                     and r["maze"] in named])  # fmt: skip
+        chosen = [r for r in records if "failed" not in r and r["seed"] in args.seeds
+                  and r["maze"] in named]  # fmt: skip
+        print_table(chosen)
+        print_best_settings(chosen)
         sys.exit(0)
     done = {(r["maze"], r["method"], r["seed"]) for r in records if "failed" not in r}
 
     def order(task: tuple) -> tuple:
         """Maze by maze; in each, the first DWM run (it samples the maze's cache), the model-free
         runs beside it, then the DWM runs that load the cache; DD's runs after all the others, and
-        the alpha arms last."""
+        the settings' arms last."""
         maze, method, seed = task
         loads_cache = "DWM" in method and (method, seed) != ("DWM-TD3BC", 1)
-        return "alpha" in method, method == "DD", args.mazes.index(maze), loads_cache, seed
+        return " " in method, method == "DD", args.mazes.index(maze), loads_cache, seed
 
     tasks = itertools.product(args.mazes, args.methods, args.seeds)
     todo = [t for t in sorted(tasks, key=order) if (f"maze2d-{t[0]}-local", *t[1:]) not in done]

@@ -69,3 +69,31 @@ def test_dd_has_its_row_without_a_critic(capsys):
     assert "| maze2d-umaze-local | DD | 3.0 ± 0.0 | 2.0 ± 0.0 | (no critic) | 1 | 40 |  |" in (
         capsys.readouterr().out
     )
+
+
+def test_each_arm_against_its_twin_and_each_method_at_its_best_setting(capsys):
+    """An alpha arm is held against the model-free run at its alpha, a DWM-IQL arm against IQL; at
+    each one's best, the arm with the best mean of the last three among those with every seed."""
+    records = [
+        record("DWM-TD3BC", 1, [0.0, 10.0, 20.0, 30.0]),  # last three 20
+        record("DWM-TD3BC alpha 10", 1, [0.0, 60.0, 70.0, 80.0]),  # 70
+        record("TD3+BC", 1, [0.0, 40.0, 50.0, 60.0]),  # 50
+        record("TD3+BC alpha 10", 1, [0.0, 0.0, 0.0, 0.0]),  # 0
+        record("DWM-IQL lambda 1", 1, [0.0, 1.0, 2.0, 3.0]),  # 2
+        record("IQL", 1, [0.0, 4.0, 5.0, 6.0]),  # 5
+    ]
+    records += [r | {"seed": 2} for r in records]
+    records.append(record("TD3+BC alpha 5", 1, [0.0, 90.0, 90.0, 90.0]))  # 90, one seed of two
+    maze_long.print_table(records)
+    maze_long.print_best_settings(records)
+    printed = capsys.readouterr().out
+    assert "P(DWM-TD3BC alpha 10 > TD3+BC alpha 10) = 1.00" in printed
+    assert "P(DWM-IQL lambda 1 > IQL) = 0.00" in printed
+    assert (
+        "maze2d-umaze-local: each at its best setting, DWM-TD3BC alpha 10 70.0 ± 0.0 against "
+        "TD3+BC 50.0 ± 0.0 (last three): +20.0"
+    ) in printed
+    assert (
+        "maze2d-umaze-local: each at its best setting, DWM-IQL lambda 1 2.0 ± 0.0 against "
+        "IQL 5.0 ± 0.0 (last three): -3.0"
+    ) in printed
