@@ -106,7 +106,7 @@ class Grid:
     dwm_checkpoints: dict[str, str] = dataclasses.field(default_factory=dict)
     onestep_checkpoints: dict[str, str] = dataclasses.field(default_factory=dict)
     # one rollout cache for the DWM runs of a dataset: the first not yet done samples it, the others
-    # load it ({output-dir}/{dataset}/rollout_cache), and the dataset's later runs wait for it
+    # load it ({output-dir}/{dataset}/rollout_cache), and every later run waits for the caches
     shared_cache: bool = False
     # a folder (under the repository) for one record per finished run; a run with a record is done
     record_dir: str = ""
@@ -373,7 +373,9 @@ def run_task(
 ) -> dict:
     """Run one command line, its output into `log`, unless it is already complete; after the model tasks it needs.
     With `record`, a finished run's record is written (write_record)."""
-    failed = [model["name"] for model in models if model["status"] == "failed"]
+    dataset = name.split(" ")[0]  # another file's cache only orders the queue (submit)
+    failed = [model["name"] for model in models
+              if model["status"] == "failed" and model["name"].split(" ")[0] == dataset]  # fmt: skip
     if failed:
         return {
             "name": name,
@@ -588,14 +590,16 @@ def submit(grid: Grid, args: Args) -> list:
             folder.mkdir(parents=True, exist_ok=True)
             if not (folder / "rollout_cache").is_symlink():
                 (folder / "rollout_cache").symlink_to((out / dataset / "rollout_cache").absolute())
-        if grid.shared_cache and dataset in cache_refs:  # every later run of the dataset waits for
-            # its cache, not only the DWM runs: Ray starts a task whose inputs came late after those
-            # that had theirs, so the DWM runs would otherwise go after every other run of the grid
-            models.append(cache_refs[dataset])
+        samples_cache = grid.shared_cache and method.startswith("DWM-") and not done
+        samples_cache = samples_cache and dataset not in cache_refs
+        if grid.shared_cache and not samples_cache:  # every later run waits for every cache known
+            # so far, not only the DWM runs of its file: Ray starts a task whose inputs came late
+            # after those that had theirs, so runs waiting on different caches would go file by file
+            models += list(cache_refs.values())
         ref = task.remote(name, command_line, str(folder / "log.txt"), done, threads, record,
                           *models)  # fmt: skip
-        if grid.shared_cache and method.startswith("DWM-") and not done:
-            cache_refs.setdefault(dataset, ref)
+        if samples_cache:
+            cache_refs[dataset] = ref
         refs.append(ref)
     return refs
 

@@ -185,3 +185,37 @@ def test_a_recorded_study_ships_its_models_shares_one_cache_and_resumes_from_its
     assert records["hopper-medium-local__TD3BC__model-free__seed1.json"]["horizon"] is None
     assert all(set(r) >= {"mean_raw_target", "target_outside_fraction", "warned_at", "diverged"}
                for r in records.values())  # fmt: skip
+
+
+def test_a_study_of_two_files_queues_its_runs_seed_by_seed_behind_every_cache(tmp_path):
+    """Ray starts a task whose inputs came late after those that had theirs: so every run after the
+    first of each file's cache-sampling runs waits on every cache known when it is queued, and the
+    runs go seed by seed, not file by file. Another file's failed cache does not fail a run."""
+    sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
+    queued = []
+
+    class Queue:  # run_task as submit calls it: the names in order, each with the refs it waits on
+        def options(self, **_):
+            return self
+
+        def remote(self, name, command, log, done, threads, record, *models):
+            queued.append((name, list(models)))
+            return name
+
+    sweep["submit"].__globals__["run_task"] = Queue()
+    grid = dataclasses.replace(
+        sweep["GRIDS"]["local-horizon"], seeds=(1, 2), record_dir=str(tmp_path / "records")
+    )
+    sweep["submit"](grid, sweep["Args"](grid="local-horizon", output_dir=str(tmp_path / "runs")))
+    names = [name for name, _ in queued]
+    samplers = [name for name, models in queued if not models]
+    assert samplers == [f"{data} DWM-TD3BC H1 seed 1" for data in grid.datasets]
+    after = names.index(samplers[1]) + 1
+    assert all(models == samplers for _, models in queued[after:]) and len(names) == 88
+    assert [name[-1] for name in names] == sorted(name[-1] for name in names)  # seed 1, then 2
+
+    run, log = sweep["run_task"]._function, str(tmp_path / "log.txt")
+    failed_cache = {"name": f"{grid.datasets[0]} DWM-TD3BC H1 seed 1", "status": "failed"}
+    for data, status in zip(grid.datasets, ("failed", "done")):  # its own file's, another's
+        run_name = f"{data} TD3BC model-free seed 1"
+        assert run(run_name, ["true"], log, False, 1, None, failed_cache)["status"] == status
