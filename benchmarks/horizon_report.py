@@ -9,7 +9,9 @@ model-free twin as a line); a table of best and last three per H with the mean r
 raw targets outside the feasible range (what the bound clips) and the alarm; the DWM's gain over the
 one-step model as the paper computes its 44% (each method at its best H, averaged over files and
 families: sum of DWM over sum of one-step, minus 1) with a 95% stratified-bootstrap interval (rliable,
-over the seeds); and the cost of each H (RL iterations per second, CPU seconds a run, the shared cache).
+over the seeds), at the best H up to 31 and up to 7 (the paper's range); whether each method holds its
+return from H = 1 to H = 31 (the differences, with intervals); and the cost of each H (RL iterations
+per second, CPU seconds a run, the shared cache).
 
     python benchmarks/horizon_report.py                          # docs/horizon/*__seed*.json
     python benchmarks/horizon_report.py --records DIR --figure PNG

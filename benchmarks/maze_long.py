@@ -44,7 +44,7 @@ METHODS = {
     "DD": ("decision_diffuser.py", ("--preset", "small")),  # its own U-Net, at --dd-iterations
     # the settings' arms (issue 44), not run unless --methods names them: less behaviour cloning
     # (BENCHMARKS.md, DWM-TD3BC's fall), and DWM-IQL's target without the lambda-return's mix of
-    # imagined steps (lambda 1: the H-step return alone) or with one imagined step (H 1: IQL's own)
+    # imagined steps (lambda 1: the H-step return alone) or with one imagined step (H 1: IQL's target on the model's step)
     "DWM-TD3BC alpha 10": ("dwm_td3bc.py", ("--horizon", "7", "--alpha", "10")),
     "TD3+BC alpha 10": ("dwm_td3bc.py", ("--world-model", "none", "--alpha", "10")),
     "DWM-TD3BC alpha 5": ("dwm_td3bc.py", ("--horizon", "7", "--alpha", "5")),
@@ -197,15 +197,21 @@ def print_best_settings(records: list[dict]) -> None:
     last = {}
     for r in records:
         last.setdefault((r["maze"], r["method"]), []).append(np.mean(r["scores"][-3:]))
+
+    def best_arm(maze: str, side: str) -> str | None:  # of the arms with the side's most seeds
+        arms = [x for m, x in last if m == maze and x.split(" ")[0] == side]
+        if not arms:
+            return None
+        seeds = max(len(last[maze, x]) for x in arms)
+        full = [x for x in arms if len(last[maze, x]) == seeds]
+        return max(full, key=lambda x: np.mean(last[maze, x]))
+
     for maze, family, twin in sorted({(m, x.split(" ")[0], twin_of(x.split(" ")[0]))
                                       for m, x in last if x.startswith("DWM-")}):  # fmt: skip
-        best = {}
-        for side in (family, twin):
-            arms = [x for m, x in last if m == maze and x.split(" ")[0] == side]
-            seeds = max(len(last[maze, x]) for x in arms)
-            best[side] = max((x for x in arms if len(last[maze, x]) == seeds),
-                             key=lambda x: np.mean(last[maze, x]))  # fmt: skip
-        (dwm, dwm_scores), (other, other_scores) = ((x, last[maze, x]) for x in best.values())
+        dwm, other = best_arm(maze, family), best_arm(maze, twin)
+        if other is None:  # no model-free run on this maze among the records chosen
+            continue
+        dwm_scores, other_scores = last[maze, dwm], last[maze, other]
         print(f"\n{maze}: each at its best setting, {dwm} {np.mean(dwm_scores):.1f} ± "
               f"{np.std(dwm_scores):.1f} against {other} {np.mean(other_scores):.1f} ± "
               f"{np.std(other_scores):.1f} (last three): "
