@@ -273,7 +273,7 @@ if __name__ == "__main__":
     def order(task: tuple) -> tuple:
         """Maze by maze; in each, the first DWM run (it samples the maze's cache), the model-free
         runs beside it, then the DWM runs that load the cache; DD's runs after all the others, and
-        the settings' arms last (the first DWM-TD3BC arm's first seed samples the cache there)."""
+        the settings' arms last (there each DWM-TD3BC arm's seed 1 goes first, the cache's sampler)."""
         maze, method, seed = task
         loads_cache = "DWM" in method and (method.split(" ")[0], seed) != ("DWM-TD3BC", 1)
         return " " in method, method == "DD", args.mazes.index(maze), loads_cache, seed
