@@ -62,6 +62,8 @@ class Args:
     """the wandb project name"""
     output_dir: str = "runs"
     """root folder of run directories; Transformer checkpoints go to {output-dir}/transformer"""
+    resume: bool = False
+    """continue the newest run of this command in --output-dir from its last evaluation"""
     # --- data ---
     env: str | None = None
     """D4RL name, Minari id (mujoco/hopper/medium-v0); None: the file's task or hopper-medium-v2"""
@@ -1031,6 +1033,53 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 # --- end copied block ---
 
 
+# --- copied block: resume (keep identical in every script) ---
+def save_training_state(run_dir: Path, args, parts: dict, **progress) -> None:
+    """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
+    numbers: the flags, each part's state (networks, optimizers; a plain object's attributes: the
+    target watch's), the progress and every random state: torch's, CUDA's, Python's, numpy's."""
+    states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
+              for name, part in parts.items()}  # fmt: skip
+    name, key, *numpy_rest = np.random.get_state()  # key as a tensor: weights_only loads no array
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
+    randoms = (torch.get_rng_state(), cuda, random.getstate(),
+               (name, torch.from_numpy(key.astype(np.int64)), *numpy_rest))  # fmt: skip
+    save_atomically(states | progress | {"flags": vars(args) | {"resume": False},
+                    "random_states": randoms}, run_dir / "resume.pt")  # fmt: skip
+
+
+def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
+    """The run's folder and progress: a new {output-dir}/{prefix}__{unix time}, or with --resume the
+    newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
+    flags made it (a finished run says so and stops)."""
+    if not args.resume:
+        new = {"iteration": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
+        return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
+    paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
+    require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
+    run_dir, state = paths[-1].parent, torch.load(paths[-1], device, weights_only=True)
+    given, made = vars(args) | {"resume": False}, state["flags"]
+    differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
+              if made.get(flag) != given[flag]]  # fmt: skip
+    require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
+    if state["iteration"] >= args.num_iterations:
+        sys.exit(print(f"{run_dir} has run its {args.num_iterations} iterations: finished"))
+    for name, part in parts.items():  # a plain object (the target watch) by its attributes
+        load = part.load_state_dict if hasattr(part, "load_state_dict") else vars(part).update
+        load(state[name])
+    torch_rng, cuda_rng, python_rng, (name, key, *numpy_rest) = state["random_states"]
+    torch.set_rng_state(torch_rng.cpu())  # loaded onto the device; a generator's is on the CPU
+    if cuda_rng and device.type == "cuda":  # a CPU run resumed on CUDA keeps its CUDA seeding
+        torch.cuda.set_rng_state_all([generator.cpu() for generator in cuda_rng])
+    random.setstate(python_rng)
+    np.random.set_state((name, key.cpu().numpy().astype(np.uint32), *numpy_rest))
+    print(f"resuming {run_dir} from iteration {state['iteration']}")
+    return run_dir, state
+
+
+# --- end copied block ---
+
+
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args, ARG_INTERVALS)
@@ -1112,20 +1161,24 @@ if __name__ == "__main__":
                "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
         cache, cache_report = rollout_cache(rollout, data, model_path, key, args)
 
-    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path(args.output_dir) / run_name
+    parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
+    parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
+              "value_optimizer": value_optimizer}  # fmt: skip
+    run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 
-        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
                    sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir))
+    writer = SummaryWriter(str(run_dir), purge_step=state["iteration"] + 1)  # no step twice
     table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
-    evaluations, train_time, tick = [], 0.0, time.time()
+    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
+    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
-    for iteration in range(1, args.num_iterations + 1):
+    for iteration in range(state["iteration"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. 2, the Transformer's futures): "Sample (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
@@ -1241,6 +1294,8 @@ if __name__ == "__main__":
                        "rollout_cache": cache_report, "wall_time_s": time.time() - start_time,
                        **watch.report()}  # fmt: skip
             save_atomically(results, run_dir / "results.json")
+            save_training_state(run_dir, args, parts, iteration=iteration, evaluations=evaluations,
+                                train_time=train_time, wall_time_s=results["wall_time_s"])  # fmt: skip
             tick = time.time()
 
     writer.close()

@@ -7,13 +7,20 @@ from conftest import ROOT
 
 # the blocks each script carries, in this order
 DATA_MODEL_SAMPLER = ["d4rl-data", "dwm-network", "dwm-sampler", "run-utilities"]
-RL = DATA_MODEL_SAMPLER + ["target-watch", "rollout-cache", "evaluation"]
+RL = DATA_MODEL_SAMPLER + ["target-watch", "rollout-cache", "evaluation", "resume"]
 SCRIPTS = {
     "train_dwm.py": ["dwm-loss", *DATA_MODEL_SAMPLER, "dwm-windows"],
     "dwm_td3bc.py": RL,
     "dwm_iql.py": RL,
     "dwm_pql.py": RL,
-    "onestep_mve.py": ["d4rl-data", "run-utilities", "dwm-windows", "target-watch", "evaluation"],
+    "onestep_mve.py": [
+        "d4rl-data",
+        "run-utilities",
+        "dwm-windows",
+        "target-watch",
+        "evaluation",
+        "resume",
+    ],
     "transformer_mve.py": [
         "d4rl-data",
         "run-utilities",
@@ -21,15 +28,17 @@ SCRIPTS = {
         "target-watch",
         "rollout-cache",
         "evaluation",
+        "resume",
     ],
-    "decision_diffuser.py": DATA_MODEL_SAMPLER + ["dwm-windows", "evaluation"],
-    "data_augmentation.py": ["d4rl-data", "run-utilities", "target-watch", "evaluation"],
+    "decision_diffuser.py": DATA_MODEL_SAMPLER + ["dwm-windows", "evaluation", "resume"],
+    "data_augmentation.py": ["d4rl-data", "run-utilities", "target-watch", "evaluation", "resume"],
     "dwm_iql_relabel.py": [
         "dwm-loss",
         *DATA_MODEL_SAMPLER,
         "dwm-windows",
         "target-watch",
         "evaluation",
+        "resume",
     ],
 }
 
