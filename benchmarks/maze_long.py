@@ -6,8 +6,9 @@ Every run is the script's own command line on the shipped files (`data/maze2d-{m
 the small DWM beside it, so that every run uses the same one), one torch thread each; the DWM runs
 share one rollout cache per maze (`{output-dir}/rollout_cache`). Each finished run is appended to
 `--record` (atomically) with its evaluations, the mean raw target and the alarm, the data's size,
-the wall time and whether its cache was sampled or loaded: a run already recorded is skipped, so a
-table too long for one sitting is finished later from the records. `--table` prints the table:
+the wall time and whether its cache was sampled or loaded: a run already recorded is skipped and
+one cut mid-way goes on from its last evaluation (`--resume`), so a table too long for one sitting
+is finished later from the records. `--table` prints the table:
 best and last three evaluations (CORL's columns), rliable's IQM and P(DWM-X > X) over the runs;
 `--figure` draws the learning curves from them.
 
@@ -104,6 +105,8 @@ def run(args: Args, maze: str, method: str, seed: int) -> dict:
                *cache, "--seed", str(seed), "--num-iterations", str(iterations),
                "--eval-every", str(args.eval_every), "--output-dir", args.output_dir,
                "--exp-name", exp_name]  # fmt: skip
+    runs = f"maze2d-{maze}-local__{exp_name}__{seed}__*"  # a run cut mid-way goes on (--resume)
+    command += ["--resume"] if any(Path(args.output_dir).glob(f"{runs}/resume.pt")) else []
     start, log = time.time(), Path(args.output_dir) / "logs" / f"{maze}-{method}-{seed}.txt"
     log.parent.mkdir(parents=True, exist_ok=True)
     with log.open("w") as out:
@@ -112,7 +115,7 @@ def run(args: Args, maze: str, method: str, seed: int) -> dict:
         _, status, usage = os.wait4(child.pid, 0)  # the run's own CPU time, whatever runs beside it
     if os.waitstatus_to_exitcode(status) != 0:
         return {"maze": maze, "method": method, "seed": seed, "failed": log.read_text()[-300:]}
-    folders = Path(args.output_dir).glob(f"maze2d-{maze}-local__{exp_name}__{seed}__*")
+    folders = Path(args.output_dir).glob(runs)
     results = json.loads((max(folders, key=os.path.getmtime) / "results.json").read_text())
     return {
         "maze": f"maze2d-{maze}-local", "method": method, "seed": seed,

@@ -7,7 +7,8 @@ runs, each a task that waits for its dataset's model (a Ray object ref): DWM-TD3
 DA-TD3BC / -IQL wait for the transition model of `data_augmentation.py --model-only`; DWM-IQL(R) and its baseline,
 DWM-IQL without lambda, for the DWM.
 Every run writes into `{output-dir}/{dataset}/{method}/{setting}/seed{seed}/`. A run whose results.json covers
-all its iterations is skipped, so an interrupted sweep continues where it stopped. A failed run is reported
+all its iterations is skipped and one cut mid-way goes on from its last evaluation (`--resume`), so an
+interrupted sweep continues where it stopped. A failed run is reported
 with the tail of its log and does not stop the others. A grid with a `record_dir` writes each finished run's
 record there (its evaluations, mean raw target, alarm, wall and CPU time, command line: one JSON file a run, to
 commit as it ends) and skips a run that has one, so that a study too long for one machine's life is finished
@@ -584,6 +585,8 @@ def submit(grid: Grid, args: Args) -> list:
             record = {"path": str(path), "folder": str(folder), "dataset": dataset,
                       "method": method, "horizon": horizon, "seed": seed}  # fmt: skip
         done = completed(folder) or bool(record) and Path(record["path"]).exists()
+        # a run cut mid-way (its resume.pt, written at each evaluation) goes on from its last one
+        command_line += ["--resume"] if not done and any(folder.glob("*/resume.pt")) else []
         models = [model_ref] if model_ref else []
         if grid.shared_cache and method.startswith("DWM-"):
             (out / dataset / "rollout_cache").mkdir(parents=True, exist_ok=True)

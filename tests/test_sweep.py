@@ -219,3 +219,34 @@ def test_a_study_of_two_files_queues_its_runs_seed_by_seed_behind_every_cache(tm
     for data, status in zip(grid.datasets, ("failed", "done")):  # its own file's, another's
         run_name = f"{data} TD3BC model-free seed 1"
         assert run(run_name, ["true"], log, False, 1, None, failed_cache)["status"] == status
+
+
+def test_a_run_cut_mid_way_goes_on_with_resume_and_a_finished_one_is_skipped(tmp_path):
+    """A run folder holding a resume.pt but no finished results.json gets `--resume` on its command
+    line; a finished run is skipped; the others start anew."""
+    sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
+    queued = {}
+
+    class Queue:  # run_task as submit calls it: each run's command line and whether it is done
+        def options(self, **_):
+            return self
+
+        def remote(self, name, command, log, done, threads, record, *models):
+            queued[name] = (command, done)
+            return name
+
+    sweep["submit"].__globals__["run_task"] = Queue()
+    grid = dataclasses.replace(sweep["GRIDS"]["smoke"], model_free=("td3bc", "iql"))
+    runs = tmp_path / "runs" / "hopper-medium-local"
+    for method, iterations in (("TD3BC", 10), ("IQL", 40)):  # one cut at 10, one finished
+        run_dir = runs / method / "model-free" / "seed1" / f"x__{method.lower()}__1__1"
+        run_dir.mkdir(parents=True)
+        (run_dir / "resume.pt").touch()
+        results = {"iterations_done": iterations, "config": {"num_iterations": 40}}
+        (run_dir / "results.json").write_text(json.dumps(results))
+    sweep["submit"](grid, sweep["Args"](grid="smoke", output_dir=str(tmp_path / "runs")))
+    cut, finished = (queued[f"hopper-medium-local {m} model-free seed 1"] for m in ("TD3BC", "IQL"))
+    assert "--resume" in cut[0] and not cut[1]
+    assert finished[1]  # skipped
+    others = [command for name, (command, _) in queued.items() if "model-free" not in name]
+    assert others and not any("--resume" in command for command in others)
