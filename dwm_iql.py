@@ -718,16 +718,12 @@ def check_args(args, intervals: dict[str, str]) -> None:
     if args.track:
         wandb = importlib.util.find_spec("wandb") is not None
         require(wandb, "--track logs to wandb, which is not installed; pip install wandb")
-        require(
-            bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
-        )
+        require(bool(args.wandb_project_name), "--track needs a non-empty --wandb-project-name")
 
 
 def resolve_device(choice: str) -> torch.device:
     cuda = torch.cuda.is_available()
-    require(
-        choice != "cuda" or cuda, "--device cuda but no CUDA device is available; use cpu or auto"
-    )
+    require(choice != "cuda" or cuda, "--device cuda, but no CUDA device is here; use cpu or auto")
     return torch.device("cuda" if choice == "cuda" or choice == "auto" and cuda else "cpu")
 
 
@@ -934,10 +930,12 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 
 
 # --- copied block: resume (keep identical in every script) ---
-def save_training_state(run_dir: Path, args, parts: dict, **progress) -> None:
+def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
     """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
     numbers: the flags, each part's state (networks, optimizers; a plain object's attributes: the
-    target watch's), the progress and every random state: torch's, CUDA's, Python's, numpy's."""
+    target watch's), the progress (results' and more) and every random state: torch's, CUDA's,
+    Python's, numpy's."""
+    progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
     name, key, *numpy_rest = np.random.get_state()  # key as a tensor: weights_only loads no array
@@ -953,7 +951,7 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
     newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
     flags made it (a finished run says so and stops)."""
     if not args.resume:
-        new = {"iteration": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
+        new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
@@ -962,7 +960,7 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
     differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
               if made.get(flag) != given[flag]]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
-    if state["iteration"] >= args.num_iterations:
+    if state["iterations_done"] >= args.num_iterations:
         sys.exit(print(f"{run_dir} has run its {args.num_iterations} iterations: finished"))
     for name, part in parts.items():  # a plain object (the target watch) by its attributes
         load = part.load_state_dict if hasattr(part, "load_state_dict") else vars(part).update
@@ -973,7 +971,7 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
         torch.cuda.set_rng_state_all([generator.cpu() for generator in cuda_rng])
     random.setstate(python_rng)
     np.random.set_state((name, key.cpu().numpy().astype(np.uint32), *numpy_rest))
-    print(f"resuming {run_dir} from iteration {state['iteration']}")
+    print(f"resuming {run_dir} from iteration {state['iterations_done']}")
     return run_dir, state
 
 
@@ -1048,13 +1046,13 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
                    sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=state["iteration"] + 1)  # no step twice
+    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
     table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     start_time -= state["wall_time_s"]  # a resumed run's clocks go on
-    for iteration in range(state["iteration"] + 1, args.num_iterations + 1):
+    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
@@ -1143,8 +1141,7 @@ if __name__ == "__main__":
                 "wall_time_s": time.time() - start_time, **watch.report(),
             }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, iteration=iteration, evaluations=evaluations,
-                                train_time=train_time, wall_time_s=results["wall_time_s"])  # fmt: skip
+            save_training_state(run_dir, args, parts, results, train_time=train_time)
             tick = time.time()
 
     writer.close()

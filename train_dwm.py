@@ -720,16 +720,12 @@ def check_args(args, intervals: dict[str, str]) -> None:
     if args.track:
         wandb = importlib.util.find_spec("wandb") is not None
         require(wandb, "--track logs to wandb, which is not installed; pip install wandb")
-        require(
-            bool(args.wandb_project_name), "--wandb-project-name must not be empty with --track"
-        )
+        require(bool(args.wandb_project_name), "--track needs a non-empty --wandb-project-name")
 
 
 def resolve_device(choice: str) -> torch.device:
     cuda = torch.cuda.is_available()
-    require(
-        choice != "cuda" or cuda, "--device cuda but no CUDA device is available; use cpu or auto"
-    )
+    require(choice != "cuda" or cuda, "--device cuda, but no CUDA device is here; use cpu or auto")
     return torch.device("cuda" if choice == "cuda" or choice == "auto" and cuda else "cpu")
 
 

@@ -416,7 +416,7 @@ def test_a_bad_argument_is_refused_before_any_work(
         try:
             import wandb  # noqa: F401
 
-            message = "--wandb-project-name must not be empty with --track"
+            message = "--track needs a non-empty --wandb-project-name"
         except ImportError:
             message = "which is not installed; pip install wandb"
     expect_refusal(script, flags, message, places, tmp_path, capsys)

@@ -31,7 +31,7 @@ def uninterrupted_and_resumed(script: str, hopper_file: Path, folder: Path, *fla
     process.wait()
     (state_path,) = cut.glob("*/resume.pt")
     state = torch.load(state_path, weights_only=True)
-    assert state["iteration"] < state["flags"]["num_iterations"]  # cut before its end
+    assert state["iterations_done"] < state["flags"]["num_iterations"]  # cut before its end
     resumed = run_script(script, *common, "--output-dir", cut, "--resume")
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming {state_path.parent} from iteration {state['iteration']}" in resumed.stdout
@@ -99,8 +99,8 @@ def test_the_training_state_puts_back_every_part_and_random_state(tmp_path):
     parts = {"net": net, "optimizer": optimizer, "counter": counter}
     torch.manual_seed(3), np.random.seed(4), random.seed(5)
     run_dir = tmp_path / "data__exp__1__100"
-    dwm_td3bc.save_training_state(run_dir, args, parts, iteration=4, evaluations=[{"x": 1.0}],
-                                  train_time=1.5, wall_time_s=2.5)  # fmt: skip
+    results = {"iterations_done": 4, "evaluations": [{"x": 1.0}], "wall_time_s": 2.5}
+    dwm_td3bc.save_training_state(run_dir, args, parts, results, train_time=1.5)
     weights = net.weight.detach().clone()
     draws = torch.rand(2), np.random.rand(2), random.random()
 
@@ -111,7 +111,7 @@ def test_the_training_state_puts_back_every_part_and_random_state(tmp_path):
     torch.manual_seed(0), np.random.seed(0), random.seed(0)
     args.resume = True
     found, state = dwm_td3bc.start_run(args, "data__exp__1", parts, torch.device("cpu"))
-    assert found == run_dir and state["iteration"] == 4 and state["train_time"] == 1.5
+    assert found == run_dir and state["iterations_done"] == 4 and state["train_time"] == 1.5
     assert torch.equal(net.weight, weights) and optimizer.state  # Adam's moments are back
     assert counter.count == 7 and torch.equal(counter.sums, torch.tensor([1.0, 2.0]))
     again = torch.rand(2), np.random.rand(2), random.random()
