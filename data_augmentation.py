@@ -904,6 +904,8 @@ if __name__ == "__main__":
     synthetic_size = len(data.rewards) if args.synthetic_size is None else args.synthetic_size
     model_path = Path(args.model_checkpoint or Path(args.output_dir) / "da" / f"{dataset.name}.pt")
     require(not model_path.is_dir(), f"--model-checkpoint {model_path} is a folder; name the file")
+    modelled = model_path.exists() or synthetic_size == 0 or not args.resume  # made before the run
+    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
     k_ok = args.sampling_steps <= args.diffusion_steps or model_path.exists()
     require(k_ok, f"--sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
     start_time, model = time.time(), None

@@ -1030,17 +1030,16 @@ if __name__ == "__main__":
 
     algorithm, size = ("DWM-IQL" if world_model else "IQL"), len(data.rewards)
     print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    start_time, cache, cache_report = time.time(), None, None
-    if world_model and args.futures_per_pair > 0:  # DWM-TD3BC's key too: one file for both
-        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
-               "temperature": args.temperature}  # fmt: skip
-        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
-
     exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: iql
     parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
              "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
+    start_time, cache, cache_report = time.time(), None, None
+    if world_model and args.futures_per_pair > 0:  # DWM-TD3BC's key too: one file for both
+        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
+               "temperature": args.temperature}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 

@@ -1055,18 +1055,17 @@ if __name__ == "__main__":
     setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, m = {args.num_samples}"
     setting = f"{setting}, kappa = {args.kappa}" if world_model else "dataset transitions"
     print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # pql, no model
+    parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
+             "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
+    run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
     start_time, cache, cache_report = time.time(), None, None
     if world_model and args.futures_per_pair > 0:  # the penalty's settings key a cache of its own
         key = {"rtg": rtg, "kappa": args.kappa, "guidance": args.guidance, "horizon": args.horizon,
                "sampling_steps": args.sampling_steps, "temperature": args.temperature,
                "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
         cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
-
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # pql, no model
-    parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
-             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
-             "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
-    run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 

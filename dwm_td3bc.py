@@ -998,17 +998,16 @@ if __name__ == "__main__":
 
     algorithm, size = ("DWM-TD3BC" if world_model else "TD3+BC"), len(data.rewards)
     print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    start_time, cache, cache_report = time.time(), None, None
-    if world_model and args.futures_per_pair > 0:  # DWM-IQL's key too: one file for both
-        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
-               "temperature": args.temperature}  # fmt: skip
-        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
-
     exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: td3bc
     parts = {"actor": actor, "critic": critic, "actor_target": actor_target, "watch": watch,
              "critic_target": critic_target, "actor_optimizer": actor_optimizer,
              "critic_optimizer": critic_optimizer}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
+    start_time, cache, cache_report = time.time(), None, None
+    if world_model and args.futures_per_pair > 0:  # DWM-IQL's key too: one file for both
+        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
+               "temperature": args.temperature}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 

@@ -899,6 +899,8 @@ if __name__ == "__main__":
     model_path = Path(args.model_checkpoint or default_path)
     folder = model_path.is_dir()
     require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
+    modelled = model_path.exists() or not args.resume  # a run to resume made its model first
+    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
     if model_path.exists():
         dynamics = load_dynamics(model_path, dataset, device)
         print(f"loaded the one-step model {model_path}")

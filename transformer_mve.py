@@ -1098,6 +1098,8 @@ if __name__ == "__main__":
     model_path = Path(args.model_checkpoint or default_path)
     folder = model_path.is_dir()
     require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
+    modelled = model_path.exists() or not args.resume  # a run to resume made its model first
+    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
     world_model = load_world_model(model_path, dataset, device) if model_path.exists() else None
     T = world_model.horizon if world_model else args.sequence_length
     short = not args.model_only and args.horizon >= T  # checked before any training
@@ -1153,17 +1155,16 @@ if __name__ == "__main__":
     algorithm = {"td3bc": "T-TD3BC", "iql": "T-IQL", "pql": "T-PQL"}[args.algo]
     print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), Transformer "
           f"{model_path}, H = {args.horizon}, g_eval = {rtg:.2f}, device {device}")  # fmt: skip
-    start_time, cache, cache_report = time.time(), None, None
-    if args.futures_per_pair > 0:  # the Transformer's targets, keyed by all that decides them
-        key = {"algo": args.algo, "rtg": rtg, "horizon": args.horizon, "kappa": args.kappa,
-               "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
-        cache, cache_report = rollout_cache(rollout, data, model_path, key, args)
-
     parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
     parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
               "value_optimizer": value_optimizer}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
+    start_time, cache, cache_report = time.time(), None, None
+    if args.futures_per_pair > 0:  # the Transformer's targets, keyed by all that decides them
+        key = {"algo": args.algo, "rtg": rtg, "horizon": args.horizon, "kappa": args.kappa,
+               "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, model_path, key, args)
     if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
         import wandb
 

@@ -268,6 +268,17 @@ OWN = {
         (["--algo", "sac"], TYRO),
     ],
 }
+# --resume with no run of the command in --output-dir (the scripts with a model of their own have
+# none there either, and say so before they train one)
+RESUME = {"dwm_td3bc.py": ["--world-model", "none"], "dwm_iql.py": ["--world-model", "none"],
+          "dwm_pql.py": ["--world-model", "none"], "dwm_iql_relabel.py": ["--checkpoint", "{checkpoint}"],
+          "decision_diffuser.py": ["--preset", "small"], "onestep_mve.py": [], "transformer_mve.py": [],
+          "data_augmentation.py": []}  # fmt: skip
+for script, flags in RESUME.items():
+    modelled = script in ("onestep_mve.py", "transformer_mve.py", "data_augmentation.py")
+    OWN[script].append(
+        ([*flags, "--resume"], "--resume but no run " + "here: no model at" * modelled)
+    )
 CASES = [(script, flags, message) for script in SCRIPTS for flags, message in COMMON + OWN[script]]
 
 
