@@ -1,5 +1,6 @@
 """--resume: a run cut at any point and resumed ends with the same evaluations, to the digit, as the
-same run uninterrupted (one torch thread, CPU); what it keeps; its one-line errors."""
+same run uninterrupted (one torch thread, CPU); what it keeps; its one-line errors (nothing to resume:
+tests/test_bad_input.py)."""
 
 import json
 import random
@@ -9,7 +10,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 from conftest import ROOT, run_script
 
@@ -34,8 +34,10 @@ def uninterrupted_and_resumed(script: str, hopper_file: Path, folder: Path, *fla
     assert state["iterations_done"] < state["flags"]["num_iterations"]  # cut before its end
     resumed = run_script(script, *common, "--output-dir", cut, "--resume")
     assert resumed.returncode == 0, resumed.stderr
-    assert f"resuming {state_path.parent} from iteration {state['iteration']}" in resumed.stdout
-    assert f"iteration {state['iteration']}/" not in resumed.stdout  # it went on, not over
+    assert (
+        f"resuming {state_path.parent} from iteration {state['iterations_done']}" in resumed.stdout
+    )
+    assert f"iteration {state['iterations_done']}/" not in resumed.stdout  # it went on, not over
     (results,) = (
         json.loads(path.read_text()) for path in (folder / "whole").glob("*/results.json")
     )
@@ -67,8 +69,6 @@ def test_a_dwm_run_on_its_cached_futures_resumes_to_the_same_numbers(
     other = run_script("dwm_td3bc.py", *common, "--horizon", "2", "--seed", "1")
     assert other.returncode == 1 and other.stderr.startswith("error: ")
     assert "was made with --horizon 3; give those or drop --resume" in other.stderr
-    seed = run_script("dwm_td3bc.py", *common, "--seed", "2")
-    assert seed.stderr.startswith("error: --resume but no run hopper-tiny-v2__dwm_td3bc__2__* in")
 
 
 def test_a_model_free_twin_resumes_to_the_same_numbers(hopper_file, tmp_path):
@@ -117,12 +117,3 @@ def test_the_training_state_puts_back_every_part_and_random_state(tmp_path):
     again = torch.rand(2), np.random.rand(2), random.random()
     assert torch.equal(again[0], draws[0]) and np.array_equal(again[1], draws[1])
     assert again[2] == draws[2]
-
-
-@pytest.mark.parametrize("script", ["dwm_td3bc.py", "decision_diffuser.py"])
-def test_resume_with_nothing_to_resume_is_a_one_line_error(script, hopper_file, tmp_path):
-    result = run_script(script, "--dataset-path", hopper_file, "--output-dir", tmp_path, "--resume",
-                        *(["--world-model", "none"] if script == "dwm_td3bc.py" else []))  # fmt: skip
-    assert result.returncode == 1 and "Traceback" not in result.stderr
-    assert result.stderr.startswith("error: --resume but no run hopper-tiny-v2__")
-    assert result.stderr.strip().endswith("; start anew")
