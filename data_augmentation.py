@@ -388,8 +388,10 @@ class TanhNormalActor(Actor):  # forward: tanh of the mean, evaluation's action
         """log pi(a | s) with the tanh change of variables; actions pulled inside |a| <= 0.999,
         where atanh is finite (SAC policies' data lies on the bound), as dwm_iql.py does."""
         action = action.clamp(-0.999, 0.999)
-        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
+        std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
+        normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
+        pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
+        return pi.log_prob(action).sum(-1)
 
 
 class Critic(nn.Module):
@@ -676,7 +678,8 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
+    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -684,10 +687,19 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(payload, out)
+                torch.save(on_cpu(payload), out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def on_cpu(tree):
+    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
+    if isinstance(tree, dict):
+        return {key: on_cpu(value) for key, value in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(on_cpu(value) for value in tree)
+    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---

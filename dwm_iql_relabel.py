@@ -174,8 +174,10 @@ class Actor(nn.Module):
         pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
         and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
         action = action.clamp(-0.999, 0.999)
-        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
+        std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
+        normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
+        pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
+        return pi.log_prob(action).sum(-1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action of evaluation: tanh of the mean."""
@@ -274,7 +276,7 @@ def diffusion_loss(model: DiffusionWorldModel, x0, rtg, p_uncond: float) -> torc
     x_k = model.inpaint(alpha_bar.sqrt() * x0 + (1 - alpha_bar).sqrt() * noise, known_values)
     use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p)
     output = model.unet(x_k, k, rtg[:, None], action, use_rtg)
-    return ((output - regression_target(model, x0, noise)) ** 2)[:, ~model.known].mean()
+    return ((output - regression_target(model, x0, noise)) ** 2).flatten(1)[:, model.unknown].mean()
 
 
 # --- end copied block ---
@@ -622,7 +624,8 @@ class DiffusionWorldModel(nn.Module):
         # What sampling is given (s_t, a_t, zero future actions), inpainted every step (Alg. A.2).
         known = torch.zeros(self.horizon, transition_dim, dtype=torch.bool)
         known[0, : obs_dim + act_dim] = known[1:, obs_dim : obs_dim + act_dim] = True
-        self.register_buffer("known", known)
+        self.register_buffer("known", known)  # the loss's entries, by index (a mask would sync):
+        self.register_buffer("unknown", (~known).flatten().nonzero()[:, 0], persistent=False)
         levels = torch.linspace(-1, 1, config["num_quantiles"]).expand(obs_dim, -1).contiguous()
         self.register_buffer("state_quantiles", torch.zeros_like(levels))
         self.register_buffer("quantile_levels", levels)
@@ -722,7 +725,7 @@ def denoise(model, known_values, actions, rtg, guidance, sampling_steps, tempera
     batch = len(known_values)
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
-    use_rtg = torch.cat([torch.ones(batch, 1), torch.zeros(batch, 1)]).to(x.device)
+    use_rtg = (torch.arange(2 * batch, device=x.device) < batch).float()[:, None]  # no copy
     for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
         alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]
         step = torch.full((2 * batch,), k, device=x.device)
@@ -789,7 +792,8 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
+    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -797,10 +801,19 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(payload, out)
+                torch.save(on_cpu(payload), out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def on_cpu(tree):
+    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
+    if isinstance(tree, dict):
+        return {key: on_cpu(value) for key, value in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(on_cpu(value) for value in tree)
+    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---

@@ -539,7 +539,8 @@ class DiffusionWorldModel(nn.Module):
         # What sampling is given (s_t, a_t, zero future actions), inpainted every step (Alg. A.2).
         known = torch.zeros(self.horizon, transition_dim, dtype=torch.bool)
         known[0, : obs_dim + act_dim] = known[1:, obs_dim : obs_dim + act_dim] = True
-        self.register_buffer("known", known)
+        self.register_buffer("known", known)  # the loss's entries, by index (a mask would sync):
+        self.register_buffer("unknown", (~known).flatten().nonzero()[:, 0], persistent=False)
         levels = torch.linspace(-1, 1, config["num_quantiles"]).expand(obs_dim, -1).contiguous()
         self.register_buffer("state_quantiles", torch.zeros_like(levels))
         self.register_buffer("quantile_levels", levels)
@@ -639,7 +640,7 @@ def denoise(model, known_values, actions, rtg, guidance, sampling_steps, tempera
     batch = len(known_values)
     x = model.inpaint(torch.randn_like(known_values), known_values)  # x_K ~ N(0, I)
     actions2, rtg2 = actions.repeat(2, 1), rtg.reshape(-1, 1).repeat(2, 1)
-    use_rtg = torch.cat([torch.ones(batch, 1), torch.zeros(batch, 1)]).to(x.device)
+    use_rtg = (torch.arange(2 * batch, device=x.device) < batch).float()[:, None]  # no copy
     for k, k_previous in stride_schedule(len(model.alpha_bar) - 1, sampling_steps):
         alpha_bar, alpha_bar_prev = model.alpha_bar[k], model.alpha_bar[k_previous]
         step = torch.full((2 * batch,), k, device=x.device)
@@ -706,7 +707,8 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
+    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -714,10 +716,19 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(payload, out)
+                torch.save(on_cpu(payload), out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def on_cpu(tree):
+    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
+    if isinstance(tree, dict):
+        return {key: on_cpu(value) for key, value in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(on_cpu(value) for value in tree)
+    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -811,7 +822,8 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
     device, num_pairs, m = data.rewards.device, len(data.rewards), args.futures_per_pair
     parts = [checkpoint.read_bytes(), json.dumps(key | {"M": m}, sort_keys=True).encode()]
     digest = hashlib.sha256(b"".join(parts + [x.cpu().numpy().tobytes() for x in data])).hexdigest()
-    path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}.pt"
+    sampler = f"{device.type}-{args.cache_batch_size}"  # they change the samples too, not the seed
+    path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}-{sampler}.pt"
     torch.manual_seed(int(digest[:15], 16))  # the cache's own seed, apart from the run's
     one = rollout(Transitions(*(column[:1] for column in data)))
     needed = 2 * num_pairs * m * sum(x.nbytes for x in one)  # the chunks, then their concatenation

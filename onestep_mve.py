@@ -308,8 +308,9 @@ class TanhNormalActor(DeterministicActor):  # forward: tanh of the mean, evaluat
         self.log_std = nn.Parameter(torch.zeros(act_dim))
 
     def distribution(self, obs: torch.Tensor) -> TransformedDistribution:
-        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return TransformedDistribution(normal, TanhTransform(cache_size=1))
+        std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
+        normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
+        return TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
@@ -611,7 +612,8 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
+    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -619,10 +621,19 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(payload, out)
+                torch.save(on_cpu(payload), out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def on_cpu(tree):
+    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
+    if isinstance(tree, dict):
+        return {key: on_cpu(value) for key, value in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(on_cpu(value) for value in tree)
+    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---

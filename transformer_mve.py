@@ -419,8 +419,10 @@ class TanhNormalActor(DeterministicActor):  # forward: tanh of the mean, evaluat
         pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
         and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
         action = action.clamp(-0.999, 0.999)
-        normal = torch.distributions.Normal(self.net(obs), self.log_std.clamp(-5, 2).exp())
-        return TransformedDistribution(normal, TanhTransform(cache_size=1)).log_prob(action).sum(-1)
+        std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
+        normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
+        pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
+        return pi.log_prob(action).sum(-1)
 
 
 class Critic(nn.Module):
@@ -771,7 +773,8 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
+    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -779,10 +782,19 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(payload, out)
+                torch.save(on_cpu(payload), out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def on_cpu(tree):
+    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
+    if isinstance(tree, dict):
+        return {key: on_cpu(value) for key, value in tree.items()}
+    if isinstance(tree, (list, tuple)):
+        return type(tree)(on_cpu(value) for value in tree)
+    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -934,7 +946,8 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
     device, num_pairs, m = data.rewards.device, len(data.rewards), args.futures_per_pair
     parts = [checkpoint.read_bytes(), json.dumps(key | {"M": m}, sort_keys=True).encode()]
     digest = hashlib.sha256(b"".join(parts + [x.cpu().numpy().tobytes() for x in data])).hexdigest()
-    path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}.pt"
+    sampler = f"{device.type}-{args.cache_batch_size}"  # they change the samples too, not the seed
+    path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}-{sampler}.pt"
     torch.manual_seed(int(digest[:15], 16))  # the cache's own seed, apart from the run's
     one = rollout(Transitions(*(column[:1] for column in data)))
     needed = 2 * num_pairs * m * sum(x.nbytes for x in one)  # the chunks, then their concatenation

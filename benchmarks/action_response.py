@@ -135,7 +135,7 @@ if __name__ == "__main__":
             perturbed_rewards - true_rewards, model_perturbed_rewards - model_rewards
         )
         row = {
-            "checkpoint": checkpoint, "iterations": torch.load(checkpoint, weights_only=True)["iteration"],
+            "checkpoint": checkpoint, "iterations": torch.load(checkpoint, map_location="cpu", weights_only=True)["iteration"],
             "state_slope": state_slope, "state_correlation": state_correlation,
             "reward_slope": reward_slope, "reward_correlation": reward_correlation,
             "next_state_rms_error": float(np.sqrt((((model_next - true_next) / std) ** 2).mean())),

@@ -97,7 +97,7 @@ if __name__ == "__main__":
                     for p, e in zip(pairs, end_of[pairs])
                 ]
                 row = {
-                    "checkpoint": checkpoint, "iterations": torch.load(checkpoint, weights_only=True)["iteration"],
+                    "checkpoint": checkpoint, "iterations": torch.load(checkpoint, map_location="cpu", weights_only=True)["iteration"],
                     "prediction": model.prediction, "rtg": rtg, "horizon": horizon,
                     "imagined_distance_median": nearest_distance(imagined, episode_of[pairs], normalized, episode_of)
                     .median().item(),

@@ -112,7 +112,7 @@ def imagined(args: Args, data_path: str) -> dict:
         record["dwm"][f"g_eval {rtg}"] = rates_by_distance(rewards, distance)
         print(f"g_eval {rtg}: {record['dwm'][f'g_eval {rtg}']}")
     for cache in (Path(args.output_dir) / "rollout_cache").glob(f"{checkpoint.stem}-*.pt"):
-        saved = torch.load(cache, weights_only=True)
+        saved = torch.load(cache, map_location="cpu", weights_only=True)
         rewards = saved["futures"][1][pairs, :, : args.horizon].flatten(1).numpy()  # M futures
         record["dwm"][f"cache {saved['key']}"] = rates_by_distance(rewards, distance)
     # How long the data stays once it is paid: the controller lingers, then leaves for its next
@@ -192,7 +192,7 @@ def value_runs(args: Args, data_path: str, save) -> list:
                for r in records):  # fmt: skip
             continue
         run_dir, record = train(args, data_path, flags, seed, iterations, "values")
-        policy = torch.load(run_dir / "policy.pt", weights_only=True)
+        policy = torch.load(run_dir / "policy.pt", map_location="cpu", weights_only=True)
         obs_dim, act_dim = starts.shape[1], policy["act_dim"]
         actor, critic = dwm_td3bc.Actor(obs_dim, act_dim), dwm_td3bc.Critic(obs_dim, act_dim)
         actor.load_state_dict(policy["actor"])

@@ -1,7 +1,7 @@
 """Does a refactor keep the numbers? Short runs of the real CLIs, recorded once, compared to the digit.
 
 A refactor that changes a result is a bug. This runs, on the shipped hopper file with seed 1 and one
-torch thread (so that every run is deterministic on a CPU):
+torch thread and `--device cpu` (so that every run is deterministic, on a GPU machine too):
 - `train_dwm.py`: a small DWM for a few hundred iterations (its logged losses and its weights' sum);
 - `train_dwm.py --prediction-error` on that DWM and on the shipped walker2d DWM, a fixed checkpoint;
 - `dwm_td3bc.py`, `dwm_iql.py` and `dwm_pql.py` with `--world-model none`, and with that DWM on the
@@ -36,8 +36,11 @@ HOPPER = [
     "Hopper-v4",
     "--seed",
     "1",
+    "--device",  # on a GPU machine too: the numbers recorded are the CPU's
+    "cpu",
 ]
 WALKER = ["--dataset-path", "data/walker2d-medium-local.hdf5", "--eval-env", "Walker2d-v4"]
+WALKER += ["--device", "cpu"]
 RL = ["--eval-every", "100", "--eval-episodes", "2", "--log-every", "50", "--batch-size", "64"]
 
 
@@ -61,7 +64,7 @@ def run(script: str, *flags: str) -> None:
 
 
 def weight_sum(path: Path, key: str = "model") -> float:
-    weights = torch.load(path, weights_only=True)[key]
+    weights = torch.load(path, map_location="cpu", weights_only=True)[key]
     return sum(value.double().sum().item() for value in weights.values())
 
 

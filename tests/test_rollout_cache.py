@@ -145,8 +145,13 @@ def test_other_checkpoint_bytes_pairs_key_or_m_make_another_file(tmp_path):
     reports = [dwm_td3bc.rollout_cache(rollout, *given, args)[1] for given in settings]
     args.futures_per_pair = 3
     reports.append(dwm_td3bc.rollout_cache(rollout, *settings[0], args)[1])
-    assert [report["source"] for report in reports] == ["sampled"] * 5
-    assert len({report["path"] for report in reports}) == 5
+    args.cache_batch_size = 2  # the chunks of the DWM's calls change its samples
+    reports.append(dwm_td3bc.rollout_cache(rollout, *settings[0], args)[1])
+    assert [report["source"] for report in reports] == ["sampled"] * 6
+    assert len({report["path"] for report in reports}) == 6
+    assert reports[-1]["path"].endswith("-cpu-2.pt") and reports[-2]["path"].endswith(
+        "-cpu-4096.pt"
+    )
 
 
 def test_a_cache_cut_short_on_disk_is_sampled_again_in_its_place(tmp_path, capsys):

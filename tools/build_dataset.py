@@ -831,8 +831,8 @@ if __name__ == "__main__":
             sys.exit(
                 f"error: --resume but no checkpoint at {checkpoint_path}; start without --resume"
             )
-        try:
-            state = torch.load(checkpoint_path, map_location=device, weights_only=True)
+        try:  # onto the CPU: load_state_dict moves each network's part to its device
+            state = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
         except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as error:  # a damaged file
             sys.exit(
                 f"error: cannot read the checkpoint {checkpoint_path} ({type(error).__name__}); start over"
@@ -859,8 +859,8 @@ if __name__ == "__main__":
         obs = state["obs"].numpy()
         action_rng.bit_generator.state = json.loads(state["action_rng"])
         torch.set_rng_state(state["torch_rng"].cpu())
-        if device.type == "cuda":
-            torch.cuda.set_rng_state(state["cuda_rng"].cpu())
+        if device.type == "cuda" and "cuda_rng" in state:  # one made on a CPU keeps its CUDA seed
+            torch.cuda.set_rng_state(state["cuda_rng"])
         more = (
             ""
             if step < args.sac_steps
