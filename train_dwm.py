@@ -46,7 +46,7 @@ class Args:
     exp_name: str = "train_dwm"
     """name of this experiment (part of the run directory's name)"""
     seed: int = 1
-    """seed of the experiment; the same seed on the same machine repeats the run"""
+    """seed of the experiment; on a CPU the same seed repeats the run, on CUDA not to the digit"""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """where to train: `auto` takes CUDA when it is available"""
     track: bool = False
