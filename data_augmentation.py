@@ -306,8 +306,7 @@ def train_transition_model(dataset: Dataset, args: Args, device) -> TransitionDi
         if iteration % 10 == 0:  # the DWM's EMA: every 10 iterations, decay 0.995 after 2,000
             decay = 0.0 if iteration < 2_000 else 0.995
             with torch.no_grad():  # else every update joins a graph that grows with the training
-                for ema_param, param in zip(ema.parameters(), model.parameters()):
-                    ema_param.lerp_(param, 1 - decay)
+                torch._foreach_lerp_([*ema.parameters()], [*model.parameters()], 1 - decay)  # fused
         if iteration % args.log_every == 0 or iteration == args.model_iterations:
             mean_loss = loss_sum.item() / loss_count
             nan = f"diffusion loss is {mean_loss} at iteration {iteration}"
@@ -1021,10 +1020,9 @@ if __name__ == "__main__":
             actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_optimizer.step()
-            with torch.no_grad():
-                for net, target_net in ((actor, actor_target), (critic, critic_target)):
-                    for param, target_param in zip(net.parameters(), target_net.parameters()):
-                        target_param.lerp_(param, args.tau)
+            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
+                targets = [*actor_target.parameters(), *critic_target.parameters()]
+                torch._foreach_lerp_(targets, [*actor.parameters(), *critic.parameters()], args.tau)
         elif args.algo == "iql":  # advantage-weighted regression, exp(beta A) clipped (Eq. C.5)
             with torch.no_grad():
                 weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
@@ -1032,9 +1030,9 @@ if __name__ == "__main__":
             actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_optimizer.step()
-            with torch.no_grad():  # the target critic, every iteration (Table D.1)
-                for param, target_param in zip(critic.parameters(), critic_target.parameters()):
-                    target_param.lerp_(param, args.tau)
+            with torch.no_grad():  # the target critic, every iteration (Table D.1), in one call
+                targets, sources = [*critic_target.parameters()], [*critic.parameters()]
+                torch._foreach_lerp_(targets, sources, args.tau)
 
         if iteration % args.log_every == 0:
             speed = iteration / (train_time + time.time() - tick)

@@ -1072,8 +1072,8 @@ if __name__ == "__main__":
         if iteration % args.ema_every == 0:  # EMA of the weights, as the DWM (paper App. A)
             with torch.no_grad():
                 decay = 0.0 if iteration < args.ema_start else args.ema_decay
-                for ema_param, param in zip(ema.parameters(), model.parameters()):
-                    ema_param.lerp_(param, 1 - decay)
+                # one fused call for every parameter (torch's foreach kernels)
+                torch._foreach_lerp_([*ema.parameters()], [*model.parameters()], 1 - decay)
 
         if iteration % args.log_every == 0 or iteration == args.num_iterations:
             diffusion, inverse = (loss_sums / loss_count).tolist()

@@ -1180,9 +1180,8 @@ if __name__ == "__main__":
             weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
 
-        with torch.no_grad():  # "update the target networks", every iteration (Table D.1)
-            for param, target_param in zip(critic.parameters(), critic_target.parameters()):
-                target_param.lerp_(param, args.tau)
+        with torch.no_grad():  # "update the target networks", every iteration (Table D.1), fused
+            torch._foreach_lerp_([*critic_target.parameters()], [*critic.parameters()], args.tau)
 
         # DWM-IQL(R), after the warm-up: relabel a batch of windows' RTGs with V, one DWM step
         if iteration > warmup_iterations:

@@ -1074,10 +1074,9 @@ if __name__ == "__main__":
             actor_optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_optimizer.step()
-            with torch.no_grad():
-                for net, target_net in ((actor, actor_target), (critic, critic_target)):
-                    for param, target_param in zip(net.parameters(), target_net.parameters()):
-                        target_param.lerp_(param, args.tau)
+            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
+                targets = [*actor_target.parameters(), *critic_target.parameters()]
+                torch._foreach_lerp_(targets, [*actor.parameters(), *critic.parameters()], args.tau)
 
         if iteration % args.log_every == 0:
             speed = iteration / (train_time + time.time() - tick)

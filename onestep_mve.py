@@ -346,9 +346,8 @@ def iql_reward_scale(dataset: Dataset) -> float:
 
 
 def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for param, target_param in zip(net.parameters(), target_net.parameters()):
-            target_param.lerp_(param, tau)
+    with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
+        torch._foreach_lerp_([*target_net.parameters()], [*net.parameters()], tau)
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---

@@ -936,8 +936,8 @@ if __name__ == "__main__":
         if iteration % args.ema_every == 0:  # EMA of the weights (paper App. A)
             with torch.no_grad():
                 decay = 0.0 if iteration < args.ema_start else args.ema_decay
-                for ema_param, param in zip(ema.unet.parameters(), model.unet.parameters()):
-                    ema_param.lerp_(param, 1 - decay)
+                ema_params, params = [*ema.unet.parameters()], [*model.unet.parameters()]
+                torch._foreach_lerp_(ema_params, params, 1 - decay)  # one fused call for all
 
         if iteration % args.log_every == 0 or iteration == args.num_iterations:
             mean_loss = loss_sum.item() / loss_count

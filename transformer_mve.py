@@ -316,11 +316,12 @@ def sample_futures(model: TransformerWorldModel, states, actions, rtg, horizon: 
                    torch.stack(terminated, 1).bool())  # fmt: skip
 
 
-def window_batch(windows: Windows, starts: np.ndarray, length: int, device) -> dict:
-    """The windows that begin at rows `starts` of the step table, as `world_model_loss` reads."""
-    rows = starts[:, None] + np.arange(length)  # (batch, T)
-    names = ("rtg", "states", "actions", "rewards", "terminated")
-    return {name: torch.as_tensor(getattr(windows, name)[rows], device=device) for name in names}
+def window_batch(steps: dict, starts: np.ndarray, length: int) -> dict:
+    """The windows that begin at rows `starts` of the step table (on the device: one copy, the
+    starts'), as `world_model_loss` reads."""
+    device = steps["states"].device
+    rows = torch.as_tensor(starts, device=device)[:, None] + torch.arange(length, device=device)
+    return {name: column[rows] for name, column in steps.items()}  # (batch, T, ...)
 
 
 def train_world_model(dataset: Dataset, windows: Windows, train, heldout, args: Args, device):
@@ -345,13 +346,15 @@ def train_world_model(dataset: Dataset, windows: Windows, train, heldout, args: 
         optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0)
     )
     rng = np.random.default_rng(args.seed)
+    names = ("rtg", "states", "actions", "rewards", "terminated")  # the step table, moved once
+    steps = {name: torch.as_tensor(getattr(windows, name), device=device) for name in names}
     size = sum(p.numel() for p in model.parameters()) / 1e6
     print(f"training the Transformer ({size:.2f}M parameters) on {len(train)} windows of "
           f"T = {args.sequence_length} ({len(heldout)} held-out episodes)")  # fmt: skip
     start, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
     for iteration in range(1, args.model_iterations + 1):
         starts = rng.choice(train, args.model_batch_size)
-        loss = world_model_loss(model, window_batch(windows, starts, args.sequence_length, device))
+        loss = world_model_loss(model, window_batch(steps, starts, args.sequence_length))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
@@ -507,9 +510,8 @@ def iql_reward_scale(dataset: Dataset) -> float:
 
 
 def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for param, target_param in zip(net.parameters(), target_net.parameters()):
-            target_param.lerp_(param, tau)
+    with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
+        torch._foreach_lerp_([*target_net.parameters()], [*net.parameters()], tau)
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---

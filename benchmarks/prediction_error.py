@@ -180,9 +180,9 @@ def transformer_rollouts(model, windows: train_dwm.Windows, args: Args) -> dict:
     chosen = choose_windows(
         windows, model.config["heldout_episodes"], args.prediction_windows, args.seed
     )
-    truth = transformer_mve.window_batch(
-        windows, windows.starts[chosen], model.horizon, model.state_mean.device
-    )
+    names, device = ("rtg", "states", "actions", "rewards", "terminated"), model.state_mean.device
+    steps = {name: torch.as_tensor(getattr(windows, name), device=device) for name in names}
+    truth = transformer_mve.window_batch(steps, windows.starts[chosen], model.horizon)
     futures = transformer_mve.sample_futures(
         model, truth["states"][:, 0], truth["actions"][:, 0], truth["rtg"][:, 0], model.horizon
     )
