@@ -10,9 +10,9 @@ of dwm_td3bc.py and dwm_iql.py do on the real data alone: the comparison differs
     python data_augmentation.py --env hopper-medium-v2 --model-only    # only the transition model
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: the method starts at `# ALGO LOGIC` (`TransitionDiffusion`, its loss, its sampler);
-the `# --- copied block` sections (data, utilities, the target watch, evaluation) are the same in
-every script and can be skipped on a first read; the loop in `__main__` is TD3+BC's and IQL's.
+Reading map: the method starts at `# ALGO LOGIC` (`TransitionDiffusion`, its loss, its sampler); the
+`# --- copied block` sections (data, utilities, the target watch, evaluation, resume) are the same
+in every script and can be skipped on a first read; the loop in `__main__` is TD3+BC's and IQL's.
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited 
 Reading map: DD starts at `# ALGO LOGIC`: `DecisionDiffuser` puts the DWM's `TemporalUnet` over
 state sequences and is sampled by the DWM's own `denoise`; `Planner` replans at every step. The
 `# --- copied block` sections (data, the DWM's U-Net and sampler, utilities, the training windows,
-evaluation; the same in every script) can be skipped on a first read; the loop is in `__main__`.
+evaluation, resume; the same in every script) can be skipped on a first read; the loop is in
+`__main__`.
 """
 
 from __future__ import annotations

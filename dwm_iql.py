@@ -7,10 +7,10 @@ Alg. C.2, App. E); `--world-model none` trains plain IQL on the dataset's transi
     python dwm_iql.py --env hopper-medium-v2 --horizon 5
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: DWM-IQL starts at `# ALGO LOGIC` (its networks, `lambda_return`, `expectile_loss`);
-the `# --- copied block` sections (data, the DWM's network and sampler, utilities, the target
-watch, the rollout cache, evaluation) are the same in every script and can be skipped on a first
-read; the loop in `__main__` quotes each line of the paper's Alg. C.2.
+Reading map: DWM-IQL starts at `# ALGO LOGIC` (its networks, `lambda_return`, `expectile_loss`); the
+`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
+rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
+the loop in `__main__` quotes each line of the paper's Alg. C.2.
 """
 
 from __future__ import annotations

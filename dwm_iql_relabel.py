@@ -12,9 +12,9 @@ lambda-return (0.61 against 0.57 for DWM-IQL without lambda) and leaves it out o
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map: DWM-IQL(R) starts at `# ALGO LOGIC` (its networks, `relabelled_rtg`, and the DWM's
-training loss, a copied block); the other `# --- copied block` sections (data, the DWM's network
-and sampler, utilities, the training windows, the target watch, evaluation) are the same in every
-script and can be skipped on a first read; the loop in `__main__` quotes the paper's Alg. C.2.
+training loss, a copied block); the other `# --- copied block` sections (data, the DWM's network and
+sampler, utilities, the training windows, the target watch, evaluation, resume) are the same in
+every script and can be skipped on a first read; the loop in `__main__` quotes the paper's Alg. C.2.
 """
 
 from __future__ import annotations

@@ -8,10 +8,10 @@ same learner on the dataset's transitions.
     python dwm_pql.py --env hopper-medium-v2 --horizon 5
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: DWM-PQL starts at `# ALGO LOGIC` (its networks, `penalized_rewards`, the target);
-the `# --- copied block` sections (data, the DWM's network and sampler, utilities, the target
-watch, the rollout cache, evaluation) are the same in every script and can be skipped on a first
-read; the loop in `__main__` quotes each line of the paper's Alg. C.3.
+Reading map: DWM-PQL starts at `# ALGO LOGIC` (its networks, `penalized_rewards`, the target); the
+`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
+rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
+the loop in `__main__` quotes each line of the paper's Alg. C.3.
 """
 
 from __future__ import annotations

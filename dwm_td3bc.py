@@ -8,8 +8,8 @@ The critic regresses to the H-step Diffusion-MVE target (paper Definition 4.1, A
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map: DWM-TD3BC starts at `# ALGO LOGIC` (its networks and `diffusion_mve_target`); the
-`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch,
-the rollout cache, evaluation) are the same in every script and can be skipped on a first read;
+`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
+rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
 the loop in `__main__` quotes each line of the paper's Alg. C.1.
 """
 

@@ -11,8 +11,8 @@ compares its per-step prediction error with a DWM's on the same held-out windows
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map: the baseline starts at `# ALGO LOGIC` (`GaussianDynamics`, `imagined_rollout`, the
 three learners); the `# --- copied block` sections (data, utilities, the held-out split of the
-training windows, the target watch, evaluation) can be skipped on a first read; the loop is in
-`__main__`.
+training windows, the target watch, evaluation, resume) can be skipped on a first read; the loop is
+in `__main__`.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ its per-step prediction error on the held-out windows of the DWM's (paper App. E
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map: the method starts at `# ALGO LOGIC` (`TransformerWorldModel`, `sample_futures`, the
 targets); the `# --- copied block` sections (data, utilities, training windows, the target watch,
-the rollout cache, evaluation) can be skipped on a first read; the loop is in `__main__`.
+the rollout cache, evaluation, resume) can be skipped on a first read; the loop is in `__main__`.
 """
 
 from __future__ import annotations
