@@ -977,10 +977,11 @@ def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progr
     progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
-    name, key, *numpy_rest = np.random.get_state()  # key as a tensor: weights_only loads no array
+    bit_generator, numpy_key, *numpy_rest = np.random.get_state()  # weights_only loads no array:
+    numpy_key = torch.from_numpy(numpy_key.astype(np.int64))  # the key goes as a tensor
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
-    randoms = (torch.get_rng_state(), cuda, random.getstate(),
-               (name, torch.from_numpy(key.astype(np.int64)), *numpy_rest))  # fmt: skip
+    numpy_state = (bit_generator, numpy_key, *numpy_rest)
+    randoms = (torch.get_rng_state(), cuda, random.getstate(), numpy_state)
     save_atomically(states | progress | {"flags": vars(args) | {"resume": False},
                     "random_states": randoms}, run_dir / "resume.pt")  # fmt: skip
 
@@ -1000,16 +1001,18 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
               if made.get(flag) != given[flag]]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
     if state["iterations_done"] >= args.num_iterations:
-        sys.exit(print(f"{run_dir} has run its {args.num_iterations} iterations: finished"))
+        print(f"{run_dir} has run its {args.num_iterations} iterations: finished")
+        sys.exit(0)
     for name, part in parts.items():  # a plain object (the target watch) by its attributes
         load = part.load_state_dict if hasattr(part, "load_state_dict") else vars(part).update
         load(state[name])
-    torch_rng, cuda_rng, python_rng, (name, key, *numpy_rest) = state["random_states"]
+    torch_rng, cuda_rng, python_rng, numpy_state = state["random_states"]
+    bit_generator, numpy_key, *numpy_rest = numpy_state
     torch.set_rng_state(torch_rng.cpu())  # loaded onto the device; a generator's is on the CPU
     if cuda_rng and device.type == "cuda":  # a CPU run resumed on CUDA keeps its CUDA seeding
         torch.cuda.set_rng_state_all([generator.cpu() for generator in cuda_rng])
     random.setstate(python_rng)
-    np.random.set_state((name, key.cpu().numpy().astype(np.uint32), *numpy_rest))
+    np.random.set_state((bit_generator, numpy_key.cpu().numpy().astype(np.uint32), *numpy_rest))
     print(f"resuming {run_dir} from iteration {state['iterations_done']}")
     return run_dir, state
 
