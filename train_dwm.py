@@ -626,9 +626,8 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
     require(trained_on == name, f"{path} was trained on {trained_on!r}, not {name!r}; retrain it")
     dims = (config["obs_dim"], config["act_dim"])
     data_dims = (dataset.observations.shape[1], dataset.actions.shape[1])
-    require(
-        dims == data_dims, f"{path} has (obs, act) sizes {dims}, the data {data_dims}; retrain it"
-    )
+    sizes = f"{path} has (obs, act) sizes {dims}, the data {data_dims}; retrain it"
+    require(dims == data_dims, sizes)
     model = DiffusionWorldModel(config).to(device)
     model.load_state_dict(checkpoint["model"])
     return model.eval().requires_grad_(False)
@@ -707,9 +706,8 @@ def check_args(args, intervals: dict[str, str]) -> None:
         value = getattr(args, name)
         if value is not None:
             low, high = (float(end) for end in interval[1:-1].split(","))
-            above = value > low or interval[0] == "[" and value == low
-            below = value < high or interval[-1] == "]" and value == high
-            inside = above and below and math.isfinite(value)
+            ends = value == low and interval[0] == "[" or value == high and interval[-1] == "]"
+            inside = (low < value < high or ends) and math.isfinite(value)
             require(inside, f"--{name.replace('_', '-')} must be in {interval}, got {value}")
     if not args.exp_name or os.sep in args.exp_name:
         sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")

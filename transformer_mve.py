@@ -750,9 +750,8 @@ def check_args(args, intervals: dict[str, str]) -> None:
         value = getattr(args, name)
         if value is not None:
             low, high = (float(end) for end in interval[1:-1].split(","))
-            above = value > low or interval[0] == "[" and value == low
-            below = value < high or interval[-1] == "]" and value == high
-            inside = above and below and math.isfinite(value)
+            ends = value == low and interval[0] == "[" or value == high and interval[-1] == "]"
+            inside = (low < value < high or ends) and math.isfinite(value)
             require(inside, f"--{name.replace('_', '-')} must be in {interval}, got {value}")
     if not args.exp_name or os.sep in args.exp_name:
         sys.exit(f"error: --exp-name {args.exp_name!r} must be a non-empty name without {os.sep!r}")
@@ -1047,19 +1046,15 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 # --- copied block: resume (keep identical in every script) ---
 def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
     """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
-    numbers: the flags, each part's state (networks, optimizers; a plain object's attributes: the
-    target watch's), the progress (results' and more) and every random state: torch's, CUDA's,
-    Python's, numpy's."""
+    numbers: the flags, each part's state (a plain object's, the target watch's, its attributes),
+    the progress and torch's random states, CUDA's too where used (the run draws from no other:
+    numpy's and Python's are seeded at its start and left alone)."""
     progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
-    bit_generator, numpy_key, *numpy_rest = np.random.get_state()  # weights_only loads no array:
-    numpy_key = torch.from_numpy(numpy_key.astype(np.int64))  # the key goes as a tensor
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
-    numpy_state = (bit_generator, numpy_key, *numpy_rest)
-    randoms = (torch.get_rng_state(), cuda, random.getstate(), numpy_state)
-    save_atomically(states | progress | {"flags": vars(args) | {"resume": False},
-                    "random_states": randoms}, run_dir / "resume.pt")  # fmt: skip
+    run = {"flags": vars(args) | {"resume": False}, "random_states": (torch.get_rng_state(), cuda)}
+    save_atomically(states | progress | run, run_dir / "resume.pt")
 
 
 def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
@@ -1080,15 +1075,11 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
         print(f"{run_dir} has run its {args.num_iterations} iterations: finished")
         sys.exit(0)
     for name, part in parts.items():  # a plain object (the target watch) by its attributes
-        load = part.load_state_dict if hasattr(part, "load_state_dict") else vars(part).update
-        load(state[name])
-    torch_rng, cuda_rng, python_rng, numpy_state = state["random_states"]
-    bit_generator, numpy_key, *numpy_rest = numpy_state
+        getattr(part, "load_state_dict", vars(part).update)(state[name])
+    torch_rng, cuda_rng = state["random_states"]
     torch.set_rng_state(torch_rng.cpu())  # loaded onto the device; a generator's is on the CPU
     if cuda_rng and device.type == "cuda":  # a CPU run resumed on CUDA keeps its CUDA seeding
         torch.cuda.set_rng_state_all([generator.cpu() for generator in cuda_rng])
-    random.setstate(python_rng)
-    np.random.set_state((bit_generator, numpy_key.cpu().numpy().astype(np.uint32), *numpy_rest))
     print(f"resuming {run_dir} from iteration {state['iterations_done']}")
     return run_dir, state
 

@@ -41,6 +41,7 @@ HOPPER = [
 ]
 WALKER = ["--dataset-path", "data/walker2d-medium-local.hdf5", "--eval-env", "Walker2d-v4"]
 WALKER += ["--device", "cpu"]
+ONLY: tuple[str, ...] = ()  # --only: the scripts whose numbers are measured
 RL = ["--eval-every", "100", "--eval-episodes", "2", "--log-every", "50", "--batch-size", "64"]
 
 
@@ -54,6 +55,9 @@ class Args:
     """iterations of the small DWM"""
     rl_iterations: int = 200
     """iterations of every RL run"""
+    only: tuple[str, ...] = ()
+    """with --check: run these scripts' numbers alone (dwm_td3bc.py, ...) and compare those (the
+    small DWM is trained for every one)"""
 
 
 def run(script: str, *flags: str) -> None:
@@ -68,7 +72,9 @@ def weight_sum(path: Path, key: str = "model") -> float:
     return sum(value.double().sum().item() for value in weights.values())
 
 
-def rl_numbers(script: str, output_dir: Path, *flags: str) -> dict:
+def rl_numbers(script: str, output_dir: Path, *flags: str) -> dict | None:
+    if ONLY and script not in ONLY:
+        return None
     run(script, *HOPPER, *RL, "--output-dir", str(output_dir), *flags)
     (path,) = output_dir.glob("*/results.json")
     results = json.loads(path.read_text())
@@ -91,8 +97,9 @@ def measure(args: Args, folder: Path) -> dict:
     }
     shipped = folder / "walker2d-medium-local.dwm.pt"  # a copy: the report goes beside it
     shipped.write_bytes((ROOT / "data" / "walker2d-medium-local.dwm.pt").read_bytes())
-    for name, flags in (("hopper", [*HOPPER, "--checkpoint", str(dwm)]),
-                        ("walker2d_shipped", [*WALKER, "--checkpoint", str(shipped)])):  # fmt: skip
+    checks = (("hopper", [*HOPPER, "--checkpoint", str(dwm)]),
+              ("walker2d_shipped", [*WALKER, "--checkpoint", str(shipped)]))  # fmt: skip
+    for name, flags in checks if not ONLY or "train_dwm.py" in ONLY else ():
         run("train_dwm.py", *flags, "--prediction-error", "--prediction-windows", "20",
             "--output-dir", str(folder))  # fmt: skip
         report = json.loads(Path(flags[-1]).with_suffix(".prediction_error.json").read_text())
@@ -121,15 +128,16 @@ def measure(args: Args, folder: Path) -> dict:
             numbers[f"{script} --algo {algo}"] = rl_numbers(
                 script, folder / f"{script}-{algo}", *iterations, *model_flags, "--algo", algo,
                 "--model-checkpoint", str(model))  # fmt: skip
-            numbers[f"{script} --algo {algo}"]["model_weight_sum"] = weight_sum(model)
+            if model.exists():
+                numbers[f"{script} --algo {algo}"]["model_weight_sum"] = weight_sum(model)
     numbers["decision_diffuser.py"] = rl_numbers(
         "decision_diffuser.py", folder / "dd", "--preset", "small", "--num-iterations", "100",
         "--batch-size", "16", "--eval-episodes", "1")  # fmt: skip
-    events = EventAccumulator(str(next((folder / "dd").glob("*")))).Reload()
-    numbers["decision_diffuser.py"]["losses"] = [
-        event.value for event in events.Scalars("losses/diffusion")
-    ]
-    return numbers
+    if numbers["decision_diffuser.py"]:
+        dd_runs = next((folder / "dd").glob("*"))
+        losses = EventAccumulator(str(dd_runs)).Reload().Scalars("losses/diffusion")
+        numbers["decision_diffuser.py"]["losses"] = [event.value for event in losses]
+    return {name: value for name, value in numbers.items() if value is not None}
 
 
 def differences(recorded, measured, where: str = "") -> list[str]:
@@ -152,6 +160,9 @@ def differences(recorded, measured, where: str = "") -> list[str]:
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
+    ONLY = args.only
+    if ONLY and not args.check:
+        sys.exit("error: --only compares with a record: pass --check FILE")
     if (args.record is None) == (args.check is None):
         sys.exit("error: pass exactly one of --record FILE and --check FILE")
     os.environ["OMP_NUM_THREADS"] = "1"  # one thread: the same floating-point sums in every run
@@ -163,6 +174,9 @@ if __name__ == "__main__":
         Path(args.record).write_text(json.dumps(numbers, indent=2) + "\n")
         print(f"wrote {args.record}")
     else:
-        moved = differences(json.loads(Path(args.check).read_text()), numbers)
+        recorded = json.loads(Path(args.check).read_text())
+        if ONLY:  # the DWM's numbers and the scripts named
+            recorded = {name: value for name, value in recorded.items() if name in numbers}
+        moved = differences(recorded, numbers)
         print("\n".join(moved) if moved else f"the same numbers as {args.check}, to the digit")
         sys.exit(1 if moved else 0)

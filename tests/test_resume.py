@@ -3,13 +3,11 @@ same run uninterrupted (one torch thread, CPU); what it keeps; its one-line erro
 tests/test_bad_input.py)."""
 
 import json
-import random
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from conftest import ROOT, run_script
 
@@ -83,7 +81,8 @@ def test_a_model_free_twin_resumes_to_the_same_numbers(hopper_file, tmp_path):
 
 def test_the_training_state_puts_back_every_part_and_random_state(tmp_path):
     """save_training_state, then start_run --resume, in-process: the networks, a plain object's
-    attributes and torch's, numpy's and Python's generators are where they were when saved."""
+    attributes and torch's generator are where they were when saved (the runs draw from no other
+    generator: numpy's and Python's are seeded and left alone, so resume.pt holds torch's alone)."""
     args = dwm_td3bc.Args(output_dir=str(tmp_path))
     net = torch.nn.Linear(3, 2)
     optimizer = torch.optim.Adam(net.parameters())
@@ -97,23 +96,21 @@ def test_the_training_state_puts_back_every_part_and_random_state(tmp_path):
     counter = Counter()
     counter.count, counter.sums = 7, torch.tensor([1.0, 2.0])
     parts = {"net": net, "optimizer": optimizer, "counter": counter}
-    torch.manual_seed(3), np.random.seed(4), random.seed(5)
+    torch.manual_seed(3)
     run_dir = tmp_path / "data__exp__1__100"
     results = {"iterations_done": 4, "evaluations": [{"x": 1.0}], "wall_time_s": 2.5}
     dwm_td3bc.save_training_state(run_dir, args, parts, results, train_time=1.5)
     weights = net.weight.detach().clone()
-    draws = torch.rand(2), np.random.rand(2), random.random()
+    draws = torch.rand(2)
 
     with torch.no_grad():
         net.weight.zero_()
     counter.count, counter.sums = 0, torch.zeros(2)
     optimizer.state.clear()
-    torch.manual_seed(0), np.random.seed(0), random.seed(0)
+    torch.manual_seed(0)
     args.resume = True
     found, state = dwm_td3bc.start_run(args, "data__exp__1", parts, torch.device("cpu"))
     assert found == run_dir and state["iterations_done"] == 4 and state["train_time"] == 1.5
     assert torch.equal(net.weight, weights) and optimizer.state  # Adam's moments are back
     assert counter.count == 7 and torch.equal(counter.sums, torch.tensor([1.0, 2.0]))
-    again = torch.rand(2), np.random.rand(2), random.random()
-    assert torch.equal(again[0], draws[0]) and np.array_equal(again[1], draws[1])
-    assert again[2] == draws[2]
+    assert torch.equal(torch.rand(2), draws)
