@@ -705,8 +705,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -714,19 +713,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -975,7 +965,7 @@ if __name__ == "__main__":
     checkpoint_path, world_model, setting = None, None, "dataset transitions"
     if args.world_model == "dwm":
         default_path = default_checkpoint_path(args.output_dir, dataset.name)
-        checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
+        checkpoint_path = Path(args.checkpoint or default_path)
         world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
         T, K = world_model.horizon, len(world_model.alpha_bar) - 1
         require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
@@ -1008,7 +998,7 @@ if __name__ == "__main__":
              "critic_target": critic_target, "actor_optimizer": actor_optimizer,
              "critic_optimizer": critic_optimizer}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time(), None, None
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
     if world_model and args.futures_per_pair > 0:  # DWM-IQL's key too: one file for both
         key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
                "temperature": args.temperature}  # fmt: skip
@@ -1023,7 +1013,6 @@ if __name__ == "__main__":
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     actor_loss = torch.zeros((), device=device)  # logged as 0 until the first delayed actor update
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"

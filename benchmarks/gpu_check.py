@@ -139,14 +139,12 @@ def main(args: Args, folder: Path) -> list[str]:
     assert "resuming " in printed, printed
     rows.append(row("dwm_td3bc.py --world-model none (killed, resumed)", printed, results))
     (policy_path,) = cut.glob("*/policy.pt")
-    policy = torch.load(policy_path, weights_only=False)  # as the README loads it
-    on_cpu = all(value.device.type == "cpu" for value in policy["actor"].values())
+    policy = torch.load(policy_path, map_location="cpu", weights_only=False)  # the README's line
     actor = dwm_td3bc.Actor(len(policy["obs_mean"]), policy["act_dim"])
     actor.load_state_dict(policy["actor"])
     returns = dwm_td3bc.evaluate(actor, policy["evaluation"], 2, 0, policy["obs_mean"],
                                  policy["obs_std"])  # fmt: skip
-    rows.append(f"| policy.pt on the CPU | - | - | tensors on the CPU: {on_cpu}, "
-                f"return {returns.mean():.1f} |")  # fmt: skip
+    rows.append(f"| policy.pt on the CPU | - | - | return {returns.mean():.1f} |")
     return rows
 
 

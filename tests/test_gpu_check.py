@@ -29,7 +29,7 @@ def check(device: str, hopper_file, tmp_path) -> list[list[str]]:
     for cells in table[2:-1]:
         assert float(cells[1]) > 0  # iterations per second of every run
     assert table[4][3].endswith(" futures/s") and float(table[4][3].split()[0]) > 0
-    assert table[-1][3].startswith("tensors on the CPU: True, return ")
+    assert table[-1][3].startswith("return ")  # the README's recipe loaded and evaluated it
     return table[2:-1]
 
 
