@@ -289,7 +289,7 @@ def test_d4rl_s_maze_files_are_fetched_from_d4rl_s_maze2d_folder(tmp_path, monke
     monkeypatch.setattr(dwm, "D4RL_URL", "http://127.0.0.1:9/{file}")
     with pytest.raises(
         SystemExit,
-        match="could not download http://127.0.0.1:9/maze2d/maze2d-umaze"
+        match="cannot download http://127.0.0.1:9/maze2d/maze2d-umaze"
         f"-sparse-v1.hdf5 .*; put the file at {tmp_path}/maze2d-umaze-sparse-v1.hdf5",
     ):
         dwm.load_dataset("maze2d-umaze-v1", None, str(tmp_path), None)
