@@ -298,10 +298,7 @@ def train_transition_model(dataset: Dataset, args: Args, device) -> TransitionDi
     start, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
     for iteration in range(1, args.model_iterations + 1):
         index = torch.randint(len(rows), (args.model_batch_size,), device=device)
-        loss = diffusion_loss(model, rows[index])
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        loss = update(optimizer, diffusion_loss(model, rows[index]))
         loss_sum, loss_count = loss_sum + loss.detach(), loss_count + 1
         if iteration % 10 == 0:  # the DWM's EMA: every 10 iterations, decay 0.995 after 2,000
             decay = 0.0 if iteration < 2_000 else 0.995
@@ -340,11 +337,10 @@ def synthesize(model: TransitionDiffusion, count: int, args: Args) -> Transition
     """`count` synthetic transitions in dataset units, sampled in batches (SynthER's generator)."""
     parts, start = [], time.time()
     for first in range(0, count, args.sample_batch_size):
-        size = min(args.sample_batch_size, count - first)
-        x = sample_rows(model, size, args.sampling_steps, args.temperature).cpu().numpy()
+        stop = min(first + args.sample_batch_size, count)
+        x = sample_rows(model, stop - first, args.sampling_steps, args.temperature).cpu().numpy()
         parts.append(model.decode(x))
-        progress = f"\rsampling: {first + size}/{count} transitions, {time.time() - start:.0f} s"
-        print(progress, end="")
+        print(f"\rsampling: {stop}/{count} transitions, {time.time() - start:.0f} s", end="")
     print()
     obs, actions, rewards, next_obs, terminals = (np.concatenate(p) for p in zip(*parts))
     columns = (obs, actions, rewards, next_obs, 1.0 - terminals)
@@ -357,6 +353,13 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+
+
+def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> torch.Tensor:  # one Adam step
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss  # for the log
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
@@ -386,11 +389,10 @@ class TanhNormalActor(Actor):  # forward: tanh of the mean, evaluation's action
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) with the tanh change of variables; actions pulled inside |a| <= 0.999,
         where atanh is finite (SAC policies' data lies on the bound), as dwm_iql.py does."""
-        action = action.clamp(-0.999, 0.999)
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
-        return pi.log_prob(action).sum(-1)
+        return pi.log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
 
 class Critic(nn.Module):
@@ -417,7 +419,8 @@ def iql_reward_scale(dataset: Dataset) -> float:
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -488,7 +491,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -568,8 +571,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -676,8 +678,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -685,19 +686,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -928,8 +920,7 @@ if __name__ == "__main__":
     seed_everything(args.seed)  # the samples: of the model and the seed, trained now or loaded
     synthetic = synthesize(model, synthetic_size, args) if model else None
     buffer = Transitions(*(torch.cat(pair) for pair in zip(data, synthetic))) if model else data
-    real_fraction = len(data.rewards) / len(buffer.rewards)
-    model_s = time.time() - start_time
+    real_fraction, model_s = len(data.rewards) / len(buffer.rewards), time.time() - start_time
     # The learners start from the seed as the twins do: with no synthetic data, the same run.
     seed_everything(args.seed)
 
@@ -954,8 +945,7 @@ if __name__ == "__main__":
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
 
-    twin = {"td3bc": "TD3+BC", "iql": "IQL"}[args.algo]
-    algorithm = f"DA-{twin.replace('+', '')}" if model else twin
+    algorithm = f"DA-{args.algo.upper()}" if model else {"td3bc": "TD3+BC", "iql": "IQL"}[args.algo]
     parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
     parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
@@ -995,25 +985,17 @@ if __name__ == "__main__":
 
         if args.algo == "iql":  # V: expectile regression on min_i Q_bar_i(s, a) (Eq. C.4)
             v = value(obs).squeeze(-1)
-            value_loss = expectile_loss(target_q - v, args.expectile)
-            value_optimizer.zero_grad(set_to_none=True)
-            value_loss.backward()
-            value_optimizer.step()
+            value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
 
         q1, q2 = critic(obs, batch.actions)  # both Q_phi_i regress to y
-        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
-        critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_optimizer.step()
+        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed (TD3+BC)
             policy_action = actor(obs)
             q = critic(obs, policy_action)[0]
             bc_weight = args.alpha / q.abs().mean().detach()  # lambda = alpha / mean |Q|
             actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_optimizer.step()
+            update(actor_optimizer, actor_loss)
             with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
                 targets = [*actor_target.parameters(), *critic_target.parameters()]
                 torch._foreach_lerp_(targets, [*actor.parameters(), *critic.parameters()], args.tau)
@@ -1021,9 +1003,7 @@ if __name__ == "__main__":
             with torch.no_grad():
                 weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
             actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_optimizer.step()
+            update(actor_optimizer, actor_loss)
             with torch.no_grad():  # the target critic, every iteration (Table D.1), in one call
                 targets, sources = [*critic_target.parameters()], [*critic.parameters()]
                 torch._foreach_lerp_(targets, sources, args.tau)
@@ -1054,9 +1034,8 @@ if __name__ == "__main__":
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()),
                 "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()),
-                "mean_raw_target": mean_target, "target_outside_fraction": outside,
-            })  # fmt: skip
+                "normalized_std": float(scores.std()), "mean_raw_target": mean_target,
+                "target_outside_fraction": outside})  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
@@ -1072,8 +1051,7 @@ if __name__ == "__main__":
                 "synthetic_size": len(buffer.rewards) - len(data.rewards),
                 "real_fraction": real_fraction, "model_s": model_s, "iterations_done": iteration,
                 "evaluations": evaluations, "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time, **watch.report(),
-            }  # fmt: skip
+                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             save_training_state(run_dir, args, parts, results, train_time=train_time)
             tick = time.time()

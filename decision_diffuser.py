@@ -136,28 +136,23 @@ PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4),
 # g_eval by default, as the DWM scripts take it, per task (others, medium-expert): the middle of
 # the paper's searched range (App. D); for the mazes, 0.3 (the DWM scripts' decision).
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
-INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT = 1024, 0.1  # paper App. D: 3 layers, ReLU
 
 
 class DecisionDiffuser(nn.Module):
     """p(s_{t+1}, ..., s_{t+T-1} | s_t, g): the DWM's U-Net over states alone; the inverse dynamics.
-
     A plan x is (batch, T, obs_dim) in the model's space (states CDF-normalized to [-1, 1] or
     standardized, as the DWM's); s_t is inpainted at every denoising step (Decision Diffuser's
-    conditioning). The U-Net's action input gets a constant zero: DD conditions on s_t and the
-    return only. `unet`, `alpha_bar`, `inpaint` and `estimate_x0` are what the DWM's sampler
-    (`denoise`) uses, so the same code samples both models.
-    """
+    conditioning). `unet`, `alpha_bar`, `inpaint` and `estimate_x0` are what the DWM's sampler
+    (`denoise`) uses, so the same code samples both models."""
 
     def __init__(self, config: dict):
         super().__init__()
-        self.config = config
-        obs_dim, act_dim, horizon = config["obs_dim"], config["act_dim"], config["sequence_length"]
-        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, horizon
+        self.config, obs_dim, act_dim = config, config["obs_dim"], config["act_dim"]
+        self.obs_dim, self.act_dim, self.horizon = obs_dim, act_dim, config["sequence_length"]
         self.prediction, self.state_normalizer = config["prediction"], config["state_normalizer"]
         self.unet = TemporalUnet(obs_dim, 1, config["dim"], tuple(config["dim_mults"]))
         self.register_buffer("alpha_bar", cosine_schedule(config["diffusion_steps"]).float())
-        known = torch.zeros(horizon, obs_dim, dtype=torch.bool)
+        known = torch.zeros(self.horizon, obs_dim, dtype=torch.bool)
         known[0] = True  # s_t, the only given entry; the loss's by index (a mask would sync)
         self.register_buffer("known", known)
         self.register_buffer("unknown", (~known).flatten().nonzero()[:, 0], persistent=False)
@@ -168,7 +163,7 @@ class DecisionDiffuser(nn.Module):
         self.register_buffer("state_std", torch.ones(obs_dim))
         self.register_buffer("x0_low", -torch.ones(obs_dim))  # x0 estimates are clipped to these
         self.register_buffer("x0_high", torch.ones(obs_dim))
-        hidden, dropout = INVERSE_DYNAMICS_UNITS, INVERSE_DYNAMICS_DROPOUT
+        hidden, dropout = 1024, 0.1  # the inverse dynamics (paper App. D: 3 layers, ReLU)
         self.inverse_dynamics = nn.Sequential(  # a_t = f(s_t, s_{t+1}), both in the model's space
             nn.Linear(2 * obs_dim, hidden), nn.ReLU(), nn.Dropout(dropout),
             nn.Linear(hidden, hidden), nn.ReLU(), nn.Dropout(dropout), nn.Linear(hidden, act_dim),
@@ -189,9 +184,6 @@ class DecisionDiffuser(nn.Module):
         values = normalized_states.new_zeros(len(normalized_states), self.horizon, self.obs_dim)
         values[:, 0] = normalized_states
         return values
-
-    def regression_target(self, x0: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        return noise if self.prediction == "epsilon" else x0
 
     def null_action(self, batch: int) -> torch.Tensor:
         """The U-Net's action input: one constant zero per plan (DD is not action-conditioned)."""
@@ -221,8 +213,7 @@ def fit_normalizers(model: DecisionDiffuser, windows: Windows) -> torch.Tensor:
 
 
 def diffusion_loss(model: DecisionDiffuser, x0, rtg, p_uncond: float) -> torch.Tensor:
-    """Denoising loss on state sequences with classifier-free guidance, s_t inpainted as sampling
-    does (App. A)."""
+    """Denoising loss with classifier-free guidance, s_t inpainted as sampling does (App. A)."""
     batch = len(x0)
     k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
     alpha_bar = model.alpha_bar[k][:, None, None]
@@ -231,17 +222,16 @@ def diffusion_loss(model: DecisionDiffuser, x0, rtg, p_uncond: float) -> torch.T
     x_k = model.inpaint(x_k, model.known_values(x0[:, 0]))
     use_rtg = (torch.rand(batch, 1, device=x0.device) >= p_uncond).float()  # b ~ Bernoulli(p)
     output = model.unet(x_k, k, rtg[:, None], model.null_action(batch), use_rtg)
-    return ((output - model.regression_target(x0, noise)) ** 2).flatten(1)[:, model.unknown].mean()
+    target = noise if model.prediction == "epsilon" else x0  # what the U-Net learns to output
+    return ((output - target) ** 2).flatten(1)[:, model.unknown].mean()
 
 
 def inverse_dynamics_loss(model: DecisionDiffuser, states, actions) -> torch.Tensor:
     """MSE of a_t = f(s_t, s_{t+1}) on the first pair of each window, the pair DD asks it about.
-
     states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at
     a real step, so its first pair is a transition of the data (after a terminal s_{t+1} is the
     terminal state itself). Decision Diffuser fits every pair of the window; one pair costs about a
-    tenth of the time on a CPU (decision).
-    """
+    tenth of the time on a CPU (decision)."""
     predicted = model.inverse_dynamics(torch.cat([states[:, 0], states[:, 1]], dim=-1))
     return F.mse_loss(predicted, actions[:, 0])
 
@@ -257,9 +247,8 @@ class Planner(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         start, args = time.perf_counter(), self.args
-        actions = self.model.act(
-            obs, self.rtg, args.guidance, args.sampling_steps, args.temperature
-        )
+        actions = self.model.act(obs, self.rtg, args.guidance, args.sampling_steps,
+                                 args.temperature)  # fmt: skip
         if actions.is_cuda:
             torch.cuda.synchronize()
         self.seconds.append(time.perf_counter() - start)
@@ -276,12 +265,9 @@ def load_policy(path: Path, device: torch.device) -> tuple[DecisionDiffuser, dic
 
 def evaluate_planner(planner: Planner, spec: dict, episodes: int, seed: int):
     """Returns, inference seconds per episode and per action, one episode at a time (as an agent).
-
     Episode i is `evaluate`'s episode i (reset with seed + i); alone, each plan is one sample, as in
-    the paper's inference-time measurement, not one batched over the evaluation's episodes.
-    """
-    device, obs_dim = planner.model.alpha_bar.device, planner.model.obs_dim
-    zero, one = torch.zeros(obs_dim, device=device), torch.ones(obs_dim, device=device)
+    the paper's inference-time measurement, not one batched over the evaluation's episodes."""
+    zero, one = (torch.full_like(planner.model.state_mean, value) for value in (0.0, 1.0))
     returns, per_episode, per_action = [], [], []
     for episode in range(episodes):
         planner.seconds = []
@@ -292,7 +278,8 @@ def evaluate_planner(planner: Planner, spec: dict, episodes: int, seed: int):
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -363,7 +350,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -443,8 +430,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -799,8 +785,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -808,19 +793,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -1003,9 +979,8 @@ if __name__ == "__main__":
     steps = args.sampling_steps <= args.diffusion_steps
     require(steps, f"--sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
     device = resolve_device(args.device)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
+        seed_rng(args.seed)
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
     require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
@@ -1064,9 +1039,8 @@ if __name__ == "__main__":
         loss_count += 1
 
         if iteration % args.ema_every == 0:  # EMA of the weights, as the DWM (paper App. A)
-            with torch.no_grad():
+            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
                 decay = 0.0 if iteration < args.ema_start else args.ema_decay
-                # one fused call for every parameter (torch's foreach kernels)
                 torch._foreach_lerp_([*ema.parameters()], [*model.parameters()], 1 - decay)
 
         if iteration % args.log_every == 0 or iteration == args.num_iterations:
@@ -1091,14 +1065,13 @@ if __name__ == "__main__":
             played = evaluate_planner(planner, dataset.evaluation, args.eval_episodes, args.seed)
             returns, per_episode, per_action = played
             scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
+            inference = {f"inference_s_per_{unit}_{stat}": float(statistic(seconds))
+                         for unit, seconds in (("episode", per_episode), ("action", per_action))
+                         for stat, statistic in (("mean", np.mean), ("std", np.std))}  # fmt: skip
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()),
                 "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()),
-                "inference_s_per_episode_mean": float(np.mean(per_episode)),
-                "inference_s_per_episode_std": float(np.std(per_episode)),
-                "inference_s_per_action_mean": float(np.mean(per_action)),
-                "inference_s_per_action_std": float(np.std(per_action)),
+                "normalized_std": float(scores.std()), **inference,
             })  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
@@ -1111,7 +1084,6 @@ if __name__ == "__main__":
             policy = {"config": config, "model": ema.state_dict(), "rtg": rtg,
                       "iteration": iteration, "evaluation": dataset.evaluation}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
-            inference = {k: v for k, v in evaluations[-1].items() if k.startswith("inference_")}
             results = {"algorithm": "DD", "dataset": dataset.name, "evaluation": dataset.evaluation,
                        "config": vars(args) | {"rtg": rtg}, "iterations_done": iteration,
                        "evaluations": evaluations, "iterations_per_second": iteration / train_time,

@@ -10,8 +10,7 @@ Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited 
 Reading map: DWM-IQL starts at `# ALGO LOGIC` (its networks, `lambda_return`, `expectile_loss`); the
 `# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
 rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
-the loop in `__main__` quotes each line of the paper's Alg. C.2.
-"""
+the loop in `__main__` quotes each line of the paper's Alg. C.2."""
 
 from __future__ import annotations
 
@@ -128,8 +127,7 @@ ARG_INTERVALS = {
     "lam": "[0, 1]", "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)",
     "learning_rate": "(0, inf)", "tau": "(0, 1]", "expectile": "(0, 1)", "beta": "[0, inf)",
     "max_weight": "(0, inf)", "eval_every": "[1, inf)", "eval_episodes": "[1, inf)",
-    "log_every": "[1, inf)",
-}  # fmt: skip
+    "log_every": "[1, inf)"}  # fmt: skip
 
 
 # ALGO LOGIC: DWM-IQL (paper App. C.2); the copied blocks after it are the infrastructure.
@@ -168,11 +166,10 @@ class Actor(nn.Module):
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
         pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
         and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
-        action = action.clamp(-0.999, 0.999)
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
-        return pi.log_prob(action).sum(-1)
+        return pi.log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action of evaluation: tanh of the mean."""
@@ -214,16 +211,17 @@ def iql_reward_scale(dataset: Dataset) -> float:
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
-def target_steps(futures: Futures, horizon: int):
-    """r_t..r_{t+H-1}, continues, s_hat_{t+1..t+H} of DWM futures, sampled now or cached. The DWM
-    flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
+def target_steps(futures: Futures, horizon: int, reward_scale: float):
+    """r_t..r_{t+H-1} (scaled), continues, s_hat_{t+1..t+H} of DWM futures, sampled now or cached.
+    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
     terminated its continues are 0, so the target never bootstraps through a terminal."""
-    continues = 1.0 - futures.terminals[:, :horizon].float()
-    return futures.rewards[:, :horizon], continues, futures.states[:, 1 : horizon + 1]
+    rewards = futures.rewards[:, :horizon] * reward_scale
+    return rewards, 1.0 - futures.terminals[:, :horizon].float(), futures.states[:, 1 : horizon + 1]
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -294,7 +292,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -374,8 +372,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -730,8 +727,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -739,19 +735,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -1042,7 +1029,7 @@ if __name__ == "__main__":
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
              "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time(), None, None
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
     if world_model and args.futures_per_pair > 0:  # DWM-TD3BC's key too: one file for both
         key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
                "temperature": args.temperature}  # fmt: skip
@@ -1057,7 +1044,6 @@ if __name__ == "__main__":
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
@@ -1070,13 +1056,12 @@ if __name__ == "__main__":
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
             if world_model:  # a cached future and a fresh one go to the target alike
                 futures = Futures(*(x[index, choice] for x in cache)) if cache else rollout(batch)
-                rewards, continues, future_obs = target_steps(futures, args.horizon)
+                rewards, continues, future_obs = target_steps(futures, args.horizon, reward_scale)
             else:  # model-free IQL: the dataset's own next state
-                rewards, continues = batch.rewards[:, None], batch.continues[:, None]
+                rewards, continues = batch.rewards[:, None] * reward_scale, batch.continues[:, None]
                 future_obs = batch.next_observations[:, None]
             # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", as its lambda-return (App. E)
             future_values = value(normalize(future_obs)).squeeze(-1)  # (batch, H)
-            rewards = rewards * reward_scale
             target = watch(lambda_return(rewards, continues, future_values, args.gamma, args.lam))
             target_q = torch.min(*critic_target(obs, batch.actions))
 
@@ -1089,8 +1074,7 @@ if __name__ == "__main__":
         critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
-        with torch.no_grad():
-            weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
+        weights = torch.exp(args.beta * (torch.min(q1, q2) - v).detach()).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
 
         with torch.no_grad():  # "update the target networks", every iteration (Table D.1), fused
@@ -1105,8 +1089,7 @@ if __name__ == "__main__":
                 "values/bootstrap": future_values[:, -1].mean().item(),  # V at s_hat_{t+H}, against
                 "values/v_data": v.mean().item(),  # ... V at the dataset's s_t
                 "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
-                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
-            }  # fmt: skip
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # fmt: skip
             for name, number in scalars.items():
                 ok = math.isfinite(number) or not name.startswith("losses/")
                 require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
@@ -1127,8 +1110,7 @@ if __name__ == "__main__":
                 "iteration": iteration, "return_mean": float(returns.mean()),
                 "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
                 "normalized_std": float(scores.std()),
-                "mean_raw_target": mean_target, "target_outside_fraction": outside,
-            })  # fmt: skip
+                "mean_raw_target": mean_target, "target_outside_fraction": outside})  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
@@ -1143,8 +1125,7 @@ if __name__ == "__main__":
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
                 "iterations_done": iteration, "evaluations": evaluations,
                 "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
-                "wall_time_s": time.time() - start_time, **watch.report(),
-            }  # fmt: skip
+                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             save_training_state(run_dir, args, parts, results, train_time=train_time)
             tick = time.time()

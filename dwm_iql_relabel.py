@@ -145,14 +145,10 @@ ARG_INTERVALS = {
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
-class Transitions(NamedTuple):
-    """The dataset's transitions, on the device."""
-
+class Transitions(NamedTuple):  # the dataset's transitions, on the device
     observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
     actions: torch.Tensor  # (N, act_dim)
     rewards: torch.Tensor  # (N,)
-    next_observations: torch.Tensor  # (N, obs_dim)
-    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
@@ -166,27 +162,22 @@ class Actor(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
-        self.net = mlp(obs_dim, act_dim)
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
+        self.net, self.log_std = mlp(obs_dim, act_dim), nn.Parameter(torch.zeros(act_dim))
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
         pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
         and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
-        action = action.clamp(-0.999, 0.999)
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
-        return pi.log_prob(action).sum(-1)
+        return pi.log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """The deterministic action of evaluation: tanh of the mean."""
-        return torch.tanh(self.net(obs))
+        return torch.tanh(self.net(obs))  # evaluation's deterministic action: tanh of the mean
 
 
-class Critic(nn.Module):
-    """Twin Q networks."""
-
+class Critic(nn.Module):  # twin Q networks
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
         self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
@@ -208,12 +199,10 @@ def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.T
 
 
 def relabelled_rtg(rtg, rewards, continues, next_values, gamma: float) -> torch.Tensor:
-    """g~_t = max(g_t, r_t + gamma c_t V(s_{t+1})) (paper Eq. "rtg_relabel_discounted").
-
-    The paper's equation, read literally: the data's own g_t, never an earlier relabelling (its two
-    forms agree only so), and the max keeps the pessimistic V from lowering it. c_t = 0 at a true
-    terminal, where nothing follows. All in the data's reward units.
-    """
+    """g~_t = max(g_t, r_t + gamma c_t V(s_{t+1})) (paper Eq. "rtg_relabel_discounted"). The paper's
+    equation, read literally: the data's own g_t, never an earlier relabelling (its two forms agree
+    only so), and the max keeps the pessimistic V from lowering it. c_t = 0 at a true terminal,
+    where nothing follows. All in the data's reward units."""
     return torch.maximum(rtg, rewards + gamma * continues * next_values)
 
 
@@ -226,17 +215,6 @@ def iql_reward_scale(dataset: Dataset) -> float:
     """IQL's reward scale for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
-
-
-def imagined_rollout(model: DiffusionWorldModel, batch: Transitions, rtg: float, args: Args):
-    """DWM futures of the dataset's (s_t, a_t): r_t..r_{t+H-1}, their continues and s_hat_{t+H}.
-    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated its continues are 0, so the target never bootstraps through a terminal."""
-    g_eval = torch.full((len(batch.actions),), rtg, device=batch.actions.device)
-    futures = sample_futures(model, batch.observations, batch.actions, g_eval, args.guidance,
-                             args.sampling_steps, args.temperature)  # fmt: skip
-    continues = 1.0 - futures.terminals[:, : args.horizon].float()
-    return futures.rewards[:, : args.horizon], continues, futures.states[:, args.horizon]
 
 
 # --- copied block: dwm-loss (keep identical in every script) ---
@@ -283,7 +261,8 @@ def diffusion_loss(model: DiffusionWorldModel, x0, rtg, p_uncond: float) -> torc
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -354,7 +333,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -434,8 +413,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -790,8 +768,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -799,19 +776,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -1081,10 +1049,10 @@ if __name__ == "__main__":
     require(args.sampling_steps <= K, f"--sampling-steps must be at most the checkpoint's K = {K}")
     default_rtg = DEFAULT_RTG.get(dataset.task, (0.3, 0.3))[int("medium-expert" in dataset.name)]
     rtg = args.rtg if args.rtg is not None else default_rtg
+    g_eval = torch.full((args.batch_size,), rtg, device=device)  # the DWM's condition, per pair
 
-    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
-    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
-    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+    columns = (dataset.observations, dataset.actions, dataset.rewards)
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns))
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
 
     def normalize(obs: torch.Tensor) -> torch.Tensor:
@@ -1120,10 +1088,9 @@ if __name__ == "__main__":
     warmup_iterations = round(args.warmup_fraction * args.num_iterations)
 
     algorithm, start_time = "DWM-IQL(R)", time.time()
-    setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}"
-    warmup = f"relabelling after {warmup_iterations} warm-up iterations"
-    size = f"{len(data.rewards)} transitions, {len(starts)} windows"
-    print(f"{algorithm} on {dataset.name} ({size}), {setting}, {warmup}, device {device}")
+    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions, {len(starts)} "
+          f"windows), DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, relabelling "
+          f"after {warmup_iterations} warm-up iterations, device {device}")  # fmt: skip
 
     parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
@@ -1142,8 +1109,7 @@ if __name__ == "__main__":
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     finetune_loss = raised = torch.zeros((), device=device)  # 0 until the warm-up ends
-    raised_sum = state.get("raised_sum", torch.zeros((), device=device))  # a resumed run's sums
-    finetune_steps = state.get("finetune_steps", 0)
+    raised_sum = state.get("raised_sum", torch.zeros((), device=device))  # a resumed run's sum
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
@@ -1153,10 +1119,14 @@ if __name__ == "__main__":
         with torch.no_grad():
             # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
             # (from the DWM as fine-tuned so far: always sampled anew, never cached)
-            rewards, continues, last_obs = imagined_rollout(world_model, batch, rtg, args)
+            futures = sample_futures(world_model, *batch[:2], g_eval, args.guidance,
+                                     args.sampling_steps, args.temperature)  # fmt: skip
+            # the DWM flags true terminals (train_dwm.py models a flag d): once a sampled future
+            # has terminated its continues are 0, so the target never bootstraps through one
+            continues = 1.0 - futures.terminals[:, : args.horizon].float()
             # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", the plain target (no lambda)
-            bootstrap = value(normalize(last_obs)).squeeze(-1)
-            rewards = rewards * reward_scale
+            bootstrap = value(normalize(futures.states[:, args.horizon])).squeeze(-1)
+            rewards = futures.rewards[:, : args.horizon] * reward_scale
             target = watch(diffusion_mve_target(rewards, continues, bootstrap, args.gamma))
             target_q = torch.min(*critic_target(obs, batch.actions))
 
@@ -1188,7 +1158,7 @@ if __name__ == "__main__":
             x0 = rows[window[:, None] + offsets]  # (batch, T, transition_dim)
             finetune_loss = diffusion_loss(world_model, x0, relabelled, args.p_uncond)
             update(dwm_optimizer, finetune_loss)
-            raised_sum, finetune_steps = raised_sum + raised, finetune_steps + 1
+            raised_sum = raised_sum + raised
 
         if iteration % args.log_every == 0:
             speed = iteration / (train_time + time.time() - tick)
@@ -1235,14 +1205,14 @@ if __name__ == "__main__":
                 "algorithm": algorithm, "dataset": dataset.name, "evaluation": dataset.evaluation,
                 "config": vars(args) | {"rtg": rtg},
                 "dwm_checkpoint": str(checkpoint_path), "warmup_iterations": warmup_iterations,
-                "relabelled_fraction": raised_sum.item() / max(finetune_steps, 1),
+                "relabelled_fraction": raised_sum.item() / max(iteration - warmup_iterations, 1),
                 "iterations_done": iteration, "evaluations": evaluations,
                 "iterations_per_second": iteration / train_time,
                 "wall_time_s": time.time() - start_time, **watch.report(),
             }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             save_training_state(run_dir, args, parts, results, train_time=train_time,
-                                raised_sum=raised_sum, finetune_steps=finetune_steps)  # fmt: skip
+                                raised_sum=raised_sum)  # fmt: skip
             tick = time.time()
 
     writer.close()

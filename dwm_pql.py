@@ -11,8 +11,7 @@ Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited 
 Reading map: DWM-PQL starts at `# ALGO LOGIC` (its networks, `penalized_rewards`, the target); the
 `# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
 rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
-the loop in `__main__` quotes each line of the paper's Alg. C.3.
-"""
+the loop in `__main__` quotes each line of the paper's Alg. C.3."""
 
 from __future__ import annotations
 
@@ -129,8 +128,7 @@ ARG_INTERVALS = {
     "num_samples": "[2, inf)", "kappa": "[0, inf)", "num_iterations": "[1, inf)",
     "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]",
     "beta": "[0, inf)", "max_weight": "(0, inf)", "eval_every": "[1, inf)",
-    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
-}  # fmt: skip
+    "eval_episodes": "[1, inf)", "log_every": "[1, inf)"}  # fmt: skip
 
 
 # ALGO LOGIC: DWM-PQL (paper App. C.3); the copied blocks after it are the infrastructure.
@@ -169,11 +167,10 @@ class Actor(nn.Module):
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
         pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
         and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
-        action = action.clamp(-0.999, 0.999)
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
-        return pi.log_prob(action).sum(-1)
+        return pi.log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action of evaluation: tanh of the mean."""
@@ -205,17 +202,13 @@ def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.T
 
 def penalized_rewards(rewards, states, terminals, kappa: float) -> torch.Tensor:
     """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2)
-    (paper Eq. C.7).
-
-    rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals (batch, m, T) of m samples;
-    returns (batch, T - 1): every step but the window's last, which has no next state. Decisions:
-    distances in the learner's normalized units; the mean and the max at step t' run over the
-    samples still running there (not terminated before t'), so that a sample which has ended adds
-    no absorbing zeros to the mean and no frozen state to the spread. Sample 1, whose terminals the
-    target follows, runs at every step it reads.
-    """
-    first = torch.ones_like(terminals[:, :, :1])
-    running = torch.cat([first, ~terminals[:, :, :-2]], 2).float()  # (batch, m, T - 1)
+    (paper Eq. C.7). rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals
+    (batch, m, T) of m samples; returns (batch, T - 1): every step but the window's last, which has
+    no next state. Decisions: distances in the learner's normalized units; the mean and the max at
+    step t' run over the samples still running there (not terminated before t'), so that a sample
+    which has ended adds no absorbing zeros to the mean and no frozen state to the spread. Sample 1,
+    whose terminals the target follows, runs at every step it reads."""
+    running = F.pad(~terminals[:, :, :-2], (1, 0), value=True).float()  # (batch, m, T - 1)
     mean = (rewards[:, :, :-1] * running).sum(1) / running.sum(1).clamp(min=1)
     reward_gaps = (rewards[:, :, None, :-1] - rewards[:, None, :, :-1]).pow(2)  # (batch, m, m, T-1)
     state_gaps = (states[:, :, None, 1:] - states[:, None, :, 1:]).pow(2).sum(-1)  # the same
@@ -243,12 +236,12 @@ def imagined_rollout(model, batch: Transitions, rtg: float, args: Args, normaliz
     terminals = futures.terminals.reshape(batch_size, m, -1)  # (batch, m, T)
     rewards = futures.rewards.reshape(batch_size, m, -1) * reward_scale
     rewards = penalized_rewards(rewards, states, terminals, args.kappa)
-    continues = 1.0 - terminals[:, 0, :horizon].float()
-    return rewards[:, :horizon], continues, states[:, 0, horizon]
+    return rewards[:, :horizon], 1.0 - terminals[:, 0, :horizon].float(), states[:, 0, horizon]
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -319,7 +312,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -399,8 +392,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -755,8 +747,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -764,19 +755,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -1067,7 +1049,7 @@ if __name__ == "__main__":
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
              "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time(), None, None
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
     if world_model and args.futures_per_pair > 0:  # the penalty's settings key a cache of its own
         key = {"rtg": rtg, "kappa": args.kappa, "guidance": args.guidance, "horizon": args.horizon,
                "sampling_steps": args.sampling_steps, "temperature": args.temperature,
@@ -1083,7 +1065,6 @@ if __name__ == "__main__":
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.3): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
@@ -1115,8 +1096,7 @@ if __name__ == "__main__":
         critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
-        with torch.no_grad():
-            weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
+        weights = torch.exp(args.beta * (torch.min(q1, q2) - v).detach()).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
 
         with torch.no_grad():  # "update the target networks", every iteration (Table D.1), fused
@@ -1129,8 +1109,7 @@ if __name__ == "__main__":
                 "losses/critic": critic_loss.item(), "losses/value": value_loss.item(),
                 "losses/actor": actor_loss.item(),
                 "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
-                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
-            }  # fmt: skip
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # fmt: skip
             for name, number in scalars.items():
                 ok = math.isfinite(number) or not name.startswith("losses/")
                 require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
@@ -1151,8 +1130,7 @@ if __name__ == "__main__":
                 "iteration": iteration, "return_mean": float(returns.mean()),
                 "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
                 "normalized_std": float(scores.std()),
-                "mean_raw_target": mean_target, "target_outside_fraction": outside,
-            })  # fmt: skip
+                "mean_raw_target": mean_target, "target_outside_fraction": outside})  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
@@ -1167,8 +1145,7 @@ if __name__ == "__main__":
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
                 "iterations_done": iteration, "evaluations": evaluations,
                 "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
-                "wall_time_s": time.time() - start_time, **watch.report(),
-            }  # fmt: skip
+                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             save_training_state(run_dir, args, parts, results, train_time=train_time)
             tick = time.time()

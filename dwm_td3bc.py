@@ -197,8 +197,182 @@ def target_steps(futures: Futures, horizon: int):
     return futures.rewards[:, :horizon], continues, futures.states[:, horizon]
 
 
+def main(args: Args) -> None:
+    """DWM-TD3BC (or TD3+BC with --world-model none): the data, the networks, the loop."""
+    check_args(args, ARG_INTERVALS)
+    device = resolve_device(args.device)
+    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
+        seed_rng(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
+    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    default_rtg = DEFAULT_RTG.get(dataset.task, (0.3, 0.3))[int("medium-expert" in dataset.name)]
+    rtg = args.rtg if args.rtg is not None else default_rtg
+    checkpoint_path, world_model, setting = None, None, "dataset transitions"
+    if args.world_model == "dwm":
+        default_path = default_checkpoint_path(args.output_dir, dataset.name)
+        checkpoint_path = Path(args.checkpoint or default_path)
+        world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
+        T, K = world_model.horizon, len(world_model.alpha_bar) - 1
+        require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
+        k_ok = args.sampling_steps <= K
+        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
+        setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}"
+
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # TD3+BC's
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
+    def rollout(batch: Transitions) -> Futures:  # the whole futures (T steps): DWM-IQL's too
+        return sample_futures(world_model, *batch[:2], torch.full_like(batch.rewards, rtg),
+                              args.guidance, args.sampling_steps, args.temperature)  # fmt: skip
+
+    watch = TargetWatch(data.rewards, dataset.episode_ends, args.gamma, args.target_bound == "data")
+    actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
+    actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+
+    algorithm, size = ("DWM-TD3BC" if world_model else "TD3+BC"), len(data.rewards)
+    print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: td3bc
+    parts = {"actor": actor, "critic": critic, "actor_target": actor_target, "watch": watch,
+             "critic_target": critic_target, "actor_optimizer": actor_optimizer,
+             "critic_optimizer": critic_optimizer}  # fmt: skip
+    run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
+    if world_model and args.futures_per_pair > 0:  # DWM-IQL's key too: one file for both
+        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
+               "temperature": args.temperature}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+
+    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
+    actor_loss = torch.zeros((), device=device)  # logged as 0 until the first delayed actor update
+    # One iteration: a batch of dataset pairs (s_t, a_t); a future of each, sampled by the DWM
+    # given g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or
+    # read from the rollout cache; the H-step Diff-MVE target of its imagined rewards and the target
+    # critic at s_hat_{t+H}, clipped to the returns the data's rewards allow (the bound, not in the
+    # paper: docs/decisions.md, "Bounded TD targets"); a critic step; every 2nd, an actor step.
+    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
+        # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"
+        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
+        batch = Transitions(*(column[index] for column in data))
+        obs = normalize(batch.observations)
+
+        with torch.no_grad():
+            # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
+            if cache:  # one of the M cached futures of each pair
+                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
+            if world_model:  # a cached future and a fresh one go to the target alike
+                futures = Futures(*(x[index, choice] for x in cache)) if cache else rollout(batch)
+                rewards, continues, last_obs = target_steps(futures, args.horizon)
+            else:  # model-free TD3+BC: the dataset's own next state
+                rewards, continues = batch.rewards[:, None], batch.continues[:, None]
+                last_obs = batch.next_observations
+            last_obs = normalize(last_obs)
+            # "Sample eps ~ N(0, sigma^2 I)"; "a_hat_{t+H} = Clip(pi_bar(s_hat_{t+H}) + eps, -C, C)"
+            # (eps clipped to [-C, C] and the action to [-1, 1], as TD3 does)
+            noise = torch.randn_like(batch.actions) * args.policy_noise
+            noise = noise.clamp(-args.noise_clip, args.noise_clip)
+            last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
+            # "y = sum_h gamma^h r_{t+h} + gamma^H min_i Q_bar_i(s_hat_{t+H}, a_hat_{t+H})", bounded
+            bootstrap = torch.min(*critic_target(last_obs, last_action))
+            target = watch(diffusion_mve_target(rewards, continues, bootstrap, args.gamma))
+
+        # "update the critic": both Q_phi_i regress to y
+        q1, q2 = critic(obs, batch.actions)
+        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+        critic_optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        critic_optimizer.step()
+
+        # "update the actor (delayed) and the target networks": lambda Q(s, pi(s)) - ||a - pi(s)||^2
+        if iteration % args.policy_frequency == 0:
+            policy_action = actor(obs)
+            q = critic(obs, policy_action)[0]
+            bc_weight = args.alpha / q.abs().mean().detach()  # lambda = alpha / mean |Q| (TD3+BC)
+            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
+            actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            actor_optimizer.step()
+            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
+                targets = [*actor_target.parameters(), *critic_target.parameters()]
+                torch._foreach_lerp_(targets, [*actor.parameters(), *critic.parameters()], args.tau)
+
+        if iteration % args.log_every == 0:
+            speed = iteration / (train_time + time.time() - tick)
+            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
+            scalars = {  # bootstrap: Q at s_hat_{t+H}, against q_data: Q at the data's (s_t, a_t)
+                "losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                "values/bootstrap": bootstrap.mean().item(), "values/q_data": q1.mean().item(),
+                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
+            }  # fmt: skip
+            for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
+                writer.add_scalar(name, number, iteration)
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
+            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
+            mean_target, outside = watch.check(iteration)
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
+                "mean_raw_target": mean_target, "target_outside_fraction": outside,
+            })  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # The policy (with its critic, for value studies) and results.json after every
+            # evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "evaluation": dataset.evaluation,
+                      "critic": critic.state_dict()}  # fmt: skip
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {
+                "algorithm": algorithm, "dataset": dataset.name, "evaluation": dataset.evaluation,
+                "config": vars(args) | {"rtg": rtg},
+                "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
+                "iterations_done": iteration, "evaluations": evaluations,
+                "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
+                "wall_time_s": time.time() - start_time, **watch.report(),
+            }  # fmt: skip
+            save_atomically(results, run_dir / "results.json")
+            save_training_state(run_dir, args, parts, results, train_time=train_time)
+            tick = time.time()
+
+    writer.close()
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -269,7 +443,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -349,8 +523,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -951,168 +1124,4 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args, ARG_INTERVALS)
-    device = resolve_device(args.device)
-    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
-        seed_rng(args.seed)
-
-    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
-    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
-    default_rtg = DEFAULT_RTG.get(dataset.task, (0.3, 0.3))[int("medium-expert" in dataset.name)]
-    rtg = args.rtg if args.rtg is not None else default_rtg
-    checkpoint_path, world_model, setting = None, None, "dataset transitions"
-    if args.world_model == "dwm":
-        default_path = default_checkpoint_path(args.output_dir, dataset.name)
-        checkpoint_path = Path(args.checkpoint or default_path)
-        world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        T, K = world_model.horizon, len(world_model.alpha_bar) - 1
-        require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
-        k_ok = args.sampling_steps <= K
-        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
-        setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}"
-
-    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
-    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
-    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # TD3+BC's
-
-    def normalize(obs: torch.Tensor) -> torch.Tensor:
-        return (obs - obs_mean) / obs_std
-
-    def rollout(batch: Transitions) -> Futures:  # the whole futures (T steps): DWM-IQL's too
-        return sample_futures(world_model, *batch[:2], torch.full_like(batch.rewards, rtg),
-                              args.guidance, args.sampling_steps, args.temperature)  # fmt: skip
-
-    watch = TargetWatch(data.rewards, dataset.episode_ends, args.gamma, args.target_bound == "data")
-    actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
-    actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
-
-    algorithm, size = ("DWM-TD3BC" if world_model else "TD3+BC"), len(data.rewards)
-    print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: td3bc
-    parts = {"actor": actor, "critic": critic, "actor_target": actor_target, "watch": watch,
-             "critic_target": critic_target, "actor_optimizer": actor_optimizer,
-             "critic_optimizer": critic_optimizer}  # fmt: skip
-    run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
-    if world_model and args.futures_per_pair > 0:  # DWM-IQL's key too: one file for both
-        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
-               "temperature": args.temperature}  # fmt: skip
-        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
-    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
-                   sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
-    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-
-    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    actor_loss = torch.zeros((), device=device)  # logged as 0 until the first delayed actor update
-    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
-        # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"
-        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
-        batch = Transitions(*(column[index] for column in data))
-        obs = normalize(batch.observations)
-
-        with torch.no_grad():
-            # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
-            if cache:  # one of the M cached futures of each pair
-                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
-            if world_model:  # a cached future and a fresh one go to the target alike
-                futures = Futures(*(x[index, choice] for x in cache)) if cache else rollout(batch)
-                rewards, continues, last_obs = target_steps(futures, args.horizon)
-            else:  # model-free TD3+BC: the dataset's own next state
-                rewards, continues = batch.rewards[:, None], batch.continues[:, None]
-                last_obs = batch.next_observations
-            last_obs = normalize(last_obs)
-            # "Sample eps ~ N(0, sigma^2 I)"; "a_hat_{t+H} = Clip(pi_bar(s_hat_{t+H}) + eps, -C, C)"
-            # (eps clipped to [-C, C] and the action to [-1, 1], as TD3 does)
-            noise = torch.randn_like(batch.actions) * args.policy_noise
-            noise = noise.clamp(-args.noise_clip, args.noise_clip)
-            last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
-            # "y = sum_h gamma^h r_{t+h} + gamma^H min_i Q_bar_i(s_hat_{t+H}, a_hat_{t+H})", bounded
-            bootstrap = torch.min(*critic_target(last_obs, last_action))
-            target = watch(diffusion_mve_target(rewards, continues, bootstrap, args.gamma))
-
-        # "update the critic": both Q_phi_i regress to y
-        q1, q2 = critic(obs, batch.actions)
-        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
-        critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_optimizer.step()
-
-        # "update the actor (delayed) and the target networks": lambda Q(s, pi(s)) - ||a - pi(s)||^2
-        if iteration % args.policy_frequency == 0:
-            policy_action = actor(obs)
-            q = critic(obs, policy_action)[0]
-            bc_weight = args.alpha / q.abs().mean().detach()  # lambda = alpha / mean |Q| (TD3+BC)
-            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_optimizer.step()
-            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
-                targets = [*actor_target.parameters(), *critic_target.parameters()]
-                torch._foreach_lerp_(targets, [*actor.parameters(), *critic.parameters()], args.tau)
-
-        if iteration % args.log_every == 0:
-            speed = iteration / (train_time + time.time() - tick)
-            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = {  # bootstrap: Q at s_hat_{t+H}, against q_data: Q at the data's (s_t, a_t)
-                "losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
-                "values/bootstrap": bootstrap.mean().item(), "values/q_data": q1.mean().item(),
-                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
-                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
-            }  # fmt: skip
-            for name, number in scalars.items():
-                ok = math.isfinite(number) or not name.startswith("losses/")
-                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
-                writer.add_scalar(name, number, iteration)
-            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
-            eta = (args.num_iterations - iteration) / speed / 60
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
-                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
-                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
-
-        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
-            train_time += time.time() - tick
-            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
-                               obs_std)  # fmt: skip
-            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
-            mean_target, outside = watch.check(iteration)
-            evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()),
-                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()),
-                "mean_raw_target": mean_target, "target_outside_fraction": outside,
-            })  # fmt: skip
-            writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
-            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # The policy (with its critic, for value studies) and results.json after every
-            # evaluation: an interrupted run keeps them.
-            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
-                      "obs_std": obs_std, "evaluation": dataset.evaluation,
-                      "critic": critic.state_dict()}  # fmt: skip
-            save_atomically(policy, run_dir / "policy.pt")
-            results = {
-                "algorithm": algorithm, "dataset": dataset.name, "evaluation": dataset.evaluation,
-                "config": vars(args) | {"rtg": rtg},
-                "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
-                "iterations_done": iteration, "evaluations": evaluations,
-                "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
-                "wall_time_s": time.time() - start_time, **watch.report(),
-            }  # fmt: skip
-            save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, results, train_time=train_time)
-            tick = time.time()
-
-    writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    main(tyro.cli(Args))

@@ -149,7 +149,6 @@ class Transitions(NamedTuple):
     actions: torch.Tensor  # (N, act_dim)
     rewards: torch.Tensor  # (N,)
     next_observations: torch.Tensor  # (N, obs_dim)
-    continues: torch.Tensor  # (N,) 0 where the transition ends in a true terminal, else 1
 
 
 def terminated(task: str, obs: torch.Tensor) -> torch.Tensor:
@@ -194,10 +193,6 @@ class GaussianDynamics(nn.Module):
         x = (torch.cat([states, actions], dim=-1) - self.input_mean) / self.input_std
         return self.mean_net(x), F.softplus(self.variance_net(x)) + 1e-6
 
-    def standardize_targets(self, states, actions, rewards, next_states) -> torch.Tensor:
-        targets = torch.cat([next_states - states, rewards[:, None]], dim=-1)
-        return (targets - self.target_mean) / self.target_std
-
     def sample(self, states: torch.Tensor, actions: torch.Tensor):
         """s_hat_{t+1}, r_hat_t in dataset units, and sigma in standardized units (PQL's)."""
         mean, variance = self(states, actions)
@@ -214,26 +209,22 @@ def gaussian_nll(mean, variance, target) -> torch.Tensor:
 
 def train_dynamics(dataset: Dataset, data: Transitions, train, heldout: np.ndarray, args: Args):
     """Maximum likelihood on the training transitions with Adam (paper App. B)."""
-    obs_dim, act_dim = data.observations.shape[1], data.actions.shape[1]
-    config = {"dataset": dataset.name, "obs_dim": obs_dim, "act_dim": act_dim}
-    model = GaussianDynamics(config | {"heldout_episodes": heldout.tolist()})
-    model = model.to(data.actions.device)
+    config = {"dataset": dataset.name, "obs_dim": data.observations.shape[1],
+              "act_dim": data.actions.shape[1], "heldout_episodes": heldout.tolist()}  # fmt: skip
+    model = GaussianDynamics(config).to(data.actions.device)
     inputs = torch.cat([data.observations, data.actions], dim=-1)[train]
     model.input_mean.copy_(inputs.mean(0))
     model.input_std.copy_(inputs.std(0) + 1e-3)
     targets = torch.cat([data.next_observations - data.observations, data.rewards[:, None]], -1)
     model.target_mean.copy_(targets[train].mean(0))
     model.target_std.copy_(targets[train].std(0) + 1e-3)
+    targets = (targets - model.target_mean) / model.target_std  # standardized once, for all batches
     optimizer = torch.optim.Adam(model.parameters(), lr=args.model_learning_rate)
     start, loss_sum, loss_count = time.time(), torch.zeros((), device=data.actions.device), 0
     for iteration in range(1, args.model_iterations + 1):
         index = train[torch.randint(len(train), (args.model_batch_size,), device=train.device)]
-        batch = Transitions(*(column[index] for column in data))
-        target = model.standardize_targets(*batch[:4])
-        loss = gaussian_nll(*model(batch.observations, batch.actions), target)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+        loss = gaussian_nll(*model(data.observations[index], data.actions[index]), targets[index])
+        update(optimizer, loss)
         loss_sum, loss_count = loss_sum + loss.detach(), loss_count + 1
         if iteration % args.log_every == 0 or iteration == args.model_iterations:
             mean_loss = loss_sum.item() / loss_count
@@ -318,9 +309,6 @@ class TanhNormalActor(DeterministicActor):  # forward: tanh of the mean, evaluat
         and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
         return self.distribution(obs).log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
-    def sample(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.distribution(obs).sample()
-
 
 class Critic(nn.Module):
     """Twin Q networks."""
@@ -345,13 +333,21 @@ def iql_reward_scale(dataset: Dataset) -> float:
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
+def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> torch.Tensor:  # one Adam step
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss  # for the log
+
+
 def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
     with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
         torch._foreach_lerp_([*target_net.parameters()], [*net.parameters()], tau)
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -422,7 +418,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -502,8 +498,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -610,8 +605,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -619,19 +613,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -895,12 +880,10 @@ if __name__ == "__main__":
     require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
     obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
     columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
-    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
-    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns))
 
     # The one-step dynamics model: loaded from disk when it exists, else trained and saved (App. B).
-    default_path = Path(args.output_dir) / "onestep" / f"{dataset.name}.pt"
-    model_path = Path(args.model_checkpoint or default_path)
+    model_path = Path(args.model_checkpoint or f"{args.output_dir}/onestep/{dataset.name}.pt")
     folder = model_path.is_dir()
     require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
     modelled = model_path.exists() or not args.resume  # a run to resume made its model first
@@ -936,18 +919,15 @@ if __name__ == "__main__":
     if args.algo == "td3bc":
         actor = DeterministicActor(obs_dim, act_dim).to(device)
         actor_target = copy.deepcopy(actor)
-
-        def rollout_policy(states: torch.Tensor) -> torch.Tensor:
-            return actor(normalize(states))
     else:
         actor = TanhNormalActor(obs_dim, act_dim).to(device)
         value = mlp(obs_dim, 1).to(device)
         value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
-
-        def rollout_policy(states: torch.Tensor) -> torch.Tensor:
-            return actor.sample(normalize(states))
-
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+
+    def rollout_policy(states: torch.Tensor) -> torch.Tensor:  # TD3+BC's action, IQL/PQL's a sample
+        inputs = normalize(states)
+        return actor(inputs) if args.algo == "td3bc" else actor.distribution(inputs).sample()
 
     parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
@@ -962,8 +942,7 @@ if __name__ == "__main__":
     writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
     table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    algorithm = {"td3bc": "OneStep-TD3BC", "iql": "OneStep-IQL", "pql": "OneStep-PQL"}[args.algo]
-    size = f"{len(data.rewards)} transitions"
+    algorithm, size = f"OneStep-{args.algo.upper()}", f"{len(data.rewards)} transitions"
     print(f"{algorithm} on {dataset.name} ({size}), H = {args.horizon}, device {device}")
 
     evaluations, train_time = state["evaluations"], state["train_time"]
@@ -976,8 +955,7 @@ if __name__ == "__main__":
 
         with torch.no_grad():  # MVE: H steps of the model and the current policy from (s_t, a_t)
             rewards, continues, future_states, uncertainty = imagined_rollout(
-                dynamics, rollout_policy, batch.observations, batch.actions, args.horizon,
-                dataset.task)  # fmt: skip
+                dynamics, rollout_policy, *batch[:2], args.horizon, dataset.task)  # fmt: skip
             rewards = rewards * reward_scale
             if args.algo == "pql":  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma||
                 rewards = rewards - args.kappa * uncertainty
@@ -995,36 +973,26 @@ if __name__ == "__main__":
         if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
             v = value(obs).squeeze(-1)
             if args.algo == "iql":
-                value_loss = expectile_loss(target_q - v, args.expectile)
+                value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
             else:
-                value_loss = F.mse_loss(v, target_q)
-            value_optimizer.zero_grad(set_to_none=True)
-            value_loss.backward()
-            value_optimizer.step()
+                value_loss = update(value_optimizer, F.mse_loss(v, target_q))
 
         q1, q2 = critic(obs, batch.actions)
-        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
-        critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_optimizer.step()
+        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
             policy_action = actor(obs)
             q = critic(obs, policy_action)[0]
             bc_weight = args.alpha / q.abs().mean().detach()
             actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_optimizer.step()
+            update(actor_optimizer, actor_loss)
             soft_update(actor, actor_target, args.tau)
             soft_update(critic, critic_target, args.tau)
         elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
             with torch.no_grad():
                 weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
             actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_optimizer.step()
+            update(actor_optimizer, actor_loss)
             soft_update(critic, critic_target, args.tau)
 
         if iteration % args.log_every == 0:
@@ -1053,9 +1021,8 @@ if __name__ == "__main__":
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()),
                 "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()),
-                "mean_raw_target": mean_target, "target_outside_fraction": outside,
-            })  # fmt: skip
+                "normalized_std": float(scores.std()), "mean_raw_target": mean_target,
+                "target_outside_fraction": outside})  # fmt: skip
             writer.add_scalar("charts/return", returns.mean(), iteration)
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
@@ -1065,10 +1032,9 @@ if __name__ == "__main__":
                       "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {"algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
-                       "evaluation": dataset.evaluation,
-                       "model_checkpoint": str(model_path), "dwm_checkpoint": None,
-                       "iterations_done": iteration, "evaluations": evaluations,
-                       "iterations_per_second": iteration / train_time,
+                       "evaluation": dataset.evaluation, "model_checkpoint": str(model_path),
+                       "dwm_checkpoint": None, "iterations_done": iteration,
+                       "evaluations": evaluations, "iterations_per_second": iteration / train_time,
                        "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             save_training_state(run_dir, args, parts, results, train_time=train_time)

@@ -13,8 +13,7 @@ its per-step prediction error on the held-out windows of the DWM's (paper App. E
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map: the method starts at `# ALGO LOGIC` (`TransformerWorldModel`, `sample_futures`, the
 targets); the `# --- copied block` sections (data, utilities, training windows, the target watch,
-the rollout cache, evaluation, resume) can be skipped on a first read; the loop is in `__main__`.
-"""
+the rollout cache, evaluation, resume) can be skipped on a first read; the loop is in `__main__`."""
 
 from __future__ import annotations
 
@@ -155,14 +154,13 @@ class Args:
 ARG_INTERVALS = {
     "holdout_fraction": "[0, 1)", "sequence_length": "[2, inf)", "model_iterations": "[1, inf)",
     "model_batch_size": "[1, inf)", "model_learning_rate": "(0, inf)", "weight_decay": "[0, inf)",
-    "warmup_steps": "[1, inf)", "dropout": "[0, 1)", "grad_clip": "(0, inf)",
-    "horizon": "[1, inf)", "rtg": "(-inf, inf)", "futures_per_pair": "[0, inf)",
-    "cache_batch_size": "[1, inf)", "lam": "[0, 1]", "num_samples": "[2, inf)",
-    "kappa": "[0, inf)", "num_iterations": "[1, inf)", "batch_size": "[1, inf)", "gamma": "[0, 1)",
-    "learning_rate": "(0, inf)", "tau": "(0, 1]", "policy_noise": "[0, inf)",
-    "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)", "alpha": "[0, inf)",
-    "expectile": "(0, 1)", "beta": "[0, inf)", "max_weight": "(0, inf)", "eval_every": "[1, inf)",
-    "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
+    "warmup_steps": "[1, inf)", "dropout": "[0, 1)", "grad_clip": "(0, inf)", "horizon": "[1, inf)",
+    "rtg": "(-inf, inf)", "futures_per_pair": "[0, inf)", "cache_batch_size": "[1, inf)",
+    "lam": "[0, 1]", "num_samples": "[2, inf)", "kappa": "[0, inf)", "num_iterations": "[1, inf)",
+    "batch_size": "[1, inf)", "gamma": "[0, 1)", "learning_rate": "(0, inf)", "tau": "(0, 1]",
+    "policy_noise": "[0, inf)", "noise_clip": "[0, inf)", "policy_frequency": "[1, inf)",
+    "alpha": "[0, inf)", "expectile": "(0, 1)", "beta": "[0, inf)", "max_weight": "(0, inf)",
+    "eval_every": "[1, inf)", "eval_episodes": "[1, inf)", "log_every": "[1, inf)",
 }  # fmt: skip
 
 
@@ -194,15 +192,13 @@ class Futures(NamedTuple):
 
 class TransformerWorldModel(nn.Module):
     """p(r_t, d_t, s_{t+1}, r_{t+1}, ... | s_t, a_t, g): a causal Transformer over DT's tokens.
-
     Step h of a window gives four tokens, (R_{t+h}, s_{t+h}, a_{t+h}, (r_{t+h}, d_{t+h})): the RTG,
     the state, the action, which is a_t at h = 0 and zero after (paper App.: "all the actions except
     for the first one are masked out as zeros"), and the reward with the DWM's terminal flag d. Each
     has its own linear embedding plus a learned embedding of h, then a LayerNorm (DT and ODT). As
     ODT predicts the next state from the action's token, the output at a_{t+h} gives a Gaussian over
     (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and the logit of d_{t+h} (decision: PQL
-    needs the spread of several samples, Diff-MVE the terminal flag that the DWM models).
-    """
+    needs the spread of several samples, Diff-MVE the terminal flag that the DWM models)."""
 
     def __init__(self, config: dict):
         super().__init__()
@@ -214,8 +210,7 @@ class TransformerWorldModel(nn.Module):
         self.embed_step, self.embed_norm = nn.Embedding(self.horizon, dim), nn.LayerNorm(dim)
         # GPT-2's pre-LayerNorm block, with ODT's ReLU
         layer = nn.TransformerEncoderLayer(dim, config["heads"], 4 * dim, config["dropout"],
-                                           activation="relu", batch_first=True,
-                                           norm_first=True)  # fmt: skip
+                                           "relu", batch_first=True, norm_first=True)  # fmt: skip
         self.transformer = nn.TransformerEncoder(layer, config["layers"], nn.LayerNorm(dim),
                                                  enable_nested_tensor=False)  # fmt: skip
         self.head = nn.Linear(dim, 2 * (obs_dim + 1) + 1)
@@ -238,13 +233,11 @@ class TransformerWorldModel(nn.Module):
 
     def forward(self, rtg, states, first_action, rewards, terminated):
         """Predictions at every step's action token, each from the tokens up to it (a causal mask).
-
         rtg (batch, L) over the RTG scale; states (batch, L, obs_dim) standardized; first_action
         (batch, act_dim) is a_t, the only action shown; rewards (batch, L) standardized and
         terminated (batch, L) as 0 or 1 (the last step's are not read by its own prediction).
-        Returns the mean and log-std of (s_{t+h+1} - s_{t+h}, r_{t+h}) (batch, L, obs_dim + 1),
-        and the logit of d_{t+h}, (batch, L).
-        """
+        Returns the mean and log-std of (s_{t+h+1} - s_{t+h}, r_{t+h}) (batch, L, obs_dim + 1), and
+        the logit of d_{t+h}, (batch, L)."""
         batch, length = rtg.shape
         actions = first_action.new_zeros(batch, length, self.act_dim)
         actions[:, 0] = first_action  # a_t, then zeros: the same input in training and in rollouts
@@ -256,19 +249,16 @@ class TransformerWorldModel(nn.Module):
         tokens = self.embed_norm(tokens.reshape(batch, 4 * length, -1))  # R, s, a, r of step 0, ...
         mask = nn.Transformer.generate_square_subsequent_mask(4 * length, device=rtg.device)
         hidden = self.transformer(tokens, mask=mask, is_causal=True).reshape(batch, length, 4, -1)
-        sizes = [self.obs_dim + 1, self.obs_dim + 1, 1]
-        mean, log_std, logit = self.head(hidden[:, :, 2]).split(sizes, dim=-1)
+        mean, log_std, logit = self.head(hidden[:, :, 2]).split([self.obs_dim + 1] * 2 + [1], -1)
         return mean, log_std.clamp(-10, 2), logit.squeeze(-1)
 
 
 def world_model_loss(model: TransformerWorldModel, window: dict[str, torch.Tensor]) -> torch.Tensor:
     """Gaussian NLL of (s_{t+h+1} - s_{t+h}, r_{t+h}) and BCE of d_{t+h} at every step, teacher
-    forced (paper App.: "state and reward prediction loss", not DT's action loss).
-
-    window: "rtg" (batch, T), "states" (batch, T, obs_dim), "actions" (batch, T, act_dim), "rewards"
-    (batch, T), "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the
-    window's last step has no next state, so it trains the reward and the flag alone.
-    """
+    forced (paper App.: "state and reward prediction loss", not DT's action loss). window: "rtg"
+    (batch, T), "states" (batch, T, obs_dim), "actions" (batch, T, act_dim), "rewards" (batch, T),
+    "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the window's
+    last step has no next state, so it trains the reward and the flag alone."""
     states = model.normalize_states(window["states"])
     rewards = model.normalize_rewards(window["rewards"])
     terminated = window["terminated"].float()
@@ -290,19 +280,16 @@ def next_rtg(rtg: torch.Tensor, reward: torch.Tensor, rtg_scale: float) -> torch
 @torch.no_grad()
 def sample_futures(model: TransformerWorldModel, states, actions, rtg, horizon: int) -> Futures:
     """Roll the Transformer out H steps from (s_t, a_t) and a target RTG, one step per call (App.).
-
     At step h it reads every token up to a_{t+h} (zero for h > 0) and samples r_hat_{t+h}, d_{t+h}
     and s_hat_{t+h+1}, the inputs of step h + 1 with R_{t+h+1} = R_{t+h} - r_hat_{t+h}: its own
     predictions feed the next ones, which is where an autoregressive model compounds its errors.
-    states (batch, obs_dim) and actions (batch, act_dim) in dataset units, rtg (batch,) scaled.
-    """
+    states (batch, obs_dim) and actions (batch, act_dim) in dataset units, rtg (batch,) scaled."""
     placeholder = states.new_zeros(len(states))  # the step's own reward token, not read
     rtgs, future, rewards, terminated = [rtg], [model.normalize_states(states)], [], []
     for h in range(horizon):
-        mean, log_std, logit = model(
-            torch.stack(rtgs, 1), torch.stack(future, 1), actions,
-            torch.stack(rewards + [placeholder], 1), torch.stack(terminated + [placeholder], 1),
-        )  # fmt: skip
+        mean, log_std, logit = model(torch.stack(rtgs, 1), torch.stack(future, 1), actions,
+                                     torch.stack(rewards + [placeholder], 1),
+                                     torch.stack(terminated + [placeholder], 1))  # fmt: skip
         sample = mean[:, h] + log_std[:, h].exp() * torch.randn_like(mean[:, h])
         future.append(future[-1] + sample[:, :-1])
         rewards.append(sample[:, -1])
@@ -327,12 +314,11 @@ def window_batch(steps: dict, starts: np.ndarray, length: int) -> dict:
 def train_world_model(dataset: Dataset, windows: Windows, train, heldout, args: Args, device):
     """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its
     LAMB, decision)."""
-    config = {
-        "dataset": dataset.name, "obs_dim": dataset.observations.shape[1],
-        "act_dim": dataset.actions.shape[1], "sequence_length": args.sequence_length,
-        "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4, "dropout": args.dropout,
-        "rtg_scale": TASKS[dataset.task]["rtg_scale"], "heldout_episodes": heldout.tolist(),
-    }  # fmt: skip
+    config = {"dataset": dataset.name, "obs_dim": dataset.observations.shape[1],
+              "act_dim": dataset.actions.shape[1], "sequence_length": args.sequence_length,
+              "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4, "dropout": args.dropout,
+              "rtg_scale": TASKS[dataset.task]["rtg_scale"],
+              "heldout_episodes": heldout.tolist()}  # fmt: skip
     model = TransformerWorldModel(config).to(device)
     states, rewards = windows.states[windows.real], windows.rewards[windows.real]
     model.state_mean.copy_(torch.as_tensor(states.mean(0)))
@@ -341,10 +327,8 @@ def train_world_model(dataset: Dataset, windows: Windows, train, heldout, args: 
     model.reward_std.fill_(float(rewards.std()) + 1e-3)
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.model_learning_rate,
                                   weight_decay=args.weight_decay)  # fmt: skip
-
     schedule = torch.optim.lr_scheduler.LambdaLR(  # the linear warmup of the learning rate
-        optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0)
-    )
+        optimizer, lambda step: min((step + 1) / args.warmup_steps, 1.0))  # fmt: skip
     rng = np.random.default_rng(args.seed)
     names = ("rtg", "states", "actions", "rewards", "terminated")  # the step table, moved once
     steps = {name: torch.as_tensor(getattr(windows, name), device=device) for name in names}
@@ -421,11 +405,10 @@ class TanhNormalActor(DeterministicActor):  # forward: tanh of the mean, evaluat
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
         pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
         and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
-        action = action.clamp(-0.999, 0.999)
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
-        return pi.log_prob(action).sum(-1)
+        return pi.log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
 
 class Critic(nn.Module):
@@ -464,13 +447,11 @@ def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch
 
 def penalized_rewards(rewards, next_states, terminals, kappa: float) -> torch.Tensor:
     """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2)
-    (paper Eq. C.7).
-    rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals (batch, m, H) of m
-    futures, the states in the learner's normalized units; returns (batch, H). As in DWM-PQL, the
-    mean and the max at step h run over the futures still running there (not terminated before h).
-    """
-    first = torch.ones_like(terminals[:, :, :1])
-    running = torch.cat([first, ~terminals[:, :, :-1]], 2).float()  # (batch, m, H)
+    (paper Eq. C.7). rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals
+    (batch, m, H) of m futures, the states in the learner's normalized units; returns (batch, H).
+    As in DWM-PQL, the mean and the max at step h run over the futures still running there (not
+    terminated before h)."""
+    running = F.pad(~terminals[:, :, :-1], (1, 0), value=True).float()  # (batch, m, H)
     mean = (rewards * running).sum(1) / running.sum(1).clamp(min=1)
     reward_gaps = (rewards[:, :, None] - rewards[:, None]).pow(2)  # (batch, m, m, H)
     state_gaps = (next_states[:, :, None] - next_states[:, None]).pow(2).sum(-1)  # (batch, m, m, H)
@@ -481,11 +462,9 @@ def penalized_rewards(rewards, next_states, terminals, kappa: float) -> torch.Te
 def imagined_rollout(model, batch: Transitions, rtg: float, args: Args, normalize, reward_scale):
     """Transformer futures of the dataset's (s_t, a_t): rewards r_t..r_{t+H-1} (scaled as the
     learner sees them, penalized for T-PQL), continues and s_hat_{t+1..t+H} (normalized), of shapes
-    (batch, H), (batch, H), (batch, H, obs_dim).
-
-    T-PQL samples m futures per pair and keeps the first one's states and terminals (as DWM-PQL);
-    once a future has terminated its continues are 0: the target never bootstraps through it.
-    """
+    (batch, H), (batch, H), (batch, H, obs_dim). T-PQL samples m futures per pair and keeps the
+    first one's states and terminals (as DWM-PQL); once a future has terminated its continues are 0:
+    the target never bootstraps through it."""
     pql = args.algo == "pql"
     size, m = len(batch.actions), args.num_samples if pql else 1
     g_eval = torch.full((size * m,), rtg, device=batch.actions.device)
@@ -515,7 +494,8 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}"
+# D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
+D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
@@ -586,7 +566,7 @@ def download_d4rl(name: str, path: Path) -> None:
         os.replace(part, path)
     except OSError as error:  # urllib's URLError is an OSError
         part.unlink(missing_ok=True)
-        sys.exit(f"error: could not download {url} ({error}); put the file at {path}")
+        sys.exit(f"error: cannot download {url} ({error}); put the file at {path} or set D4RL_URL")
     print()
 
 
@@ -666,8 +646,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     for key in (key for key in D4RL_KEYS if key != "next_observations" or not derive_next):
         require(key in arrays, f"{path} is not a D4RL dataset: it has no array {key!r}")
         array, rank = arrays[key], 1 if key in ("rewards", "terminals", "timeouts") else 2
-        numbers = array.dtype.kind in "biuf"
-        require(numbers, f"{path}: {key} holds {array.dtype} values, not numbers")
+        require(array.dtype.kind in "biuf", f"{path}: {key} holds {array.dtype} data, not numbers")
         shaped = array.ndim > 0 and (array.ndim == rank or array.shape[1:] == (1,))
         shape = "(transitions, size)" if rank == 2 else "(transitions,)"
         require(shaped, f"{path}: {key} has shape {array.shape}, where D4RL has {shape}")
@@ -774,8 +753,7 @@ def resolve_device(choice: str) -> torch.device:
 
 def save_atomically(payload: dict, path: Path) -> None:
     """Write a temporary file beside `path`, then rename it: an interrupted run leaves no half file.
-    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies) of its
-    tensors moved to the CPU, so that a file written on a GPU loads on a machine without one."""
+    A `.json` path gets JSON (results, reports), any other torch.save (checkpoints, policies)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
@@ -783,19 +761,10 @@ def save_atomically(payload: dict, path: Path) -> None:
             if path.suffix == ".json":
                 out.write(json.dumps(payload, indent=2).encode())
             else:
-                torch.save(on_cpu(payload), out)
+                torch.save(payload, out)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
-
-
-def on_cpu(tree):
-    """A copy of `tree`, its tensors (in dicts, lists and tuples) moved to the CPU."""
-    if isinstance(tree, dict):
-        return {key: on_cpu(value) for key, value in tree.items()}
-    if isinstance(tree, (list, tuple)):
-        return type(tree)(on_cpu(value) for value in tree)
-    return tree.cpu() if isinstance(tree, torch.Tensor) else tree
 
 
 # --- end copied block ---
@@ -1091,9 +1060,8 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args, ARG_INTERVALS)
     device = resolve_device(args.device)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
+    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
+        seed_rng(args.seed)
 
     dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
     require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
@@ -1149,6 +1117,12 @@ if __name__ == "__main__":
     def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:  # as the learner sees them
         return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
 
+    def update(optimizer: torch.optim.Adam, loss: torch.Tensor) -> torch.Tensor:  # one Adam step
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return loss  # for the log
+
     critic = Critic(obs_dim, act_dim).to(device)
     critic_target = copy.deepcopy(critic)
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
@@ -1156,8 +1130,7 @@ if __name__ == "__main__":
         actor = DeterministicActor(obs_dim, act_dim).to(device)
         actor_target = copy.deepcopy(actor)
     else:
-        actor = TanhNormalActor(obs_dim, act_dim).to(device)
-        value = mlp(obs_dim, 1).to(device)
+        actor, value = TanhNormalActor(obs_dim, act_dim).to(device), mlp(obs_dim, 1).to(device)
         value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
     actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
 
@@ -1221,49 +1194,38 @@ if __name__ == "__main__":
         if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
             v = value(obs).squeeze(-1)
             if args.algo == "iql":
-                value_loss = expectile_loss(target_q - v, args.expectile)
+                value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
             else:
-                value_loss = F.mse_loss(v, target_q)
-            value_optimizer.zero_grad(set_to_none=True)
-            value_loss.backward()
-            value_optimizer.step()
+                value_loss = update(value_optimizer, F.mse_loss(v, target_q))
 
         # "update the critic": both Q_phi_i regress to y
         q1, q2 = critic(obs, batch.actions)
-        critic_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
-        critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        critic_optimizer.step()
+        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
             policy_action = actor(obs)
             q = critic(obs, policy_action)[0]
             bc_weight = args.alpha / q.abs().mean().detach()
             actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_optimizer.step()
+            update(actor_optimizer, actor_loss)
             soft_update(actor, actor_target, args.tau)
             soft_update(critic, critic_target, args.tau)
         elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
             with torch.no_grad():
                 weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
             actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
-            actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_optimizer.step()
+            update(actor_optimizer, actor_loss)
             soft_update(critic, critic_target, args.tau)
 
         if iteration % args.log_every == 0:
             speed = iteration / (train_time + time.time() - tick)
             mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = {
-                "losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
-                "losses/value": value_loss.item(), "values/bootstrap": bootstrap.mean().item(),
-                "values/q_data": q1.mean().item(),
-                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
-                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
-            }  # fmt: skip
+            scalars = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                       "losses/value": value_loss.item(),
+                       "values/bootstrap": bootstrap.mean().item(),
+                       "values/q_data": q1.mean().item(), "values/mean_raw_target": mean_target,
+                       "values/target_outside_fraction": outside, "charts/alarm": watch.level(),
+                       "charts/iterations_per_second": speed}  # fmt: skip
             for name, number in scalars.items():
                 ok = math.isfinite(number) or not name.startswith("losses/")
                 require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
@@ -1276,9 +1238,8 @@ if __name__ == "__main__":
 
         if iteration % args.eval_every == 0 or iteration == args.num_iterations:
             train_time += time.time() - tick
-            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
-                               obs_std)  # fmt: skip
-            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
+            returns = evaluate(actor, spec, args.eval_episodes, args.seed, obs_mean, obs_std)
+            scores = np.array([normalized_score(spec, r) for r in returns])
             mean_target, outside = watch.check(iteration)
             evaluations.append({
                 "iteration": iteration, "return_mean": float(returns.mean()),
@@ -1292,10 +1253,9 @@ if __name__ == "__main__":
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
             # The policy and results.json after every evaluation: an interrupted run keeps them.
             policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
-                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
+                      "obs_std": obs_std, "evaluation": spec}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
-            results = {"algorithm": algorithm, "dataset": dataset.name,
-                       "evaluation": dataset.evaluation,
+            results = {"algorithm": algorithm, "dataset": dataset.name, "evaluation": spec,
                        "config": vars(args) | {"rtg": rtg}, "model_checkpoint": str(model_path),
                        "dwm_checkpoint": None, "iterations_done": iteration,
                        "evaluations": evaluations, "iterations_per_second": iteration / train_time,
