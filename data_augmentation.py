@@ -418,6 +418,184 @@ def iql_reward_scale(dataset: Dataset) -> float:
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
 
+def main(args: Args) -> None:
+    """DA: the transition model (trained or loaded), its data, then the learner's loop."""
+    check_args(args, ARG_INTERVALS)
+    device = resolve_device(args.device)
+    seed_everything(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    require(dataset.eval_env != "" or args.model_only, NO_ANTMAZE_ENV)  # before training
+    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+
+    # The transition model: loaded from disk when it exists, else trained and saved; then its
+    # samples (SynthER's generator). With --synthetic-size 0 neither: the model-free twin.
+    synthetic_size = len(data.rewards) if args.synthetic_size is None else args.synthetic_size
+    model_path = Path(args.model_checkpoint or Path(args.output_dir) / "da" / f"{dataset.name}.pt")
+    require(not model_path.is_dir(), f"--model-checkpoint {model_path} is a folder; name the file")
+    modelled = model_path.exists() or synthetic_size == 0 or not args.resume  # made before the run
+    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
+    k_ok = args.sampling_steps <= args.diffusion_steps or model_path.exists()
+    require(k_ok, f"--sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
+    start_time, model = time.time(), None
+    if model_path.exists() and (synthetic_size > 0 or args.model_only):
+        model = load_transition_model(model_path, dataset, device)
+        k = len(model.alpha_bar) - 1
+        require(args.sampling_steps <= k, f"--sampling-steps must be at most the model's K = {k}")
+        print(f"loaded the transition model {model_path}")
+    elif synthetic_size > 0 or args.model_only:
+        model = train_transition_model(dataset, args, device)
+        save_atomically({"config": model.config, "model": model.state_dict()}, model_path)
+        print(f"wrote {model_path}")
+    if args.model_only:
+        sys.exit(0)
+    seed_everything(args.seed)  # the samples: of the model and the seed, trained now or loaded
+    synthetic = synthesize(model, synthetic_size, args) if model else None
+    buffer = Transitions(*(torch.cat(pair) for pair in zip(data, synthetic))) if model else data
+    real_fraction, model_s = len(data.rewards) / len(buffer.rewards), time.time() - start_time
+    # The learners start from the seed as the twins do: with no synthetic data, the same run.
+    seed_everything(args.seed)
+
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # real data's
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
+    # reward normalization for IQL (paper App. D), none for TD3+BC; the watch's range is the real
+    # data's (the synthetic rewards are the model's)
+    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
+    if args.algo == "td3bc":  # the networks in the twins' order, so that the seed draws the same
+        actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
+        actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
+    else:
+        actor = TanhNormalActor(obs_dim, act_dim).to(device)
+        critic, value = Critic(obs_dim, act_dim).to(device), mlp(obs_dim, 1).to(device)
+        critic_target = copy.deepcopy(critic)
+        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+
+    algorithm = f"DA-{args.algo.upper()}" if model else {"td3bc": "TD3+BC", "iql": "IQL"}[args.algo]
+    parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
+    parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
+              "value_optimizer": value_optimizer}  # fmt: skip
+    prefix = f"{dataset.name}__{args.exp_name}_{args.algo}__{args.seed}"
+    run_dir, state = start_run(args, prefix, parts, device)
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    size = f"{len(data.rewards)} real and {len(buffer.rewards) - len(data.rewards)} synthetic"
+    print(f"{algorithm} on {dataset.name} ({size} transitions), device {device}")
+
+    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
+    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
+    actor_loss = value_loss = torch.zeros((), device=device)  # 0 until first computed
+    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
+        # ALGO LOGIC: a batch of the augmented buffer, uniform over real and synthetic transitions
+        index = torch.randint(len(buffer.rewards), (args.batch_size,), device=device)
+        batch = Transitions(*(column[index] for column in buffer))
+        obs, next_obs = normalize(batch.observations), normalize(batch.next_observations)
+
+        with torch.no_grad():  # the one-step TD target y = r + gamma (1 - d) bootstrap, bounded
+            if args.algo == "td3bc":  # bootstrap: min_i Q_bar_i(s', pi_bar(s') + clipped noise)
+                noise = torch.randn_like(batch.actions) * args.policy_noise
+                noise = noise.clamp(-args.noise_clip, args.noise_clip)
+                next_action = (actor_target(next_obs) + noise).clamp(-1, 1)
+                bootstrap = torch.min(*critic_target(next_obs, next_action))
+            else:  # bootstrap: V(s'); V's own target: min_i Q_bar_i(s, a)
+                bootstrap = value(next_obs).squeeze(-1)
+                target_q = torch.min(*critic_target(obs, batch.actions))
+            target = watch(batch.rewards * reward_scale + args.gamma * batch.continues * bootstrap)
+
+        if args.algo == "iql":  # V: expectile regression on min_i Q_bar_i(s, a) (Eq. C.4)
+            v = value(obs).squeeze(-1)
+            value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
+
+        q1, q2 = critic(obs, batch.actions)  # both Q_phi_i regress to y
+        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
+
+        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed (TD3+BC)
+            policy_action = actor(obs)
+            q = critic(obs, policy_action)[0]
+            bc_weight = args.alpha / q.abs().mean().detach()  # lambda = alpha / mean |Q|
+            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
+            update(actor_optimizer, actor_loss)
+            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
+                targets = [*actor_target.parameters(), *critic_target.parameters()]
+                torch._foreach_lerp_(targets, [*actor.parameters(), *critic.parameters()], args.tau)
+        elif args.algo == "iql":  # advantage-weighted regression, exp(beta A) clipped (Eq. C.5)
+            with torch.no_grad():
+                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
+            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
+            update(actor_optimizer, actor_loss)
+            with torch.no_grad():  # the target critic, every iteration (Table D.1), in one call
+                targets, sources = [*critic_target.parameters()], [*critic.parameters()]
+                torch._foreach_lerp_(targets, sources, args.tau)
+
+        if iteration % args.log_every == 0:
+            speed = iteration / (train_time + time.time() - tick)
+            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
+            scalars = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                       "losses/value": value_loss.item(), "values/mean_raw_target": mean_target,
+                       "values/target_outside_fraction": outside, "charts/alarm": watch.level(),
+                       "charts/iterations_per_second": speed}  # fmt: skip
+            for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
+                writer.add_scalar(name, number, iteration)
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
+            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
+            mean_target, outside = watch.check(iteration)
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()), "mean_raw_target": mean_target,
+                "target_outside_fraction": outside})  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {
+                "algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
+                "evaluation": dataset.evaluation,
+                "model_checkpoint": str(model_path) if model else None, "dwm_checkpoint": None,
+                "synthetic_size": len(buffer.rewards) - len(data.rewards),
+                "real_fraction": real_fraction, "model_s": model_s, "iterations_done": iteration,
+                "evaluations": evaluations, "iterations_per_second": iteration / train_time,
+                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
+            save_atomically(results, run_dir / "results.json")
+            save_training_state(run_dir, args, parts, results | {"train_time": train_time})
+            tick = time.time()
+
+    writer.close()
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 # D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
 D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
@@ -633,13 +811,7 @@ def normalized_score(spec: dict, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
 # --- end copied block ---
-
-
 # --- copied block: run-utilities (keep identical in every script) ---
 def require(ok: bool, message: str) -> None:
     """Stop with a one-line error: a bad input is never a traceback."""
@@ -693,8 +865,6 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
     """Clips TD targets to the data's feasible returns (the bound) and watches raw ones (the alarm).
@@ -771,8 +941,6 @@ class TargetWatch:
 
 
 # --- end copied block ---
-
-
 # --- copied block: evaluation (keep identical in every script) ---
 NO_ANTMAZE_ENV = "D4RL's antmaze file has no evaluation env here: its ant needs mujoco-py and gym \
 0.x (AntMaze_UMaze-v5 is another ant: Minari's D4RL/antmaze/umaze-v1); train_dwm.py trains on it"
@@ -837,35 +1005,30 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 
 
 # --- end copied block ---
-
-
 # --- copied block: resume (keep identical in every script) ---
-def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
-    """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
-    numbers: the flags, each part's state (a plain object's, the target watch's, its attributes),
-    the progress and torch's random states, CUDA's too where used (the run draws from no other:
-    numpy's and Python's are seeded at its start and left alone)."""
-    progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
+def save_training_state(run_dir: Path, args, parts: dict, progress: dict) -> None:
+    """resume.pt beside policy.pt after each evaluation: the flags, `progress` (the results, the
+    clocks), each part's state (a plain object's, the target watch's, its attributes) and torch's
+    random states, CUDA's where used (the runs draw from no other: numpy's and Python's are seeded
+    at the start and left alone)."""
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
     run = {"flags": vars(args) | {"resume": False}, "random_states": (torch.get_rng_state(), cuda)}
-    save_atomically(states | progress | run, run_dir / "resume.pt")
+    save_atomically(progress | states | run, run_dir / "resume.pt")
 
 
 def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
-    """The run's folder and progress: a new {output-dir}/{prefix}__{unix time}, or with --resume the
-    newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
-    flags made it (a finished run says so and stops)."""
+    """A new run folder, {output-dir}/{prefix}__{unix time}, or with --resume the newest {prefix}__*
+    there, its parts and random states put back if the same flags made it (a finished one stops)."""
     if not args.resume:
         new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
     run_dir, state = paths[-1].parent, torch.load(paths[-1], device, weights_only=True)
-    given, made = vars(args) | {"resume": False}, state["flags"]
-    differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
-              if made.get(flag) != given[flag]]  # fmt: skip
+    differ = [f"--{flag.replace('_', '-')} {value}" for flag, value in state["flags"].items()
+              if flag != "resume" and vars(args).get(flag, value) != value]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
     if state["iterations_done"] >= args.num_iterations:
         print(f"{run_dir} has run its {args.num_iterations} iterations: finished")
@@ -884,178 +1047,4 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args, ARG_INTERVALS)
-    device = resolve_device(args.device)
-    seed_everything(args.seed)
-
-    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    require(dataset.eval_env != "" or args.model_only, NO_ANTMAZE_ENV)  # before training
-    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
-    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
-    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
-    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
-
-    # The transition model: loaded from disk when it exists, else trained and saved; then its
-    # samples (SynthER's generator). With --synthetic-size 0 neither: the model-free twin.
-    synthetic_size = len(data.rewards) if args.synthetic_size is None else args.synthetic_size
-    model_path = Path(args.model_checkpoint or Path(args.output_dir) / "da" / f"{dataset.name}.pt")
-    require(not model_path.is_dir(), f"--model-checkpoint {model_path} is a folder; name the file")
-    modelled = model_path.exists() or synthetic_size == 0 or not args.resume  # made before the run
-    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
-    k_ok = args.sampling_steps <= args.diffusion_steps or model_path.exists()
-    require(k_ok, f"--sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
-    start_time, model = time.time(), None
-    if model_path.exists() and (synthetic_size > 0 or args.model_only):
-        model = load_transition_model(model_path, dataset, device)
-        k = len(model.alpha_bar) - 1
-        require(args.sampling_steps <= k, f"--sampling-steps must be at most the model's K = {k}")
-        print(f"loaded the transition model {model_path}")
-    elif synthetic_size > 0 or args.model_only:
-        model = train_transition_model(dataset, args, device)
-        save_atomically({"config": model.config, "model": model.state_dict()}, model_path)
-        print(f"wrote {model_path}")
-    if args.model_only:
-        sys.exit(0)
-    seed_everything(args.seed)  # the samples: of the model and the seed, trained now or loaded
-    synthetic = synthesize(model, synthetic_size, args) if model else None
-    buffer = Transitions(*(torch.cat(pair) for pair in zip(data, synthetic))) if model else data
-    real_fraction, model_s = len(data.rewards) / len(buffer.rewards), time.time() - start_time
-    # The learners start from the seed as the twins do: with no synthetic data, the same run.
-    seed_everything(args.seed)
-
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # real data's
-
-    def normalize(obs: torch.Tensor) -> torch.Tensor:
-        return (obs - obs_mean) / obs_std
-
-    # reward normalization for IQL (paper App. D), none for TD3+BC; the watch's range is the real
-    # data's (the synthetic rewards are the model's)
-    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
-    bound = args.target_bound == "data"
-    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
-    if args.algo == "td3bc":  # the networks in the twins' order, so that the seed draws the same
-        actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
-        actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
-    else:
-        actor = TanhNormalActor(obs_dim, act_dim).to(device)
-        critic, value = Critic(obs_dim, act_dim).to(device), mlp(obs_dim, 1).to(device)
-        critic_target = copy.deepcopy(critic)
-        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
-
-    algorithm = f"DA-{args.algo.upper()}" if model else {"td3bc": "TD3+BC", "iql": "IQL"}[args.algo]
-    parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
-             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
-    parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
-              "value_optimizer": value_optimizer}  # fmt: skip
-    prefix = f"{dataset.name}__{args.exp_name}_{args.algo}__{args.seed}"
-    run_dir, state = start_run(args, prefix, parts, device)
-    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
-                   sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
-    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    size = f"{len(data.rewards)} real and {len(buffer.rewards) - len(data.rewards)} synthetic"
-    print(f"{algorithm} on {dataset.name} ({size} transitions), device {device}")
-
-    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
-    actor_loss = value_loss = torch.zeros((), device=device)  # 0 until first computed
-    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
-        # ALGO LOGIC: a batch of the augmented buffer, uniform over real and synthetic transitions
-        index = torch.randint(len(buffer.rewards), (args.batch_size,), device=device)
-        batch = Transitions(*(column[index] for column in buffer))
-        obs, next_obs = normalize(batch.observations), normalize(batch.next_observations)
-
-        with torch.no_grad():  # the one-step TD target y = r + gamma (1 - d) bootstrap, bounded
-            if args.algo == "td3bc":  # bootstrap: min_i Q_bar_i(s', pi_bar(s') + clipped noise)
-                noise = torch.randn_like(batch.actions) * args.policy_noise
-                noise = noise.clamp(-args.noise_clip, args.noise_clip)
-                next_action = (actor_target(next_obs) + noise).clamp(-1, 1)
-                bootstrap = torch.min(*critic_target(next_obs, next_action))
-            else:  # bootstrap: V(s'); V's own target: min_i Q_bar_i(s, a)
-                bootstrap = value(next_obs).squeeze(-1)
-                target_q = torch.min(*critic_target(obs, batch.actions))
-            target = watch(batch.rewards * reward_scale + args.gamma * batch.continues * bootstrap)
-
-        if args.algo == "iql":  # V: expectile regression on min_i Q_bar_i(s, a) (Eq. C.4)
-            v = value(obs).squeeze(-1)
-            value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
-
-        q1, q2 = critic(obs, batch.actions)  # both Q_phi_i regress to y
-        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
-
-        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed (TD3+BC)
-            policy_action = actor(obs)
-            q = critic(obs, policy_action)[0]
-            bc_weight = args.alpha / q.abs().mean().detach()  # lambda = alpha / mean |Q|
-            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
-            update(actor_optimizer, actor_loss)
-            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
-                targets = [*actor_target.parameters(), *critic_target.parameters()]
-                torch._foreach_lerp_(targets, [*actor.parameters(), *critic.parameters()], args.tau)
-        elif args.algo == "iql":  # advantage-weighted regression, exp(beta A) clipped (Eq. C.5)
-            with torch.no_grad():
-                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
-            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
-            update(actor_optimizer, actor_loss)
-            with torch.no_grad():  # the target critic, every iteration (Table D.1), in one call
-                targets, sources = [*critic_target.parameters()], [*critic.parameters()]
-                torch._foreach_lerp_(targets, sources, args.tau)
-
-        if iteration % args.log_every == 0:
-            speed = iteration / (train_time + time.time() - tick)
-            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
-                       "losses/value": value_loss.item(), "values/mean_raw_target": mean_target,
-                       "values/target_outside_fraction": outside, "charts/alarm": watch.level(),
-                       "charts/iterations_per_second": speed}  # fmt: skip
-            for name, number in scalars.items():
-                ok = math.isfinite(number) or not name.startswith("losses/")
-                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
-                writer.add_scalar(name, number, iteration)
-            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
-            eta = (args.num_iterations - iteration) / speed / 60
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
-                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
-                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
-
-        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
-            train_time += time.time() - tick
-            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
-                               obs_std)  # fmt: skip
-            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
-            mean_target, outside = watch.check(iteration)
-            evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()),
-                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()), "mean_raw_target": mean_target,
-                "target_outside_fraction": outside})  # fmt: skip
-            writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
-            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # The policy and results.json after every evaluation: an interrupted run keeps them.
-            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
-                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
-            save_atomically(policy, run_dir / "policy.pt")
-            results = {
-                "algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
-                "evaluation": dataset.evaluation,
-                "model_checkpoint": str(model_path) if model else None, "dwm_checkpoint": None,
-                "synthetic_size": len(buffer.rewards) - len(data.rewards),
-                "real_fraction": real_fraction, "model_s": model_s, "iterations_done": iteration,
-                "evaluations": evaluations, "iterations_per_second": iteration / train_time,
-                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
-            save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, results, train_time=train_time)
-            tick = time.time()
-
-    writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    main(tyro.cli(Args))

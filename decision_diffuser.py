@@ -277,6 +277,133 @@ def evaluate_planner(planner: Planner, spec: dict, episodes: int, seed: int):
     return np.array(returns), per_episode, per_action
 
 
+def main(args: Args) -> None:
+    """Decision Diffuser: the diffusion planner trained, then evaluated."""
+    check_args(args, ARG_INTERVALS)
+    halvings = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often
+    not_multiple = f"--sequence-length must be a multiple of {halvings} for the {args.preset} U-Net"
+    require(args.sequence_length % halvings == 0, not_multiple)
+    steps = args.sampling_steps <= args.diffusion_steps
+    require(steps, f"--sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
+    device = resolve_device(args.device)
+    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
+        seed_rng(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
+    default_rtg = DEFAULT_RTG.get(dataset.task, (0.3, 0.3))[int("medium-expert" in dataset.name)]
+    rtg = args.rtg if args.rtg is not None else default_rtg
+    windows = build_windows(dataset, args.sequence_length, args.gamma)
+    require(len(windows.starts) > 0, f"{dataset.name} has no window of {args.sequence_length} "
+            "steps to train on (an episode cut by a timeout must be at least T long); lower "
+            "--sequence-length")  # fmt: skip
+    dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
+    config = {"dataset": dataset.name, "task": dataset.task, "eval_env": dataset.eval_env,
+              "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
+              "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps,
+              "dim": dim, "dim_mults": list(dim_mults), "prediction": prediction,
+              "state_normalizer": state_normalizer, "num_quantiles": 1001, "gamma": args.gamma,
+              "rtg_scale": TASKS[dataset.task]["rtg_scale"]}  # fmt: skip
+    model = DecisionDiffuser(config).to(device)
+    state_rows = fit_normalizers(model, windows)
+    ema = copy.deepcopy(model).requires_grad_(False).eval()  # eval: plans without dropout
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
+    columns = (windows.actions, windows.rtg, windows.starts)
+    action_rows, rtg_rows, starts = (torch.as_tensor(column, device=device) for column in columns)
+    offsets = torch.arange(args.sequence_length, device=device)
+    planner = Planner(ema, rtg, args)
+
+    parts = {"model": model, "ema": ema, "optimizer": optimizer}
+    run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    size = sum(p.numel() for p in model.unet.parameters()) / 1e6
+    print(f"DD on {dataset.name}: {len(starts)} windows of T = {args.sequence_length}, {size:.2f}M "
+          f"U-Net parameters ({args.preset} preset), g_eval = {rtg}, device {device}")  # fmt: skip
+
+    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
+    start_time = time.time() - state["wall_time_s"]  # a resumed run's clocks go on
+    loss_sums, loss_count = torch.zeros(2, device=device), 0
+    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
+        # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
+        batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
+        rows = batch[:, None] + offsets
+        states = state_rows[rows]  # (batch, T, obs_dim)
+        # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (with CFG)
+        state_loss = diffusion_loss(model, states, rtg_rows[rows[:, 0]], args.p_uncond)
+        # "inverse dynamics loss on (s_t, s_{t+1}) -> a_t", trained with it in the same step
+        action_loss = inverse_dynamics_loss(model, states, action_rows[rows])
+        optimizer.zero_grad(set_to_none=True)
+        (state_loss + action_loss).backward()
+        optimizer.step()
+        loss_sums += torch.stack([state_loss.detach(), action_loss.detach()])
+        loss_count += 1
+
+        if iteration % args.ema_every == 0:  # EMA of the weights, as the DWM (paper App. A)
+            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
+                decay = 0.0 if iteration < args.ema_start else args.ema_decay
+                torch._foreach_lerp_([*ema.parameters()], [*model.parameters()], 1 - decay)
+
+        if iteration % args.log_every == 0 or iteration == args.num_iterations:
+            diffusion, inverse = (loss_sums / loss_count).tolist()
+            for name, number in (("diffusion", diffusion), ("inverse dynamics", inverse)):
+                nan = f"the {name} loss is {number} at iteration {iteration}"
+                require(math.isfinite(number), f"{nan}; lower --learning-rate")
+            speed = iteration / (train_time + time.time() - tick)
+            writer.add_scalar("losses/diffusion", diffusion, iteration)
+            writer.add_scalar("losses/inverse_dynamics", inverse, iteration)
+            writer.add_scalar("charts/iterations_per_second", speed, iteration)
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | diffusion "
+                  f"{diffusion:.4f} | inverse dynamics {inverse:.4f}{score} | eta {eta:.0f} "
+                  "min")  # fmt: skip
+            loss_sums, loss_count = torch.zeros(2, device=device), 0
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            # ALGO LOGIC: act by replanning at every step, a_t = f(s_t, s_hat_{t+1}) of a fresh plan
+            played = evaluate_planner(planner, dataset.evaluation, args.eval_episodes, args.seed)
+            returns, per_episode, per_action = played
+            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
+            inference = {f"inference_s_per_{unit}_{stat}": float(statistic(seconds))
+                         for unit, seconds in (("episode", per_episode), ("action", per_action))
+                         for stat, statistic in (("mean", np.mean), ("std", np.std))}  # fmt: skip
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()), **inference,
+            })  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            writer.add_scalar("charts/inference_s_per_action", np.mean(per_action), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100); inference "
+                  f"{np.mean(per_episode):.2f} s per episode, {1000 * np.mean(per_action):.1f} ms "
+                  "per action")  # fmt: skip
+            # The model and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"config": config, "model": ema.state_dict(), "rtg": rtg,
+                      "iteration": iteration, "evaluation": dataset.evaluation}  # fmt: skip
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {"algorithm": "DD", "dataset": dataset.name, "evaluation": dataset.evaluation,
+                       "config": vars(args) | {"rtg": rtg}, "iterations_done": iteration,
+                       "evaluations": evaluations, "iterations_per_second": iteration / train_time,
+                       "wall_time_s": time.time() - start_time, **inference}  # fmt: skip
+            save_atomically(results, run_dir / "results.json")
+            save_training_state(run_dir, args, parts, results | {"train_time": train_time})
+            tick = time.time()
+
+    writer.close()
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 # D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
 D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
@@ -492,13 +619,7 @@ def normalized_score(spec: dict, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
 # --- end copied block ---
-
-
 # --- copied block: dwm-network (keep identical in every script) ---
 def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
     """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17)."""
@@ -666,6 +787,10 @@ class DiffusionWorldModel(nn.Module):
         return output.clamp(self.x0_low, self.x0_high)
 
 
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
     """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
     hint = f"`python train_dwm.py {dataset.flags}` (same --output-dir)"
@@ -689,8 +814,6 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-sampler (keep identical in every script) ---
 class Futures(NamedTuple):
     states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}
@@ -745,8 +868,6 @@ def sample_futures(model, states, actions, rtg, guidance, sampling_steps=3, temp
 
 
 # --- end copied block ---
-
-
 # --- copied block: run-utilities (keep identical in every script) ---
 def require(ok: bool, message: str) -> None:
     """Stop with a one-line error: a bad input is never a traceback."""
@@ -800,8 +921,6 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-windows (keep identical in every script) ---
 class Windows(NamedTuple):
     """Length-T training windows of a dataset, as rows of a padded step table."""
@@ -858,8 +977,6 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 # --- end copied block ---
-
-
 # --- copied block: evaluation (keep identical in every script) ---
 NO_ANTMAZE_ENV = "D4RL's antmaze file has no evaluation env here: its ant needs mujoco-py and gym \
 0.x (AntMaze_UMaze-v5 is another ant: Minari's D4RL/antmaze/umaze-v1); train_dwm.py trains on it"
@@ -924,35 +1041,30 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 
 
 # --- end copied block ---
-
-
 # --- copied block: resume (keep identical in every script) ---
-def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
-    """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
-    numbers: the flags, each part's state (a plain object's, the target watch's, its attributes),
-    the progress and torch's random states, CUDA's too where used (the run draws from no other:
-    numpy's and Python's are seeded at its start and left alone)."""
-    progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
+def save_training_state(run_dir: Path, args, parts: dict, progress: dict) -> None:
+    """resume.pt beside policy.pt after each evaluation: the flags, `progress` (the results, the
+    clocks), each part's state (a plain object's, the target watch's, its attributes) and torch's
+    random states, CUDA's where used (the runs draw from no other: numpy's and Python's are seeded
+    at the start and left alone)."""
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
     run = {"flags": vars(args) | {"resume": False}, "random_states": (torch.get_rng_state(), cuda)}
-    save_atomically(states | progress | run, run_dir / "resume.pt")
+    save_atomically(progress | states | run, run_dir / "resume.pt")
 
 
 def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
-    """The run's folder and progress: a new {output-dir}/{prefix}__{unix time}, or with --resume the
-    newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
-    flags made it (a finished run says so and stops)."""
+    """A new run folder, {output-dir}/{prefix}__{unix time}, or with --resume the newest {prefix}__*
+    there, its parts and random states put back if the same flags made it (a finished one stops)."""
     if not args.resume:
         new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
     run_dir, state = paths[-1].parent, torch.load(paths[-1], device, weights_only=True)
-    given, made = vars(args) | {"resume": False}, state["flags"]
-    differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
-              if made.get(flag) != given[flag]]  # fmt: skip
+    differ = [f"--{flag.replace('_', '-')} {value}" for flag, value in state["flags"].items()
+              if flag != "resume" and vars(args).get(flag, value) != value]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
     if state["iterations_done"] >= args.num_iterations:
         print(f"{run_dir} has run its {args.num_iterations} iterations: finished")
@@ -971,127 +1083,4 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args, ARG_INTERVALS)
-    halvings = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often
-    not_multiple = f"--sequence-length must be a multiple of {halvings} for the {args.preset} U-Net"
-    require(args.sequence_length % halvings == 0, not_multiple)
-    steps = args.sampling_steps <= args.diffusion_steps
-    require(steps, f"--sampling-steps {args.sampling_steps} must be at most --diffusion-steps")
-    device = resolve_device(args.device)
-    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
-        seed_rng(args.seed)
-
-    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
-    default_rtg = DEFAULT_RTG.get(dataset.task, (0.3, 0.3))[int("medium-expert" in dataset.name)]
-    rtg = args.rtg if args.rtg is not None else default_rtg
-    windows = build_windows(dataset, args.sequence_length, args.gamma)
-    require(len(windows.starts) > 0, f"{dataset.name} has no window of {args.sequence_length} "
-            "steps to train on (an episode cut by a timeout must be at least T long); lower "
-            "--sequence-length")  # fmt: skip
-    dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
-    config = {"dataset": dataset.name, "task": dataset.task, "eval_env": dataset.eval_env,
-              "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
-              "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps,
-              "dim": dim, "dim_mults": list(dim_mults), "prediction": prediction,
-              "state_normalizer": state_normalizer, "num_quantiles": 1001, "gamma": args.gamma,
-              "rtg_scale": TASKS[dataset.task]["rtg_scale"]}  # fmt: skip
-    model = DecisionDiffuser(config).to(device)
-    state_rows = fit_normalizers(model, windows)
-    ema = copy.deepcopy(model).requires_grad_(False).eval()  # eval: plans without dropout
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
-    columns = (windows.actions, windows.rtg, windows.starts)
-    action_rows, rtg_rows, starts = (torch.as_tensor(column, device=device) for column in columns)
-    offsets = torch.arange(args.sequence_length, device=device)
-    planner = Planner(ema, rtg, args)
-
-    parts = {"model": model, "ema": ema, "optimizer": optimizer}
-    run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
-    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
-                   sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
-    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    size = sum(p.numel() for p in model.unet.parameters()) / 1e6
-    print(f"DD on {dataset.name}: {len(starts)} windows of T = {args.sequence_length}, {size:.2f}M "
-          f"U-Net parameters ({args.preset} preset), g_eval = {rtg}, device {device}")  # fmt: skip
-
-    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    start_time = time.time() - state["wall_time_s"]  # a resumed run's clocks go on
-    loss_sums, loss_count = torch.zeros(2, device=device), 0
-    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
-        # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
-        batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
-        rows = batch[:, None] + offsets
-        states = state_rows[rows]  # (batch, T, obs_dim)
-        # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (with CFG)
-        state_loss = diffusion_loss(model, states, rtg_rows[rows[:, 0]], args.p_uncond)
-        # "inverse dynamics loss on (s_t, s_{t+1}) -> a_t", trained with it in the same step
-        action_loss = inverse_dynamics_loss(model, states, action_rows[rows])
-        optimizer.zero_grad(set_to_none=True)
-        (state_loss + action_loss).backward()
-        optimizer.step()
-        loss_sums += torch.stack([state_loss.detach(), action_loss.detach()])
-        loss_count += 1
-
-        if iteration % args.ema_every == 0:  # EMA of the weights, as the DWM (paper App. A)
-            with torch.no_grad():  # one fused call for every parameter (torch's foreach kernels)
-                decay = 0.0 if iteration < args.ema_start else args.ema_decay
-                torch._foreach_lerp_([*ema.parameters()], [*model.parameters()], 1 - decay)
-
-        if iteration % args.log_every == 0 or iteration == args.num_iterations:
-            diffusion, inverse = (loss_sums / loss_count).tolist()
-            for name, number in (("diffusion", diffusion), ("inverse dynamics", inverse)):
-                nan = f"the {name} loss is {number} at iteration {iteration}"
-                require(math.isfinite(number), f"{nan}; lower --learning-rate")
-            speed = iteration / (train_time + time.time() - tick)
-            writer.add_scalar("losses/diffusion", diffusion, iteration)
-            writer.add_scalar("losses/inverse_dynamics", inverse, iteration)
-            writer.add_scalar("charts/iterations_per_second", speed, iteration)
-            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
-            eta = (args.num_iterations - iteration) / speed / 60
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | diffusion "
-                  f"{diffusion:.4f} | inverse dynamics {inverse:.4f}{score} | eta {eta:.0f} "
-                  "min")  # fmt: skip
-            loss_sums, loss_count = torch.zeros(2, device=device), 0
-
-        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
-            train_time += time.time() - tick
-            # ALGO LOGIC: act by replanning at every step, a_t = f(s_t, s_hat_{t+1}) of a fresh plan
-            played = evaluate_planner(planner, dataset.evaluation, args.eval_episodes, args.seed)
-            returns, per_episode, per_action = played
-            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
-            inference = {f"inference_s_per_{unit}_{stat}": float(statistic(seconds))
-                         for unit, seconds in (("episode", per_episode), ("action", per_action))
-                         for stat, statistic in (("mean", np.mean), ("std", np.std))}  # fmt: skip
-            evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()),
-                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()), **inference,
-            })  # fmt: skip
-            writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
-            writer.add_scalar("charts/inference_s_per_action", np.mean(per_action), iteration)
-            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {scores.mean():.1f} (D4RL 0-100); inference "
-                  f"{np.mean(per_episode):.2f} s per episode, {1000 * np.mean(per_action):.1f} ms "
-                  "per action")  # fmt: skip
-            # The model and results.json after every evaluation: an interrupted run keeps them.
-            policy = {"config": config, "model": ema.state_dict(), "rtg": rtg,
-                      "iteration": iteration, "evaluation": dataset.evaluation}  # fmt: skip
-            save_atomically(policy, run_dir / "policy.pt")
-            results = {"algorithm": "DD", "dataset": dataset.name, "evaluation": dataset.evaluation,
-                       "config": vars(args) | {"rtg": rtg}, "iterations_done": iteration,
-                       "evaluations": evaluations, "iterations_per_second": iteration / train_time,
-                       "wall_time_s": time.time() - start_time, **inference}  # fmt: skip
-            save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, results, train_time=train_time)
-            tick = time.time()
-
-    writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    main(tyro.cli(Args))

@@ -219,6 +219,169 @@ def target_steps(futures: Futures, horizon: int, reward_scale: float):
     return rewards, 1.0 - futures.terminals[:, :horizon].float(), futures.states[:, 1 : horizon + 1]
 
 
+def main(args: Args) -> None:
+    """DWM-IQL (or IQL with --world-model none): the data, the networks, the loop."""
+    check_args(args, ARG_INTERVALS)
+    device = resolve_device(args.device)
+    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
+        seed_rng(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
+    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    default_rtg = DEFAULT_RTG.get(dataset.task, (0.3, 0.3))[int("medium-expert" in dataset.name)]
+    rtg = args.rtg if args.rtg is not None else default_rtg
+    checkpoint_path, world_model, setting = None, None, "dataset transitions"
+    if args.world_model == "dwm":
+        default_path = default_checkpoint_path(args.output_dir, dataset.name)
+        checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
+        world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
+        T, K = world_model.horizon, len(world_model.alpha_bar) - 1
+        require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
+        k_ok = args.sampling_steps <= K
+        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
+        setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, lambda = {args.lam}"
+
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
+    def rollout(batch: Transitions) -> Futures:  # the whole futures (T steps): DWM-TD3BC's too
+        return sample_futures(world_model, *batch[:2], torch.full_like(batch.rewards, rtg),
+                              args.guidance, args.sampling_steps, args.temperature)  # fmt: skip
+
+    def update(optimizer: torch.optim.Adam, loss: torch.Tensor) -> torch.Tensor:  # one Adam step
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return loss  # for the log
+
+    reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
+    actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
+    value, critic_target = mlp(obs_dim, 1).to(device), copy.deepcopy(critic)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
+
+    algorithm, size = ("DWM-IQL" if world_model else "IQL"), len(data.rewards)
+    print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: iql
+    parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
+             "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
+    run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
+    if world_model and args.futures_per_pair > 0:  # DWM-TD3BC's key too: one file for both
+        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
+               "temperature": args.temperature}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+
+    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
+    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
+        # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
+        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
+        batch = Transitions(*(column[index] for column in data))
+        obs = normalize(batch.observations)
+
+        with torch.no_grad():
+            # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
+            if cache:  # one of the M cached futures of each pair
+                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
+            if world_model:  # a cached future and a fresh one go to the target alike
+                futures = Futures(*(x[index, choice] for x in cache)) if cache else rollout(batch)
+                rewards, continues, future_obs = target_steps(futures, args.horizon, reward_scale)
+            else:  # model-free IQL: the dataset's own next state
+                rewards, continues = batch.rewards[:, None] * reward_scale, batch.continues[:, None]
+                future_obs = batch.next_observations[:, None]
+            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", as its lambda-return (App. E)
+            future_values = value(normalize(future_obs)).squeeze(-1)  # (batch, H)
+            target = watch(lambda_return(rewards, continues, future_values, args.gamma, args.lam))
+            target_q = torch.min(*critic_target(obs, batch.actions))
+
+        # "update the V-value network": expectile regression on min_i Q_bar_i(s, a) (Eq. C.4)
+        v = value(obs).squeeze(-1)
+        value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
+
+        # "update the critic": both Q_phi_i regress to y
+        q1, q2 = critic(obs, batch.actions)
+        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
+
+        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
+        weights = torch.exp(args.beta * (torch.min(q1, q2) - v).detach()).clamp(max=args.max_weight)
+        actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
+
+        with torch.no_grad():  # "update the target networks", every iteration (Table D.1), fused
+            torch._foreach_lerp_([*critic_target.parameters()], [*critic.parameters()], args.tau)
+
+        if iteration % args.log_every == 0:
+            speed = iteration / (train_time + time.time() - tick)
+            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
+            scalars = {
+                "losses/critic": critic_loss.item(), "losses/value": value_loss.item(),
+                "losses/actor": actor_loss.item(),
+                "values/bootstrap": future_values[:, -1].mean().item(),  # V at s_hat_{t+H}, against
+                "values/v_data": v.mean().item(),  # ... V at the dataset's s_t
+                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # fmt: skip
+            for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
+                writer.add_scalar(name, number, iteration)
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
+            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
+            mean_target, outside = watch.check(iteration)
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
+                "mean_raw_target": mean_target, "target_outside_fraction": outside})  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {
+                "algorithm": algorithm, "dataset": dataset.name, "evaluation": dataset.evaluation,
+                "config": vars(args) | {"rtg": rtg},
+                "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
+                "iterations_done": iteration, "evaluations": evaluations,
+                "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
+                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
+            save_atomically(results, run_dir / "results.json")
+            save_training_state(run_dir, args, parts, results | {"train_time": train_time})
+            tick = time.time()
+
+    writer.close()
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 # D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
 D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
@@ -434,13 +597,7 @@ def normalized_score(spec: dict, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
 # --- end copied block ---
-
-
 # --- copied block: dwm-network (keep identical in every script) ---
 def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
     """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17)."""
@@ -608,6 +765,10 @@ class DiffusionWorldModel(nn.Module):
         return output.clamp(self.x0_low, self.x0_high)
 
 
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
     """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
     hint = f"`python train_dwm.py {dataset.flags}` (same --output-dir)"
@@ -631,8 +792,6 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-sampler (keep identical in every script) ---
 class Futures(NamedTuple):
     states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}
@@ -687,8 +846,6 @@ def sample_futures(model, states, actions, rtg, guidance, sampling_steps=3, temp
 
 
 # --- end copied block ---
-
-
 # --- copied block: run-utilities (keep identical in every script) ---
 def require(ok: bool, message: str) -> None:
     """Stop with a one-line error: a bad input is never a traceback."""
@@ -742,8 +899,6 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
     """Clips TD targets to the data's feasible returns (the bound) and watches raw ones (the alarm).
@@ -820,8 +975,6 @@ class TargetWatch:
 
 
 # --- end copied block ---
-
-
 # --- copied block: rollout-cache (keep identical in every script) ---
 @torch.random.fork_rng()  # the run's RNG is put back after: it draws the same, cache sampled or not
 def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args) -> tuple:
@@ -860,8 +1013,6 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
 
 
 # --- end copied block ---
-
-
 # --- copied block: evaluation (keep identical in every script) ---
 NO_ANTMAZE_ENV = "D4RL's antmaze file has no evaluation env here: its ant needs mujoco-py and gym \
 0.x (AntMaze_UMaze-v5 is another ant: Minari's D4RL/antmaze/umaze-v1); train_dwm.py trains on it"
@@ -926,35 +1077,30 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 
 
 # --- end copied block ---
-
-
 # --- copied block: resume (keep identical in every script) ---
-def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
-    """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
-    numbers: the flags, each part's state (a plain object's, the target watch's, its attributes),
-    the progress and torch's random states, CUDA's too where used (the run draws from no other:
-    numpy's and Python's are seeded at its start and left alone)."""
-    progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
+def save_training_state(run_dir: Path, args, parts: dict, progress: dict) -> None:
+    """resume.pt beside policy.pt after each evaluation: the flags, `progress` (the results, the
+    clocks), each part's state (a plain object's, the target watch's, its attributes) and torch's
+    random states, CUDA's where used (the runs draw from no other: numpy's and Python's are seeded
+    at the start and left alone)."""
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
     run = {"flags": vars(args) | {"resume": False}, "random_states": (torch.get_rng_state(), cuda)}
-    save_atomically(states | progress | run, run_dir / "resume.pt")
+    save_atomically(progress | states | run, run_dir / "resume.pt")
 
 
 def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
-    """The run's folder and progress: a new {output-dir}/{prefix}__{unix time}, or with --resume the
-    newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
-    flags made it (a finished run says so and stops)."""
+    """A new run folder, {output-dir}/{prefix}__{unix time}, or with --resume the newest {prefix}__*
+    there, its parts and random states put back if the same flags made it (a finished one stops)."""
     if not args.resume:
         new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
     run_dir, state = paths[-1].parent, torch.load(paths[-1], device, weights_only=True)
-    given, made = vars(args) | {"resume": False}, state["flags"]
-    differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
-              if made.get(flag) != given[flag]]  # fmt: skip
+    differ = [f"--{flag.replace('_', '-')} {value}" for flag, value in state["flags"].items()
+              if flag != "resume" and vars(args).get(flag, value) != value]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
     if state["iterations_done"] >= args.num_iterations:
         print(f"{run_dir} has run its {args.num_iterations} iterations: finished")
@@ -973,163 +1119,4 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args, ARG_INTERVALS)
-    device = resolve_device(args.device)
-    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
-        seed_rng(args.seed)
-
-    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
-    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
-    default_rtg = DEFAULT_RTG.get(dataset.task, (0.3, 0.3))[int("medium-expert" in dataset.name)]
-    rtg = args.rtg if args.rtg is not None else default_rtg
-    checkpoint_path, world_model, setting = None, None, "dataset transitions"
-    if args.world_model == "dwm":
-        default_path = default_checkpoint_path(args.output_dir, dataset.name)
-        checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
-        world_model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        T, K = world_model.horizon, len(world_model.alpha_bar) - 1
-        require(args.horizon < T, f"--horizon {args.horizon} must be in [1, T) with T = {T}")
-        k_ok = args.sampling_steps <= K
-        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
-        setting = f"DWM {checkpoint_path}, H = {args.horizon}, g_eval = {rtg}, lambda = {args.lam}"
-
-    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
-    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
-    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
-
-    def normalize(obs: torch.Tensor) -> torch.Tensor:
-        return (obs - obs_mean) / obs_std
-
-    def rollout(batch: Transitions) -> Futures:  # the whole futures (T steps): DWM-TD3BC's too
-        return sample_futures(world_model, *batch[:2], torch.full_like(batch.rewards, rtg),
-                              args.guidance, args.sampling_steps, args.temperature)  # fmt: skip
-
-    def update(optimizer: torch.optim.Adam, loss: torch.Tensor) -> torch.Tensor:  # one Adam step
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        return loss  # for the log
-
-    reward_scale = iql_reward_scale(dataset)  # applied to dataset and imagined rewards alike
-    bound = args.target_bound == "data"
-    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
-    actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
-    value, critic_target = mlp(obs_dim, 1).to(device), copy.deepcopy(critic)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
-    value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
-
-    algorithm, size = ("DWM-IQL" if world_model else "IQL"), len(data.rewards)
-    print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: iql
-    parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
-             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
-             "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
-    run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
-    if world_model and args.futures_per_pair > 0:  # DWM-TD3BC's key too: one file for both
-        key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
-               "temperature": args.temperature}  # fmt: skip
-        cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
-    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
-                   sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
-    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-
-    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
-        # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
-        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
-        batch = Transitions(*(column[index] for column in data))
-        obs = normalize(batch.observations)
-
-        with torch.no_grad():
-            # "Sample r_t, s_{t+1}, ..., s_{t+T-1}, r_{t+T-1} ~ p_theta(. | s_t, a_t, g_eval)"
-            if cache:  # one of the M cached futures of each pair
-                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
-            if world_model:  # a cached future and a fresh one go to the target alike
-                futures = Futures(*(x[index, choice] for x in cache)) if cache else rollout(batch)
-                rewards, continues, future_obs = target_steps(futures, args.horizon, reward_scale)
-            else:  # model-free IQL: the dataset's own next state
-                rewards, continues = batch.rewards[:, None] * reward_scale, batch.continues[:, None]
-                future_obs = batch.next_observations[:, None]
-            # "y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H})", as its lambda-return (App. E)
-            future_values = value(normalize(future_obs)).squeeze(-1)  # (batch, H)
-            target = watch(lambda_return(rewards, continues, future_values, args.gamma, args.lam))
-            target_q = torch.min(*critic_target(obs, batch.actions))
-
-        # "update the V-value network": expectile regression on min_i Q_bar_i(s, a) (Eq. C.4)
-        v = value(obs).squeeze(-1)
-        value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
-
-        # "update the critic": both Q_phi_i regress to y
-        q1, q2 = critic(obs, batch.actions)
-        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
-
-        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
-        weights = torch.exp(args.beta * (torch.min(q1, q2) - v).detach()).clamp(max=args.max_weight)
-        actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
-
-        with torch.no_grad():  # "update the target networks", every iteration (Table D.1), fused
-            torch._foreach_lerp_([*critic_target.parameters()], [*critic.parameters()], args.tau)
-
-        if iteration % args.log_every == 0:
-            speed = iteration / (train_time + time.time() - tick)
-            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = {
-                "losses/critic": critic_loss.item(), "losses/value": value_loss.item(),
-                "losses/actor": actor_loss.item(),
-                "values/bootstrap": future_values[:, -1].mean().item(),  # V at s_hat_{t+H}, against
-                "values/v_data": v.mean().item(),  # ... V at the dataset's s_t
-                "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
-                "charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # fmt: skip
-            for name, number in scalars.items():
-                ok = math.isfinite(number) or not name.startswith("losses/")
-                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
-                writer.add_scalar(name, number, iteration)
-            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
-            eta = (args.num_iterations - iteration) / speed / 60
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
-                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
-                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
-
-        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
-            train_time += time.time() - tick
-            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
-                               obs_std)  # fmt: skip
-            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
-            mean_target, outside = watch.check(iteration)
-            evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()),
-                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()),
-                "mean_raw_target": mean_target, "target_outside_fraction": outside})  # fmt: skip
-            writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
-            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # The policy and results.json after every evaluation: an interrupted run keeps them.
-            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
-                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
-            save_atomically(policy, run_dir / "policy.pt")
-            results = {
-                "algorithm": algorithm, "dataset": dataset.name, "evaluation": dataset.evaluation,
-                "config": vars(args) | {"rtg": rtg},
-                "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
-                "iterations_done": iteration, "evaluations": evaluations,
-                "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
-                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
-            save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, results, train_time=train_time)
-            tick = time.time()
-
-    writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    main(tyro.cli(Args))

@@ -362,7 +362,7 @@ def main(args: Args) -> None:
                 "wall_time_s": time.time() - start_time, **watch.report(),
             }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, results, train_time=train_time)
+            save_training_state(run_dir, args, parts, results | {"train_time": train_time})
             tick = time.time()
 
     writer.close()
@@ -585,13 +585,7 @@ def normalized_score(spec: dict, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
 # --- end copied block ---
-
-
 # --- copied block: dwm-network (keep identical in every script) ---
 def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
     """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17)."""
@@ -759,6 +753,10 @@ class DiffusionWorldModel(nn.Module):
         return output.clamp(self.x0_low, self.x0_high)
 
 
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
     """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
     hint = f"`python train_dwm.py {dataset.flags}` (same --output-dir)"
@@ -782,8 +780,6 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-sampler (keep identical in every script) ---
 class Futures(NamedTuple):
     states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}
@@ -838,8 +834,6 @@ def sample_futures(model, states, actions, rtg, guidance, sampling_steps=3, temp
 
 
 # --- end copied block ---
-
-
 # --- copied block: run-utilities (keep identical in every script) ---
 def require(ok: bool, message: str) -> None:
     """Stop with a one-line error: a bad input is never a traceback."""
@@ -893,8 +887,6 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
     """Clips TD targets to the data's feasible returns (the bound) and watches raw ones (the alarm).
@@ -971,8 +963,6 @@ class TargetWatch:
 
 
 # --- end copied block ---
-
-
 # --- copied block: rollout-cache (keep identical in every script) ---
 @torch.random.fork_rng()  # the run's RNG is put back after: it draws the same, cache sampled or not
 def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args) -> tuple:
@@ -1011,8 +1001,6 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
 
 
 # --- end copied block ---
-
-
 # --- copied block: evaluation (keep identical in every script) ---
 NO_ANTMAZE_ENV = "D4RL's antmaze file has no evaluation env here: its ant needs mujoco-py and gym \
 0.x (AntMaze_UMaze-v5 is another ant: Minari's D4RL/antmaze/umaze-v1); train_dwm.py trains on it"
@@ -1077,35 +1065,30 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 
 
 # --- end copied block ---
-
-
 # --- copied block: resume (keep identical in every script) ---
-def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
-    """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
-    numbers: the flags, each part's state (a plain object's, the target watch's, its attributes),
-    the progress and torch's random states, CUDA's too where used (the run draws from no other:
-    numpy's and Python's are seeded at its start and left alone)."""
-    progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
+def save_training_state(run_dir: Path, args, parts: dict, progress: dict) -> None:
+    """resume.pt beside policy.pt after each evaluation: the flags, `progress` (the results, the
+    clocks), each part's state (a plain object's, the target watch's, its attributes) and torch's
+    random states, CUDA's where used (the runs draw from no other: numpy's and Python's are seeded
+    at the start and left alone)."""
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
     run = {"flags": vars(args) | {"resume": False}, "random_states": (torch.get_rng_state(), cuda)}
-    save_atomically(states | progress | run, run_dir / "resume.pt")
+    save_atomically(progress | states | run, run_dir / "resume.pt")
 
 
 def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
-    """The run's folder and progress: a new {output-dir}/{prefix}__{unix time}, or with --resume the
-    newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
-    flags made it (a finished run says so and stops)."""
+    """A new run folder, {output-dir}/{prefix}__{unix time}, or with --resume the newest {prefix}__*
+    there, its parts and random states put back if the same flags made it (a finished one stops)."""
     if not args.resume:
         new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
     run_dir, state = paths[-1].parent, torch.load(paths[-1], device, weights_only=True)
-    given, made = vars(args) | {"resume": False}, state["flags"]
-    differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
-              if made.get(flag) != given[flag]]  # fmt: skip
+    differ = [f"--{flag.replace('_', '-')} {value}" for flag, value in state["flags"].items()
+              if flag != "resume" and vars(args).get(flag, value) != value]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
     if state["iterations_done"] >= args.num_iterations:
         print(f"{run_dir} has run its {args.num_iterations} iterations: finished")

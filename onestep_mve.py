@@ -345,6 +345,183 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
         torch._foreach_lerp_([*target_net.parameters()], [*net.parameters()], tau)
 
 
+def main(args: Args) -> None:
+    """OneStep-MVE: the dynamics model (trained or loaded), then the learner's loop."""
+    check_args(args, ARG_INTERVALS)
+    device = resolve_device(args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
+    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns))
+
+    # The one-step dynamics model: loaded from disk when it exists, else trained and saved (App. B).
+    model_path = Path(args.model_checkpoint or f"{args.output_dir}/onestep/{dataset.name}.pt")
+    folder = model_path.is_dir()
+    require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
+    modelled = model_path.exists() or not args.resume  # a run to resume made its model first
+    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
+    if model_path.exists():
+        dynamics = load_dynamics(model_path, dataset, device)
+        print(f"loaded the one-step model {model_path}")
+    else:
+        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+        lengths = np.diff(dataset.episode_ends, prepend=0)
+        episode_of_step = np.repeat(np.arange(len(dataset.episode_ends)), lengths)
+        train = torch.as_tensor(np.flatnonzero(~np.isin(episode_of_step, heldout)), device=device)
+        print(f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out "
+              "episodes)")  # fmt: skip
+        dynamics = train_dynamics(dataset, data, train, heldout, args)
+        save_atomically({"config": dynamics.config, "model": dynamics.state_dict()}, model_path)
+        print(f"wrote {model_path}")
+    if args.model_only:
+        sys.exit(0)
+
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
+    # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
+    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
+    critic = Critic(obs_dim, act_dim).to(device)
+    critic_target = copy.deepcopy(critic)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    if args.algo == "td3bc":
+        actor = DeterministicActor(obs_dim, act_dim).to(device)
+        actor_target = copy.deepcopy(actor)
+    else:
+        actor = TanhNormalActor(obs_dim, act_dim).to(device)
+        value = mlp(obs_dim, 1).to(device)
+        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+
+    def rollout_policy(states: torch.Tensor) -> torch.Tensor:  # TD3+BC's action, IQL/PQL's a sample
+        inputs = normalize(states)
+        return actor(inputs) if args.algo == "td3bc" else actor.distribution(inputs).sample()
+
+    parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
+    parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
+              "value_optimizer": value_optimizer}  # fmt: skip
+    run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    algorithm, size = f"OneStep-{args.algo.upper()}", f"{len(data.rewards)} transitions"
+    print(f"{algorithm} on {dataset.name} ({size}), H = {args.horizon}, device {device}")
+
+    evaluations, train_time = state["evaluations"], state["train_time"]
+    actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
+    start_time, tick = time.time() - state["wall_time_s"], time.time()  # resumed: the clocks go on
+    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
+        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
+        batch = Transitions(*(column[index] for column in data))
+        obs = normalize(batch.observations)
+
+        with torch.no_grad():  # MVE: H steps of the model and the current policy from (s_t, a_t)
+            rewards, continues, future_states, uncertainty = imagined_rollout(
+                dynamics, rollout_policy, *batch[:2], args.horizon, dataset.task)  # fmt: skip
+            rewards = rewards * reward_scale
+            if args.algo == "pql":  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma||
+                rewards = rewards - args.kappa * uncertainty
+            last_obs = normalize(future_states[:, -1])
+            if args.algo == "td3bc":  # target policy smoothing (TD3)
+                noise = torch.randn_like(batch.actions) * args.policy_noise
+                noise = noise.clamp(-args.noise_clip, args.noise_clip)
+                last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
+                bootstrap = torch.min(*critic_target(last_obs, last_action))
+            else:
+                bootstrap = value(last_obs).squeeze(-1)
+                target_q = torch.min(*critic_target(obs, batch.actions))
+            target = watch(mve_target(rewards, continues, bootstrap, args.gamma))
+
+        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
+            v = value(obs).squeeze(-1)
+            if args.algo == "iql":
+                value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
+            else:
+                value_loss = update(value_optimizer, F.mse_loss(v, target_q))
+
+        q1, q2 = critic(obs, batch.actions)
+        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
+
+        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
+            policy_action = actor(obs)
+            q = critic(obs, policy_action)[0]
+            bc_weight = args.alpha / q.abs().mean().detach()
+            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
+            update(actor_optimizer, actor_loss)
+            soft_update(actor, actor_target, args.tau)
+            soft_update(critic, critic_target, args.tau)
+        elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
+            with torch.no_grad():
+                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
+            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
+            update(actor_optimizer, actor_loss)
+            soft_update(critic, critic_target, args.tau)
+
+        if iteration % args.log_every == 0:
+            speed = iteration / (train_time + time.time() - tick)
+            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
+            scalars = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                       "losses/value": value_loss.item(), "values/mean_raw_target": mean_target,
+                       "values/target_outside_fraction": outside, "charts/alarm": watch.level(),
+                       "charts/iterations_per_second": speed}  # fmt: skip
+            for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
+                writer.add_scalar(name, number, iteration)
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
+                               obs_std)  # fmt: skip
+            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
+            mean_target, outside = watch.check(iteration)
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()), "mean_raw_target": mean_target,
+                "target_outside_fraction": outside})  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {"algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
+                       "evaluation": dataset.evaluation, "model_checkpoint": str(model_path),
+                       "dwm_checkpoint": None, "iterations_done": iteration,
+                       "evaluations": evaluations, "iterations_per_second": iteration / train_time,
+                       "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
+            save_atomically(results, run_dir / "results.json")
+            save_training_state(run_dir, args, parts, results | {"train_time": train_time})
+            tick = time.time()
+
+    writer.close()
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 # D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
 D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
@@ -560,13 +737,7 @@ def normalized_score(spec: dict, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
 # --- end copied block ---
-
-
 # --- copied block: run-utilities (keep identical in every script) ---
 def require(ok: bool, message: str) -> None:
     """Stop with a one-line error: a bad input is never a traceback."""
@@ -620,8 +791,6 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-windows (keep identical in every script) ---
 class Windows(NamedTuple):
     """Length-T training windows of a dataset, as rows of a padded step table."""
@@ -678,8 +847,6 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 # --- end copied block ---
-
-
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
     """Clips TD targets to the data's feasible returns (the bound) and watches raw ones (the alarm).
@@ -756,8 +923,6 @@ class TargetWatch:
 
 
 # --- end copied block ---
-
-
 # --- copied block: evaluation (keep identical in every script) ---
 NO_ANTMAZE_ENV = "D4RL's antmaze file has no evaluation env here: its ant needs mujoco-py and gym \
 0.x (AntMaze_UMaze-v5 is another ant: Minari's D4RL/antmaze/umaze-v1); train_dwm.py trains on it"
@@ -822,35 +987,30 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 
 
 # --- end copied block ---
-
-
 # --- copied block: resume (keep identical in every script) ---
-def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
-    """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
-    numbers: the flags, each part's state (a plain object's, the target watch's, its attributes),
-    the progress and torch's random states, CUDA's too where used (the run draws from no other:
-    numpy's and Python's are seeded at its start and left alone)."""
-    progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
+def save_training_state(run_dir: Path, args, parts: dict, progress: dict) -> None:
+    """resume.pt beside policy.pt after each evaluation: the flags, `progress` (the results, the
+    clocks), each part's state (a plain object's, the target watch's, its attributes) and torch's
+    random states, CUDA's where used (the runs draw from no other: numpy's and Python's are seeded
+    at the start and left alone)."""
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
     run = {"flags": vars(args) | {"resume": False}, "random_states": (torch.get_rng_state(), cuda)}
-    save_atomically(states | progress | run, run_dir / "resume.pt")
+    save_atomically(progress | states | run, run_dir / "resume.pt")
 
 
 def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
-    """The run's folder and progress: a new {output-dir}/{prefix}__{unix time}, or with --resume the
-    newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
-    flags made it (a finished run says so and stops)."""
+    """A new run folder, {output-dir}/{prefix}__{unix time}, or with --resume the newest {prefix}__*
+    there, its parts and random states put back if the same flags made it (a finished one stops)."""
     if not args.resume:
         new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
     run_dir, state = paths[-1].parent, torch.load(paths[-1], device, weights_only=True)
-    given, made = vars(args) | {"resume": False}, state["flags"]
-    differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
-              if made.get(flag) != given[flag]]  # fmt: skip
+    differ = [f"--{flag.replace('_', '-')} {value}" for flag, value in state["flags"].items()
+              if flag != "resume" and vars(args).get(flag, value) != value]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
     if state["iterations_done"] >= args.num_iterations:
         print(f"{run_dir} has run its {args.num_iterations} iterations: finished")
@@ -869,177 +1029,4 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args, ARG_INTERVALS)
-    device = resolve_device(args.device)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-
-    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
-    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
-    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
-    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns))
-
-    # The one-step dynamics model: loaded from disk when it exists, else trained and saved (App. B).
-    model_path = Path(args.model_checkpoint or f"{args.output_dir}/onestep/{dataset.name}.pt")
-    folder = model_path.is_dir()
-    require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
-    modelled = model_path.exists() or not args.resume  # a run to resume made its model first
-    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
-    if model_path.exists():
-        dynamics = load_dynamics(model_path, dataset, device)
-        print(f"loaded the one-step model {model_path}")
-    else:
-        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
-        lengths = np.diff(dataset.episode_ends, prepend=0)
-        episode_of_step = np.repeat(np.arange(len(dataset.episode_ends)), lengths)
-        train = torch.as_tensor(np.flatnonzero(~np.isin(episode_of_step, heldout)), device=device)
-        print(f"training the one-step model on {len(train)} transitions ({len(heldout)} held-out "
-              "episodes)")  # fmt: skip
-        dynamics = train_dynamics(dataset, data, train, heldout, args)
-        save_atomically({"config": dynamics.config, "model": dynamics.state_dict()}, model_path)
-        print(f"wrote {model_path}")
-    if args.model_only:
-        sys.exit(0)
-
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
-    # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
-    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
-    bound = args.target_bound == "data"
-    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
-
-    def normalize(obs: torch.Tensor) -> torch.Tensor:
-        return (obs - obs_mean) / obs_std
-
-    critic = Critic(obs_dim, act_dim).to(device)
-    critic_target = copy.deepcopy(critic)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
-    if args.algo == "td3bc":
-        actor = DeterministicActor(obs_dim, act_dim).to(device)
-        actor_target = copy.deepcopy(actor)
-    else:
-        actor = TanhNormalActor(obs_dim, act_dim).to(device)
-        value = mlp(obs_dim, 1).to(device)
-        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
-
-    def rollout_policy(states: torch.Tensor) -> torch.Tensor:  # TD3+BC's action, IQL/PQL's a sample
-        inputs = normalize(states)
-        return actor(inputs) if args.algo == "td3bc" else actor.distribution(inputs).sample()
-
-    parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
-             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
-    parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
-              "value_optimizer": value_optimizer}  # fmt: skip
-    run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
-    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
-                   sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
-    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    algorithm, size = f"OneStep-{args.algo.upper()}", f"{len(data.rewards)} transitions"
-    print(f"{algorithm} on {dataset.name} ({size}), H = {args.horizon}, device {device}")
-
-    evaluations, train_time = state["evaluations"], state["train_time"]
-    actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
-    start_time, tick = time.time() - state["wall_time_s"], time.time()  # resumed: the clocks go on
-    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
-        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
-        batch = Transitions(*(column[index] for column in data))
-        obs = normalize(batch.observations)
-
-        with torch.no_grad():  # MVE: H steps of the model and the current policy from (s_t, a_t)
-            rewards, continues, future_states, uncertainty = imagined_rollout(
-                dynamics, rollout_policy, *batch[:2], args.horizon, dataset.task)  # fmt: skip
-            rewards = rewards * reward_scale
-            if args.algo == "pql":  # MOPO's penalty r~ = r_hat - kappa u(s, a), u = ||sigma||
-                rewards = rewards - args.kappa * uncertainty
-            last_obs = normalize(future_states[:, -1])
-            if args.algo == "td3bc":  # target policy smoothing (TD3)
-                noise = torch.randn_like(batch.actions) * args.policy_noise
-                noise = noise.clamp(-args.noise_clip, args.noise_clip)
-                last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
-                bootstrap = torch.min(*critic_target(last_obs, last_action))
-            else:
-                bootstrap = value(last_obs).squeeze(-1)
-                target_q = torch.min(*critic_target(obs, batch.actions))
-            target = watch(mve_target(rewards, continues, bootstrap, args.gamma))
-
-        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
-            v = value(obs).squeeze(-1)
-            if args.algo == "iql":
-                value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
-            else:
-                value_loss = update(value_optimizer, F.mse_loss(v, target_q))
-
-        q1, q2 = critic(obs, batch.actions)
-        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
-
-        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
-            policy_action = actor(obs)
-            q = critic(obs, policy_action)[0]
-            bc_weight = args.alpha / q.abs().mean().detach()
-            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
-            update(actor_optimizer, actor_loss)
-            soft_update(actor, actor_target, args.tau)
-            soft_update(critic, critic_target, args.tau)
-        elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
-            with torch.no_grad():
-                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
-            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
-            update(actor_optimizer, actor_loss)
-            soft_update(critic, critic_target, args.tau)
-
-        if iteration % args.log_every == 0:
-            speed = iteration / (train_time + time.time() - tick)
-            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
-                       "losses/value": value_loss.item(), "values/mean_raw_target": mean_target,
-                       "values/target_outside_fraction": outside, "charts/alarm": watch.level(),
-                       "charts/iterations_per_second": speed}  # fmt: skip
-            for name, number in scalars.items():
-                ok = math.isfinite(number) or not name.startswith("losses/")
-                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
-                writer.add_scalar(name, number, iteration)
-            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
-            eta = (args.num_iterations - iteration) / speed / 60
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
-                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
-                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
-
-        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
-            train_time += time.time() - tick
-            returns = evaluate(actor, dataset.evaluation, args.eval_episodes, args.seed, obs_mean,
-                               obs_std)  # fmt: skip
-            scores = np.array([normalized_score(dataset.evaluation, r) for r in returns])
-            mean_target, outside = watch.check(iteration)
-            evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()),
-                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()), "mean_raw_target": mean_target,
-                "target_outside_fraction": outside})  # fmt: skip
-            writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
-            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # The policy and results.json after every evaluation: an interrupted run keeps them.
-            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
-                      "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
-            save_atomically(policy, run_dir / "policy.pt")
-            results = {"algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
-                       "evaluation": dataset.evaluation, "model_checkpoint": str(model_path),
-                       "dwm_checkpoint": None, "iterations_done": iteration,
-                       "evaluations": evaluations, "iterations_per_second": iteration / train_time,
-                       "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
-            save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, results, train_time=train_time)
-            tick = time.time()
-
-    writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    main(tyro.cli(Args))

@@ -222,6 +222,146 @@ def prediction_error(model: DiffusionWorldModel, windows: Windows, args: Args, d
     }  # fmt: skip
 
 
+def main(args: Args) -> None:
+    """Train the DWM on the dataset (Alg. 1), or with --prediction-error measure one."""
+    check_args(args, ARG_INTERVALS)
+    halvings = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often
+    multiple = args.sequence_length % halvings == 0
+    unet = f"the {args.preset} U-Net"
+    require(multiple, f"--sequence-length must be a multiple of {halvings} for {unet}")
+    folder = bool(args.checkpoint) and Path(args.checkpoint).is_dir()
+    require(not folder, f"--checkpoint {args.checkpoint} is a folder; name the .pt file to write")
+    device = resolve_device(args.device)
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    default_path = default_checkpoint_path(args.output_dir, dataset.name)
+    checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
+    if args.prediction_error:
+        model = load_dwm_checkpoint(checkpoint_path, dataset, device)
+        K = len(model.alpha_bar) - 1
+        k_ok = args.sampling_steps <= K
+        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
+        windows = build_windows(dataset, model.horizon, model.config["gamma"])
+        report = prediction_error(model, windows, args, device)
+        report_path = checkpoint_path.with_suffix(".prediction_error.json")
+        save_atomically(report, report_path)
+        print(f"DWM prediction error on {report['windows']} held-out windows of {dataset.name} "
+              f"({report['units']})")  # fmt: skip
+        print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
+        for step, obs_mse, reward_mse in zip(report["steps"], report["observation_mse"],
+                                             report["reward_mse"]):  # fmt: skip
+            print(f"{step:>4} {obs_mse:>16.4f} {reward_mse:>12.6f}")
+        means = np.mean(report["observation_mse"]), np.mean(report["reward_mse"])
+        print(f"mean {means[0]:>16.4f} {means[1]:>12.6f}\nwrote {report_path}")
+        sys.exit(0)
+
+    windows = build_windows(dataset, args.sequence_length, args.gamma)
+    heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+    train_windows = np.flatnonzero(~np.isin(windows.episodes, heldout))
+    split = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
+    require(len(train_windows) > 0, f"{dataset.name} has no window of {args.sequence_length} "
+            f"steps to train on ({split}, and one cut by a timeout must be at least T long); "
+            "lower --sequence-length or --holdout-fraction")  # fmt: skip
+    dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
+    config = {
+        "dataset": dataset.name, "task": dataset.task, "eval_env": dataset.eval_env,
+        "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
+        "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps,
+        "dim": dim, "dim_mults": list(dim_mults), "prediction": args.prediction or prediction,
+        "state_normalizer": args.state_normalizer or state_normalizer, "num_quantiles": 1001,
+        "gamma": args.gamma, "rtg_scale": TASKS[dataset.task]["rtg_scale"],
+        "heldout_episodes": heldout.tolist(),
+    }  # fmt: skip
+    model = DiffusionWorldModel(config).to(device)
+    fit_normalizers(model, windows)
+    ema = DiffusionWorldModel(config).to(device).requires_grad_(False)
+    ema.load_state_dict(model.state_dict())
+    optimizer = torch.optim.Adam(model.unet.parameters(), lr=args.learning_rate)
+    rows, rtg_rows = window_tensors(model, windows, device)
+    starts = torch.as_tensor(windows.starts[train_windows], device=device)
+    offsets = torch.arange(args.sequence_length, device=device)
+
+    state_path, start_iteration = checkpoint_path.with_suffix(".resume.pt"), 0
+    if args.resume:
+        require(state_path.exists(), f"--resume but no training state at {state_path}; start anew")
+        state = torch.load(state_path, map_location="cpu", weights_only=True)  # to the device below
+        same = state["config"] == config
+        require(same, f"{state_path} was made with other data or settings; rerun without --resume")
+        model.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        if device.type == "cuda" and "cuda_rng" in state:  # one made on a CPU keeps its CUDA seed
+            torch.cuda.set_rng_state(state["cuda_rng"])
+        start_iteration = state["iteration"]
+        print(f"resuming from iteration {start_iteration} of {state_path}")
+    more = start_iteration < args.num_iterations
+    require(more, f"{state_path} is at iteration {start_iteration}; raise --num-iterations")
+
+    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(f"{args.output_dir}/{run_name}")
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+    num_parameters = sum(p.numel() for p in model.unet.parameters())
+    preset = f"{args.preset} preset, predicts {config['prediction']}"
+    print(f"DWM on {dataset.name}: {len(train_windows)} training windows, {len(heldout)} held-out "
+          f"episodes, {num_parameters / 1e6:.2f}M parameters ({preset}, "
+          f"{config['state_normalizer']} states), device {device}")  # fmt: skip
+
+    def save(iteration: int) -> None:
+        """The EMA DWM that the RL scripts load, and the training state of --resume beside it."""
+        save_atomically({"config": config, "model": ema.state_dict(), "iteration": iteration},
+                        checkpoint_path)  # fmt: skip
+        training_state = {"config": config, "model": model.state_dict(), "ema": ema.state_dict(),
+                          "iteration": iteration, "optimizer": optimizer.state_dict(),
+                          "torch_rng": torch.get_rng_state()}  # fmt: skip
+        if device.type == "cuda":
+            training_state["cuda_rng"] = torch.cuda.get_rng_state()
+        save_atomically(training_state, state_path)
+
+    start_time, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
+    for iteration in range(start_iteration + 1, args.num_iterations + 1):
+        # ALGO LOGIC (paper Alg. 1): a batch of windows, the denoising loss, one Adam step
+        batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
+        x0 = rows[batch[:, None] + offsets]  # (batch, T, transition_dim)
+        loss = diffusion_loss(model, x0, rtg_rows[batch], args.p_uncond)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        loss_sum, loss_count = loss_sum + loss.detach(), loss_count + 1
+
+        if iteration % args.ema_every == 0:  # EMA of the weights (paper App. A)
+            with torch.no_grad():
+                decay = 0.0 if iteration < args.ema_start else args.ema_decay
+                ema_params, params = [*ema.unet.parameters()], [*model.unet.parameters()]
+                torch._foreach_lerp_(ema_params, params, 1 - decay)  # one fused call for all
+
+        if iteration % args.log_every == 0 or iteration == args.num_iterations:
+            mean_loss = loss_sum.item() / loss_count
+            nan = f"diffusion loss is {mean_loss} at iteration {iteration}"
+            require(math.isfinite(mean_loss), f"{nan}; lower --learning-rate or check the data")
+            speed = (iteration - start_iteration) / (time.time() - start_time)
+            writer.add_scalar("losses/diffusion", mean_loss, iteration)
+            writer.add_scalar("charts/iterations_per_second", speed, iteration)
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | loss "
+                  f"{mean_loss:.4f} | eta {eta:.0f} min")  # fmt: skip
+            loss_sum, loss_count = torch.zeros((), device=device), 0
+        if iteration % args.checkpoint_every == 0 or iteration == args.num_iterations:
+            save(iteration)
+
+    writer.close()
+    print(f"wrote {checkpoint_path}")
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 # D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
 D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
@@ -437,13 +577,7 @@ def normalized_score(spec: dict, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
 # --- end copied block ---
-
-
 # --- copied block: dwm-network (keep identical in every script) ---
 def cosine_schedule(diffusion_steps: int, s: float = 0.008) -> torch.Tensor:
     """alpha_bar_k, k = 0..K, of the cosine schedule (Nichol & Dhariwal 2021, eq. 17)."""
@@ -611,6 +745,10 @@ class DiffusionWorldModel(nn.Module):
         return output.clamp(self.x0_low, self.x0_high)
 
 
+def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
+    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
+
+
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
     """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
     hint = f"`python train_dwm.py {dataset.flags}` (same --output-dir)"
@@ -634,8 +772,6 @@ def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> D
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-sampler (keep identical in every script) ---
 class Futures(NamedTuple):
     states: torch.Tensor  # (batch, T, obs_dim): s_t (given), s_hat_{t+1}, ..., s_hat_{t+T-1}
@@ -690,8 +826,6 @@ def sample_futures(model, states, actions, rtg, guidance, sampling_steps=3, temp
 
 
 # --- end copied block ---
-
-
 # --- copied block: run-utilities (keep identical in every script) ---
 def require(ok: bool, message: str) -> None:
     """Stop with a one-line error: a bad input is never a traceback."""
@@ -745,8 +879,6 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-windows (keep identical in every script) ---
 class Windows(NamedTuple):
     """Length-T training windows of a dataset, as rows of a padded step table."""
@@ -806,140 +938,4 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args, ARG_INTERVALS)
-    halvings = 2 ** (len(PRESETS[args.preset][1]) - 1)  # the U-Net halves the window this often
-    multiple = args.sequence_length % halvings == 0
-    unet = f"the {args.preset} U-Net"
-    require(multiple, f"--sequence-length must be a multiple of {halvings} for {unet}")
-    folder = bool(args.checkpoint) and Path(args.checkpoint).is_dir()
-    require(not folder, f"--checkpoint {args.checkpoint} is a folder; name the .pt file to write")
-    device = resolve_device(args.device)
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-
-    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    default_path = default_checkpoint_path(args.output_dir, dataset.name)
-    checkpoint_path = Path(args.checkpoint) if args.checkpoint else default_path
-    if args.prediction_error:
-        model = load_dwm_checkpoint(checkpoint_path, dataset, device)
-        K = len(model.alpha_bar) - 1
-        k_ok = args.sampling_steps <= K
-        require(k_ok, f"--sampling-steps must be at most the checkpoint's K = {K}")
-        windows = build_windows(dataset, model.horizon, model.config["gamma"])
-        report = prediction_error(model, windows, args, device)
-        report_path = checkpoint_path.with_suffix(".prediction_error.json")
-        save_atomically(report, report_path)
-        print(f"DWM prediction error on {report['windows']} held-out windows of {dataset.name} "
-              f"({report['units']})")  # fmt: skip
-        print(f"{'step':>4} {'observation MSE':>16} {'reward MSE':>12}")
-        for step, obs_mse, reward_mse in zip(report["steps"], report["observation_mse"],
-                                             report["reward_mse"]):  # fmt: skip
-            print(f"{step:>4} {obs_mse:>16.4f} {reward_mse:>12.6f}")
-        means = np.mean(report["observation_mse"]), np.mean(report["reward_mse"])
-        print(f"mean {means[0]:>16.4f} {means[1]:>12.6f}\nwrote {report_path}")
-        sys.exit(0)
-
-    windows = build_windows(dataset, args.sequence_length, args.gamma)
-    heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
-    train_windows = np.flatnonzero(~np.isin(windows.episodes, heldout))
-    split = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
-    require(len(train_windows) > 0, f"{dataset.name} has no window of {args.sequence_length} "
-            f"steps to train on ({split}, and one cut by a timeout must be at least T long); "
-            "lower --sequence-length or --holdout-fraction")  # fmt: skip
-    dim, dim_mults, prediction, state_normalizer = PRESETS[args.preset]
-    config = {
-        "dataset": dataset.name, "task": dataset.task, "eval_env": dataset.eval_env,
-        "obs_dim": dataset.observations.shape[1], "act_dim": dataset.actions.shape[1],
-        "sequence_length": args.sequence_length, "diffusion_steps": args.diffusion_steps,
-        "dim": dim, "dim_mults": list(dim_mults), "prediction": args.prediction or prediction,
-        "state_normalizer": args.state_normalizer or state_normalizer, "num_quantiles": 1001,
-        "gamma": args.gamma, "rtg_scale": TASKS[dataset.task]["rtg_scale"],
-        "heldout_episodes": heldout.tolist(),
-    }  # fmt: skip
-    model = DiffusionWorldModel(config).to(device)
-    fit_normalizers(model, windows)
-    ema = DiffusionWorldModel(config).to(device).requires_grad_(False)
-    ema.load_state_dict(model.state_dict())
-    optimizer = torch.optim.Adam(model.unet.parameters(), lr=args.learning_rate)
-    rows, rtg_rows = window_tensors(model, windows, device)
-    starts = torch.as_tensor(windows.starts[train_windows], device=device)
-    offsets = torch.arange(args.sequence_length, device=device)
-
-    state_path, start_iteration = checkpoint_path.with_suffix(".resume.pt"), 0
-    if args.resume:
-        require(state_path.exists(), f"--resume but no training state at {state_path}; start anew")
-        state = torch.load(state_path, map_location="cpu", weights_only=True)  # to the device below
-        same = state["config"] == config
-        require(same, f"{state_path} was made with other data or settings; rerun without --resume")
-        model.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        optimizer.load_state_dict(state["optimizer"])
-        torch.set_rng_state(state["torch_rng"])
-        if device.type == "cuda" and "cuda_rng" in state:  # one made on a CPU keeps its CUDA seed
-            torch.cuda.set_rng_state(state["cuda_rng"])
-        start_iteration = state["iteration"]
-        print(f"resuming from iteration {start_iteration} of {state_path}")
-    more = start_iteration < args.num_iterations
-    require(more, f"{state_path} is at iteration {start_iteration}; raise --num-iterations")
-
-    run_name = f"{dataset.name}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_name, config=vars(args),
-                   sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(f"{args.output_dir}/{run_name}")
-    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-    num_parameters = sum(p.numel() for p in model.unet.parameters())
-    preset = f"{args.preset} preset, predicts {config['prediction']}"
-    print(f"DWM on {dataset.name}: {len(train_windows)} training windows, {len(heldout)} held-out "
-          f"episodes, {num_parameters / 1e6:.2f}M parameters ({preset}, "
-          f"{config['state_normalizer']} states), device {device}")  # fmt: skip
-
-    def save(iteration: int) -> None:
-        """The EMA DWM that the RL scripts load, and the training state of --resume beside it."""
-        save_atomically({"config": config, "model": ema.state_dict(), "iteration": iteration},
-                        checkpoint_path)  # fmt: skip
-        training_state = {"config": config, "model": model.state_dict(), "ema": ema.state_dict(),
-                          "iteration": iteration, "optimizer": optimizer.state_dict(),
-                          "torch_rng": torch.get_rng_state()}  # fmt: skip
-        if device.type == "cuda":
-            training_state["cuda_rng"] = torch.cuda.get_rng_state()
-        save_atomically(training_state, state_path)
-
-    start_time, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
-    for iteration in range(start_iteration + 1, args.num_iterations + 1):
-        # ALGO LOGIC (paper Alg. 1): a batch of windows, the denoising loss, one Adam step
-        batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
-        x0 = rows[batch[:, None] + offsets]  # (batch, T, transition_dim)
-        loss = diffusion_loss(model, x0, rtg_rows[batch], args.p_uncond)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        loss_sum, loss_count = loss_sum + loss.detach(), loss_count + 1
-
-        if iteration % args.ema_every == 0:  # EMA of the weights (paper App. A)
-            with torch.no_grad():
-                decay = 0.0 if iteration < args.ema_start else args.ema_decay
-                ema_params, params = [*ema.unet.parameters()], [*model.unet.parameters()]
-                torch._foreach_lerp_(ema_params, params, 1 - decay)  # one fused call for all
-
-        if iteration % args.log_every == 0 or iteration == args.num_iterations:
-            mean_loss = loss_sum.item() / loss_count
-            nan = f"diffusion loss is {mean_loss} at iteration {iteration}"
-            require(math.isfinite(mean_loss), f"{nan}; lower --learning-rate or check the data")
-            speed = (iteration - start_iteration) / (time.time() - start_time)
-            writer.add_scalar("losses/diffusion", mean_loss, iteration)
-            writer.add_scalar("charts/iterations_per_second", speed, iteration)
-            eta = (args.num_iterations - iteration) / speed / 60
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | loss "
-                  f"{mean_loss:.4f} | eta {eta:.0f} min")  # fmt: skip
-            loss_sum, loss_count = torch.zeros((), device=device), 0
-        if iteration % args.checkpoint_every == 0 or iteration == args.num_iterations:
-            save(iteration)
-
-    writer.close()
-    print(f"wrote {checkpoint_path}")
+    main(tyro.cli(Args))

@@ -493,6 +493,220 @@ def soft_update(net: nn.Module, target_net: nn.Module, tau: float) -> None:
         torch._foreach_lerp_([*target_net.parameters()], [*net.parameters()], tau)
 
 
+def main(args: Args) -> None:
+    """T-MVE: the Transformer world model (trained or loaded), then the learner's loop."""
+    check_args(args, ARG_INTERVALS)
+    device = resolve_device(args.device)
+    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
+        seed_rng(args.seed)
+
+    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
+    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
+    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
+    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
+    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
+    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
+
+    # The Transformer: loaded from disk when it exists, else trained once per dataset and saved.
+    default_path = Path(args.output_dir) / "transformer" / f"{dataset.name}.pt"
+    model_path = Path(args.model_checkpoint or default_path)
+    folder = model_path.is_dir()
+    require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
+    modelled = model_path.exists() or not args.resume  # a run to resume made its model first
+    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
+    world_model = load_world_model(model_path, dataset, device) if model_path.exists() else None
+    T = world_model.horizon if world_model else args.sequence_length
+    short = not args.model_only and args.horizon >= T  # checked before any training
+    require(not short, f"--horizon {args.horizon} must be in [1, T) with the Transformer's T = {T}")
+    aimless = args.rtg is None and not args.model_only and "reset_cell" in dataset.evaluation
+    require(not aimless, "antmaze scores success, not a return: give the Transformer's --rtg")
+    # Decision Transformer's undiscounted return-to-go (gamma = 1): the paper conditions the
+    # Transformer on DT's target returns, over the same RTG scale as the DWM's.
+    windows = build_windows(dataset, T, gamma=1.0)
+    if world_model:
+        print(f"loaded the Transformer {model_path}")
+    else:
+        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
+        train_starts = windows.starts[~np.isin(windows.episodes, heldout)]
+        split = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
+        require(len(train_starts) > 0, f"{dataset.name} has no window of {T} steps to train on "
+                f"({split}, and one cut by a timeout must be at least T long); lower "
+                "--sequence-length or --holdout-fraction")  # fmt: skip
+        world_model = train_world_model(dataset, windows, train_starts, heldout, args, device)
+        checkpoint = {"config": world_model.config, "model": world_model.state_dict()}
+        save_atomically(checkpoint, model_path)
+        print(f"wrote {model_path}")
+    if args.model_only:
+        sys.exit(0)
+
+    spec = dataset.evaluation
+    default_rtg = DEFAULT_RTG.get(dataset.task, spec["expert"]) / spec["rtg_scale"]
+    rtg = args.rtg if args.rtg is not None else default_rtg
+    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
+    # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
+    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
+    bound = args.target_bound == "data"
+    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
+
+    def normalize(obs: torch.Tensor) -> torch.Tensor:
+        return (obs - obs_mean) / obs_std
+
+    def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:  # as the learner sees them
+        return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
+
+    def update(optimizer: torch.optim.Adam, loss: torch.Tensor) -> torch.Tensor:  # one Adam step
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return loss  # for the log
+
+    critic = Critic(obs_dim, act_dim).to(device)
+    critic_target = copy.deepcopy(critic)
+    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
+    if args.algo == "td3bc":
+        actor = DeterministicActor(obs_dim, act_dim).to(device)
+        actor_target = copy.deepcopy(actor)
+    else:
+        actor, value = TanhNormalActor(obs_dim, act_dim).to(device), mlp(obs_dim, 1).to(device)
+        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
+
+    algorithm = {"td3bc": "T-TD3BC", "iql": "T-IQL", "pql": "T-PQL"}[args.algo]
+    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), Transformer "
+          f"{model_path}, H = {args.horizon}, g_eval = {rtg:.2f}, device {device}")  # fmt: skip
+    parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
+             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
+    parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
+              "value_optimizer": value_optimizer}  # fmt: skip
+    run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
+    start_time, cache, cache_report = time.time(), None, None
+    if args.futures_per_pair > 0:  # the Transformer's targets, keyed by all that decides them
+        key = {"algo": args.algo, "rtg": rtg, "horizon": args.horizon, "kappa": args.kappa,
+               "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
+        cache, cache_report = rollout_cache(rollout, data, model_path, key, args)
+    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
+                   sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
+    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
+    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
+
+    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
+    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
+    actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
+    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
+        # ALGO LOGIC (paper Alg. 2, the Transformer's futures): "Sample (s_t, a_t) from D_offline"
+        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
+        batch = Transitions(*(column[index] for column in data))
+        obs = normalize(batch.observations)
+
+        with torch.no_grad():
+            # "Sample r_t, s_{t+1}, ..., s_{t+H}" from the Transformer, step by step (T-PQL: m)
+            if cache:  # one of the M cached futures of each pair
+                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
+                rewards, continues, future_obs = (x[index, choice] for x in cache)
+            else:
+                rewards, continues, future_obs = rollout(batch)
+            last_obs = future_obs[:, -1]
+            # the DWM scripts' bounded targets: H-step Diff-MVE (TD3+BC, PQL), lambda-return (IQL)
+            if args.algo == "td3bc":  # target policy smoothing (TD3)
+                noise = torch.randn_like(batch.actions) * args.policy_noise
+                noise = noise.clamp(-args.noise_clip, args.noise_clip)
+                last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
+                bootstrap = torch.min(*critic_target(last_obs, last_action))
+                target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
+            elif args.algo == "iql":
+                future_values = value(future_obs).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
+                bootstrap = future_values[:, -1]
+                target = lambda_return(rewards, continues, future_values, args.gamma, args.lam)
+            else:
+                bootstrap = value(last_obs).squeeze(-1)
+                target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
+            target = watch(target)
+            if args.algo != "td3bc":
+                target_q = torch.min(*critic_target(obs, batch.actions))
+
+        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
+            v = value(obs).squeeze(-1)
+            if args.algo == "iql":
+                value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
+            else:
+                value_loss = update(value_optimizer, F.mse_loss(v, target_q))
+
+        # "update the critic": both Q_phi_i regress to y
+        q1, q2 = critic(obs, batch.actions)
+        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
+
+        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
+            policy_action = actor(obs)
+            q = critic(obs, policy_action)[0]
+            bc_weight = args.alpha / q.abs().mean().detach()
+            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
+            update(actor_optimizer, actor_loss)
+            soft_update(actor, actor_target, args.tau)
+            soft_update(critic, critic_target, args.tau)
+        elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
+            with torch.no_grad():
+                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
+            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
+            update(actor_optimizer, actor_loss)
+            soft_update(critic, critic_target, args.tau)
+
+        if iteration % args.log_every == 0:
+            speed = iteration / (train_time + time.time() - tick)
+            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
+            scalars = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
+                       "losses/value": value_loss.item(),
+                       "values/bootstrap": bootstrap.mean().item(),
+                       "values/q_data": q1.mean().item(), "values/mean_raw_target": mean_target,
+                       "values/target_outside_fraction": outside, "charts/alarm": watch.level(),
+                       "charts/iterations_per_second": speed}  # fmt: skip
+            for name, number in scalars.items():
+                ok = math.isfinite(number) or not name.startswith("losses/")
+                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
+                writer.add_scalar(name, number, iteration)
+            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
+            eta = (args.num_iterations - iteration) / speed / 60
+            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
+                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
+                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
+
+        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
+            train_time += time.time() - tick
+            returns = evaluate(actor, spec, args.eval_episodes, args.seed, obs_mean, obs_std)
+            scores = np.array([normalized_score(spec, r) for r in returns])
+            mean_target, outside = watch.check(iteration)
+            evaluations.append({
+                "iteration": iteration, "return_mean": float(returns.mean()),
+                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
+                "normalized_std": float(scores.std()),
+                "mean_raw_target": mean_target, "target_outside_fraction": outside,
+            })  # fmt: skip
+            writer.add_scalar("charts/return", returns.mean(), iteration)
+            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
+            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
+                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
+            # The policy and results.json after every evaluation: an interrupted run keeps them.
+            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
+                      "obs_std": obs_std, "evaluation": spec}  # fmt: skip
+            save_atomically(policy, run_dir / "policy.pt")
+            results = {"algorithm": algorithm, "dataset": dataset.name, "evaluation": spec,
+                       "config": vars(args) | {"rtg": rtg}, "model_checkpoint": str(model_path),
+                       "dwm_checkpoint": None, "iterations_done": iteration,
+                       "evaluations": evaluations, "iterations_per_second": iteration / train_time,
+                       "rollout_cache": cache_report, "wall_time_s": time.time() - start_time,
+                       **watch.report()}  # fmt: skip
+            save_atomically(results, run_dir / "results.json")
+            save_training_state(run_dir, args, parts, results | {"train_time": train_time})
+            tick = time.time()
+
+    writer.close()
+    final_score = evaluations[-1]["normalized_mean"]
+    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+
+
 # --- copied block: d4rl-data (keep identical in every script) ---
 # D4RL's server, or a mirror: D4RL_URL=https://host/d4rl/{file}, {file} as in D4RL_FILES below
 D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/offline_rl/{file}")
@@ -708,13 +922,7 @@ def normalized_score(spec: dict, episode_return: float) -> float:
     return 100.0 * (episode_return - spec["random"]) / (spec["expert"] - spec["random"])
 
 
-def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
-    return Path(output_dir) / "dwm" / f"{dataset_name}.pt"
-
-
 # --- end copied block ---
-
-
 # --- copied block: run-utilities (keep identical in every script) ---
 def require(ok: bool, message: str) -> None:
     """Stop with a one-line error: a bad input is never a traceback."""
@@ -768,8 +976,6 @@ def save_atomically(payload: dict, path: Path) -> None:
 
 
 # --- end copied block ---
-
-
 # --- copied block: dwm-windows (keep identical in every script) ---
 class Windows(NamedTuple):
     """Length-T training windows of a dataset, as rows of a padded step table."""
@@ -826,8 +1032,6 @@ def heldout_episodes(num_episodes: int, fraction: float) -> np.ndarray:
 
 
 # --- end copied block ---
-
-
 # --- copied block: target-watch (keep identical in every script) ---
 class TargetWatch:
     """Clips TD targets to the data's feasible returns (the bound) and watches raw ones (the alarm).
@@ -904,8 +1108,6 @@ class TargetWatch:
 
 
 # --- end copied block ---
-
-
 # --- copied block: rollout-cache (keep identical in every script) ---
 @torch.random.fork_rng()  # the run's RNG is put back after: it draws the same, cache sampled or not
 def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args) -> tuple:
@@ -944,8 +1146,6 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
 
 
 # --- end copied block ---
-
-
 # --- copied block: evaluation (keep identical in every script) ---
 NO_ANTMAZE_ENV = "D4RL's antmaze file has no evaluation env here: its ant needs mujoco-py and gym \
 0.x (AntMaze_UMaze-v5 is another ant: Minari's D4RL/antmaze/umaze-v1); train_dwm.py trains on it"
@@ -1010,35 +1210,30 @@ def evaluate(actor, spec: dict, episodes: int, seed: int, obs_mean, obs_std) -> 
 
 
 # --- end copied block ---
-
-
 # --- copied block: resume (keep identical in every script) ---
-def save_training_state(run_dir: Path, args, parts: dict, results: dict, **progress) -> None:
-    """resume.pt beside policy.pt after each evaluation, what --resume needs to go on to the same
-    numbers: the flags, each part's state (a plain object's, the target watch's, its attributes),
-    the progress and torch's random states, CUDA's too where used (the run draws from no other:
-    numpy's and Python's are seeded at its start and left alone)."""
-    progress |= {key: results[key] for key in ("iterations_done", "evaluations", "wall_time_s")}
+def save_training_state(run_dir: Path, args, parts: dict, progress: dict) -> None:
+    """resume.pt beside policy.pt after each evaluation: the flags, `progress` (the results, the
+    clocks), each part's state (a plain object's, the target watch's, its attributes) and torch's
+    random states, CUDA's where used (the runs draw from no other: numpy's and Python's are seeded
+    at the start and left alone)."""
     states = {name: part.state_dict() if hasattr(part, "state_dict") else vars(part)
               for name, part in parts.items()}  # fmt: skip
     cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []
     run = {"flags": vars(args) | {"resume": False}, "random_states": (torch.get_rng_state(), cuda)}
-    save_atomically(states | progress | run, run_dir / "resume.pt")
+    save_atomically(progress | states | run, run_dir / "resume.pt")
 
 
 def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Path, dict]:
-    """The run's folder and progress: a new {output-dir}/{prefix}__{unix time}, or with --resume the
-    newest {prefix}__* there, its parts and random states put back from its resume.pt if the same
-    flags made it (a finished run says so and stops)."""
+    """A new run folder, {output-dir}/{prefix}__{unix time}, or with --resume the newest {prefix}__*
+    there, its parts and random states put back if the same flags made it (a finished one stops)."""
     if not args.resume:
         new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")
     run_dir, state = paths[-1].parent, torch.load(paths[-1], device, weights_only=True)
-    given, made = vars(args) | {"resume": False}, state["flags"]
-    differ = [f"--{flag.replace('_', '-')} {made.get(flag)}" for flag in given
-              if made.get(flag) != given[flag]]  # fmt: skip
+    differ = [f"--{flag.replace('_', '-')} {value}" for flag, value in state["flags"].items()
+              if flag != "resume" and vars(args).get(flag, value) != value]  # fmt: skip
     require(not differ, f"{run_dir} was made with {', '.join(differ)}; give those or drop --resume")
     if state["iterations_done"] >= args.num_iterations:
         print(f"{run_dir} has run its {args.num_iterations} iterations: finished")
@@ -1057,214 +1252,4 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
 
 
 if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args, ARG_INTERVALS)
-    device = resolve_device(args.device)
-    for seed_rng in (random.seed, np.random.seed, torch.manual_seed):
-        seed_rng(args.seed)
-
-    dataset = load_dataset(args.env, args.dataset_path, args.data_dir, args.eval_env)
-    require(dataset.eval_env != "", NO_ANTMAZE_ENV)  # before training: the runs evaluate
-    obs_dim, act_dim = dataset.observations.shape[1], dataset.actions.shape[1]
-    columns = (dataset.observations, dataset.actions, dataset.rewards, dataset.next_observations)
-    continues = 1.0 - torch.as_tensor(dataset.terminals, device=device).float()
-    data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
-
-    # The Transformer: loaded from disk when it exists, else trained once per dataset and saved.
-    default_path = Path(args.output_dir) / "transformer" / f"{dataset.name}.pt"
-    model_path = Path(args.model_checkpoint or default_path)
-    folder = model_path.is_dir()
-    require(not folder, f"--model-checkpoint {model_path} is a folder; name the .pt file")
-    modelled = model_path.exists() or not args.resume  # a run to resume made its model first
-    require(modelled, f"--resume but no run here: no model at {model_path}; start anew")
-    world_model = load_world_model(model_path, dataset, device) if model_path.exists() else None
-    T = world_model.horizon if world_model else args.sequence_length
-    short = not args.model_only and args.horizon >= T  # checked before any training
-    require(not short, f"--horizon {args.horizon} must be in [1, T) with the Transformer's T = {T}")
-    aimless = args.rtg is None and not args.model_only and "reset_cell" in dataset.evaluation
-    require(not aimless, "antmaze scores success, not a return: give the Transformer's --rtg")
-    # Decision Transformer's undiscounted return-to-go (gamma = 1): the paper conditions the
-    # Transformer on DT's target returns, over the same RTG scale as the DWM's.
-    windows = build_windows(dataset, T, gamma=1.0)
-    if world_model:
-        print(f"loaded the Transformer {model_path}")
-    else:
-        heldout = heldout_episodes(len(dataset.episode_ends), args.holdout_fraction)
-        train_starts = windows.starts[~np.isin(windows.episodes, heldout)]
-        split = f"{len(heldout)} of {len(dataset.episode_ends)} episodes held out"
-        require(len(train_starts) > 0, f"{dataset.name} has no window of {T} steps to train on "
-                f"({split}, and one cut by a timeout must be at least T long); lower "
-                "--sequence-length or --holdout-fraction")  # fmt: skip
-        world_model = train_world_model(dataset, windows, train_starts, heldout, args, device)
-        checkpoint = {"config": world_model.config, "model": world_model.state_dict()}
-        save_atomically(checkpoint, model_path)
-        print(f"wrote {model_path}")
-    if args.model_only:
-        sys.exit(0)
-
-    spec = dataset.evaluation
-    default_rtg = DEFAULT_RTG.get(dataset.task, spec["expert"]) / spec["rtg_scale"]
-    rtg = args.rtg if args.rtg is not None else default_rtg
-    obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3
-    # reward normalization for IQL and PQL (paper App. D), none for TD3+BC
-    reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
-    bound = args.target_bound == "data"
-    watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
-
-    def normalize(obs: torch.Tensor) -> torch.Tensor:
-        return (obs - obs_mean) / obs_std
-
-    def rollout(batch: Transitions) -> tuple[torch.Tensor, ...]:  # as the learner sees them
-        return imagined_rollout(world_model, batch, rtg, args, normalize, reward_scale)
-
-    def update(optimizer: torch.optim.Adam, loss: torch.Tensor) -> torch.Tensor:  # one Adam step
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        return loss  # for the log
-
-    critic = Critic(obs_dim, act_dim).to(device)
-    critic_target = copy.deepcopy(critic)
-    critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
-    if args.algo == "td3bc":
-        actor = DeterministicActor(obs_dim, act_dim).to(device)
-        actor_target = copy.deepcopy(actor)
-    else:
-        actor, value = TanhNormalActor(obs_dim, act_dim).to(device), mlp(obs_dim, 1).to(device)
-        value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.learning_rate)
-
-    algorithm = {"td3bc": "T-TD3BC", "iql": "T-IQL", "pql": "T-PQL"}[args.algo]
-    print(f"{algorithm} on {dataset.name} ({len(data.rewards)} transitions), Transformer "
-          f"{model_path}, H = {args.horizon}, g_eval = {rtg:.2f}, device {device}")  # fmt: skip
-    parts = {"actor": actor, "critic": critic, "critic_target": critic_target, "watch": watch,
-             "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer}  # fmt: skip
-    parts |= {"actor_target": actor_target} if args.algo == "td3bc" else {"value": value,
-              "value_optimizer": value_optimizer}  # fmt: skip
-    run_dir, state = start_run(args, f"{dataset.name}__{args.exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time(), None, None
-    if args.futures_per_pair > 0:  # the Transformer's targets, keyed by all that decides them
-        key = {"algo": args.algo, "rtg": rtg, "horizon": args.horizon, "kappa": args.kappa,
-               "num_samples": args.num_samples, "reward_scale": float(reward_scale)}  # fmt: skip
-        cache, cache_report = rollout_cache(rollout, data, model_path, key, args)
-    if args.track:  # wandb mirrors the tensorboard scalars (CleanRL)
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, name=run_dir.name, config=vars(args),
-                   sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=state["iterations_done"] + 1)  # no step twice
-    table = "\n".join(f"|{name}|{given}|" for name, given in vars(args).items())
-    writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
-
-    evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    start_time -= state["wall_time_s"]  # a resumed run's clocks go on
-    actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
-    for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
-        # ALGO LOGIC (paper Alg. 2, the Transformer's futures): "Sample (s_t, a_t) from D_offline"
-        index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
-        batch = Transitions(*(column[index] for column in data))
-        obs = normalize(batch.observations)
-
-        with torch.no_grad():
-            # "Sample r_t, s_{t+1}, ..., s_{t+H}" from the Transformer, step by step (T-PQL: m)
-            if cache:  # one of the M cached futures of each pair
-                choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
-                rewards, continues, future_obs = (x[index, choice] for x in cache)
-            else:
-                rewards, continues, future_obs = rollout(batch)
-            last_obs = future_obs[:, -1]
-            # the DWM scripts' bounded targets: H-step Diff-MVE (TD3+BC, PQL), lambda-return (IQL)
-            if args.algo == "td3bc":  # target policy smoothing (TD3)
-                noise = torch.randn_like(batch.actions) * args.policy_noise
-                noise = noise.clamp(-args.noise_clip, args.noise_clip)
-                last_action = (actor_target(last_obs) + noise).clamp(-1, 1)
-                bootstrap = torch.min(*critic_target(last_obs, last_action))
-                target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
-            elif args.algo == "iql":
-                future_values = value(future_obs).squeeze(-1)  # (batch, H): V(s_hat_{t+1..t+H})
-                bootstrap = future_values[:, -1]
-                target = lambda_return(rewards, continues, future_values, args.gamma, args.lam)
-            else:
-                bootstrap = value(last_obs).squeeze(-1)
-                target = diffusion_mve_target(rewards, continues, bootstrap, args.gamma)
-            target = watch(target)
-            if args.algo != "td3bc":
-                target_q = torch.min(*critic_target(obs, batch.actions))
-
-        if args.algo != "td3bc":  # V: expectile regression (IQL) or MSE (PQL) on min_i Q_bar_i
-            v = value(obs).squeeze(-1)
-            if args.algo == "iql":
-                value_loss = update(value_optimizer, expectile_loss(target_q - v, args.expectile))
-            else:
-                value_loss = update(value_optimizer, F.mse_loss(v, target_q))
-
-        # "update the critic": both Q_phi_i regress to y
-        q1, q2 = critic(obs, batch.actions)
-        critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
-
-        if args.algo == "td3bc" and iteration % args.policy_frequency == 0:  # delayed, as TD3+BC
-            policy_action = actor(obs)
-            q = critic(obs, policy_action)[0]
-            bc_weight = args.alpha / q.abs().mean().detach()
-            actor_loss = -bc_weight * q.mean() + F.mse_loss(policy_action, batch.actions)
-            update(actor_optimizer, actor_loss)
-            soft_update(actor, actor_target, args.tau)
-            soft_update(critic, critic_target, args.tau)
-        elif args.algo != "td3bc":  # IQL's advantage-weighted regression, targets every iteration
-            with torch.no_grad():
-                weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
-            actor_loss = -(weights * actor.log_prob(obs, batch.actions)).mean()
-            update(actor_optimizer, actor_loss)
-            soft_update(critic, critic_target, args.tau)
-
-        if iteration % args.log_every == 0:
-            speed = iteration / (train_time + time.time() - tick)
-            mean_target, outside = watch.check(iteration)  # the raw targets since the last check
-            scalars = {"losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
-                       "losses/value": value_loss.item(),
-                       "values/bootstrap": bootstrap.mean().item(),
-                       "values/q_data": q1.mean().item(), "values/mean_raw_target": mean_target,
-                       "values/target_outside_fraction": outside, "charts/alarm": watch.level(),
-                       "charts/iterations_per_second": speed}  # fmt: skip
-            for name, number in scalars.items():
-                ok = math.isfinite(number) or not name.startswith("losses/")
-                require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
-                writer.add_scalar(name, number, iteration)
-            score = f" | last score {evaluations[-1]['normalized_mean']:.1f}" if evaluations else ""
-            eta = (args.num_iterations - iteration) / speed / 60
-            print(f"iteration {iteration}/{args.num_iterations} | {speed:.1f} it/s | critic "
-                  f"{critic_loss.item():.3f} | actor {actor_loss.item():.3f} | mean raw target "
-                  f"{mean_target:.1f}{score} | eta {eta:.0f} min{watch.alarm()}")  # fmt: skip
-
-        if iteration % args.eval_every == 0 or iteration == args.num_iterations:
-            train_time += time.time() - tick
-            returns = evaluate(actor, spec, args.eval_episodes, args.seed, obs_mean, obs_std)
-            scores = np.array([normalized_score(spec, r) for r in returns])
-            mean_target, outside = watch.check(iteration)
-            evaluations.append({
-                "iteration": iteration, "return_mean": float(returns.mean()),
-                "return_std": float(returns.std()), "normalized_mean": float(scores.mean()),
-                "normalized_std": float(scores.std()),
-                "mean_raw_target": mean_target, "target_outside_fraction": outside,
-            })  # fmt: skip
-            writer.add_scalar("charts/return", returns.mean(), iteration)
-            writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
-            print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
-                  f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # The policy and results.json after every evaluation: an interrupted run keeps them.
-            policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
-                      "obs_std": obs_std, "evaluation": spec}  # fmt: skip
-            save_atomically(policy, run_dir / "policy.pt")
-            results = {"algorithm": algorithm, "dataset": dataset.name, "evaluation": spec,
-                       "config": vars(args) | {"rtg": rtg}, "model_checkpoint": str(model_path),
-                       "dwm_checkpoint": None, "iterations_done": iteration,
-                       "evaluations": evaluations, "iterations_per_second": iteration / train_time,
-                       "rollout_cache": cache_report, "wall_time_s": time.time() - start_time,
-                       **watch.report()}  # fmt: skip
-            save_atomically(results, run_dir / "results.json")
-            save_training_state(run_dir, args, parts, results, train_time=train_time)
-            tick = time.time()
-
-    writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    main(tyro.cli(Args))

@@ -99,7 +99,7 @@ def test_the_training_state_puts_back_every_part_and_random_state(tmp_path):
     torch.manual_seed(3)
     run_dir = tmp_path / "data__exp__1__100"
     results = {"iterations_done": 4, "evaluations": [{"x": 1.0}], "wall_time_s": 2.5}
-    dwm_td3bc.save_training_state(run_dir, args, parts, results, train_time=1.5)
+    dwm_td3bc.save_training_state(run_dir, args, parts, results | {"train_time": 1.5})
     weights = net.weight.detach().clone()
     draws = torch.rand(2)
 
