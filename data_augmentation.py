@@ -155,9 +155,7 @@ PRESETS = {"paper": (2048, 6, "epsilon", "cdf"), "small": (512, 3, "x0", "gaussi
 EMBED_DIM = 128  # the diffusion step's sinusoidal embedding
 
 
-class Transitions(NamedTuple):
-    """Transitions on the device, real or synthetic."""
-
+class Transitions(NamedTuple):  # transitions on the device, real or synthetic
     observations: torch.Tensor  # (N, obs_dim), dataset units
     actions: torch.Tensor  # (N, act_dim)
     rewards: torch.Tensor  # (N,)
@@ -368,9 +366,7 @@ def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
-class Actor(nn.Module):
-    """TD3+BC's tanh policy on normalized observations."""
-
+class Actor(nn.Module):  # TD3+BC's tanh policy on normalized observations
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
         self.net = mlp(obs_dim, act_dim)
@@ -395,9 +391,7 @@ class TanhNormalActor(Actor):  # forward: tanh of the mean, evaluation's action
         return pi.log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
 
-class Critic(nn.Module):
-    """Twin Q networks."""
-
+class Critic(nn.Module):  # twin Q networks
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
         self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
@@ -501,6 +495,10 @@ def main(args: Args) -> None:
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     actor_loss = value_loss = torch.zeros((), device=device)  # 0 until first computed
+    # One iteration: a batch of the buffer, the dataset's transitions and the model's synthetic ones
+    # alike (SynthER's augmentation); the one-step TD target, TD3+BC's or IQL's, clipped to the
+    # returns the data allows (the bound, not in the paper: docs/decisions.md, "Bounded TD
+    # targets"); then --algo's updates.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC: a batch of the augmented buffer, uniform over real and synthetic transitions
         index = torch.randint(len(buffer.rewards), (args.batch_size,), device=device)

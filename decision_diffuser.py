@@ -330,6 +330,11 @@ def main(args: Args) -> None:
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     start_time = time.time() - state["wall_time_s"]  # a resumed run's clocks go on
     loss_sums, loss_count = torch.zeros(2, device=device), 0
+    # One iteration: a batch of length-T windows of states; the denoiser's loss given each window's
+    # RTG (dropped with --p-uncond, for classifier-free guidance) and the inverse dynamics' loss on
+    # (s_t, s_{t+1}) -> a_t, one Adam step for both, the EMA copy after. No TD target: DD acts by
+    # planning states given g_eval (a discounted return-to-go over the RTG scale: hopper's 0.7 is
+    # 280) and the inverse dynamics' actions between them.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
         batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]

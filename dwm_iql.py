@@ -138,9 +138,7 @@ ARG_INTERVALS = {
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
-class Transitions(NamedTuple):
-    """The dataset's transitions, on the device."""
-
+class Transitions(NamedTuple):  # the dataset's transitions, on the device
     observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
     actions: torch.Tensor  # (N, act_dim)
     rewards: torch.Tensor  # (N,)
@@ -176,9 +174,7 @@ class Actor(nn.Module):
         return torch.tanh(self.net(obs))
 
 
-class Critic(nn.Module):
-    """Twin Q networks."""
-
+class Critic(nn.Module):  # twin Q networks
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
         self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
@@ -291,6 +287,11 @@ def main(args: Args) -> None:
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
+    # One iteration: a batch of dataset pairs (s_t, a_t); a DWM future of each, sampled given
+    # g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280)
+    # or read from the rollout cache; the target y, the lambda-return of its (scaled) rewards and V
+    # at its states, clipped to the returns the data allows (the bound, not in the paper:
+    # docs/decisions.md, "Bounded TD targets"); V, the critic to y, the actor (advantage-weighted).
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)

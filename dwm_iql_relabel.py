@@ -296,6 +296,10 @@ def main(args: Args) -> None:
     start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     finetune_loss = raised = torch.zeros((), device=device)  # 0 until the warm-up ends
     raised_sum = state.get("raised_sum", torch.zeros((), device=device))  # a resumed run's sum
+    # One iteration: DWM-IQL's, with the plain H-step target (no lambda-return) of a fresh DWM
+    # future given g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is
+    # 280), clipped to the returns the data allows (the bound, not in the paper: docs/decisions.md);
+    # after the warm-up, also one DWM step on windows whose RTG is relabelled by V ("Ablation").
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)

@@ -1,17 +1,16 @@
-"""DWM-TD3BC: TD3+BC whose critic learns from futures imagined by a Diffusion World Model.
+"""DWM-TD3BC: TD3+BC whose critic learns from futures imagined by a Diffusion World Model (DWM).
 
-The critic regresses to the H-step Diffusion-MVE target (paper Definition 4.1, Alg. 2, Alg. C.1);
-`--world-model none` trains plain TD3+BC on the dataset's transitions (the model-free twin).
+The critic regresses to the H-step Diffusion-MVE target (model-based value expansion on DWM futures,
+paper Def. 4.1, Alg. 2, C.1); `--world-model none` trains plain TD3+BC (the model-free twin).
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_td3bc.py --env hopper-medium-v2 --horizon 5
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: DWM-TD3BC starts at `# ALGO LOGIC` (its networks and `diffusion_mve_target`); the
-`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
-rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
-the loop in `__main__` quotes each line of the paper's Alg. C.1.
-"""
+Reading map, in the order the code runs: `Args`; DWM-TD3BC's networks and `diffusion_mve_target`
+(`# ALGO LOGIC`); `main`, whose loop quotes each line of Alg. C.1; then the copied blocks, the same
+in every script: data, the DWM's network and sampler, utilities, the target watch (the bound on
+every TD target, and its alarm), the rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -131,7 +130,7 @@ ARG_INTERVALS = {
 }  # fmt: skip
 
 
-# ALGO LOGIC: DWM-TD3BC (paper App. C.1); the copied blocks after it are the infrastructure.
+# ALGO LOGIC: DWM-TD3BC (paper App. C.1); after `main`, the copied blocks: the infrastructure.
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.3); for the mazes, where it gives none, 0.3, about the 99th percentile of the
@@ -139,9 +138,7 @@ ARG_INTERVALS = {
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
-class Transitions(NamedTuple):
-    """The dataset's transitions, on the device."""
-
+class Transitions(NamedTuple):  # the dataset's transitions, on the device
     observations: torch.Tensor  # (N, obs_dim), dataset units (the DWM's input)
     actions: torch.Tensor  # (N, act_dim)
     rewards: torch.Tensor  # (N,)
@@ -155,9 +152,7 @@ def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
-class Actor(nn.Module):
-    """Deterministic tanh policy on normalized observations."""
-
+class Actor(nn.Module):  # deterministic tanh policy on normalized observations
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
         self.net = mlp(obs_dim, act_dim)
@@ -166,9 +161,7 @@ class Actor(nn.Module):
         return torch.tanh(self.net(obs))
 
 
-class Critic(nn.Module):
-    """Twin Q networks (TD3's clipped double Q-learning)."""
-
+class Critic(nn.Module):  # twin Q networks (TD3's clipped double Q-learning)
     def __init__(self, obs_dim: int, act_dim: int):
         super().__init__()
         self.q1, self.q2 = mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)
@@ -261,11 +254,11 @@ def main(args: Args) -> None:
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     actor_loss = torch.zeros((), device=device)  # logged as 0 until the first delayed actor update
-    # One iteration: a batch of dataset pairs (s_t, a_t); a future of each, sampled by the DWM
-    # given g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or
-    # read from the rollout cache; the H-step Diff-MVE target of its imagined rewards and the target
-    # critic at s_hat_{t+H}, clipped to the returns the data's rewards allow (the bound, not in the
-    # paper: docs/decisions.md, "Bounded TD targets"); a critic step; every 2nd, an actor step.
+    # One iteration: a batch of dataset pairs (s_t, a_t); a DWM future of each, sampled given g_eval
+    # (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or cached; the
+    # H-step Diff-MVE target of its rewards and the target critic at s_hat_{t+H}, clipped to the
+    # data's feasible returns (the bound, not in the paper: docs/decisions.md); a critic step; and
+    # every 2nd iteration an actor step.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
@@ -319,8 +312,7 @@ def main(args: Args) -> None:
                 "losses/critic": critic_loss.item(), "losses/actor": actor_loss.item(),
                 "values/bootstrap": bootstrap.mean().item(), "values/q_data": q1.mean().item(),
                 "values/mean_raw_target": mean_target, "values/target_outside_fraction": outside,
-                "charts/alarm": watch.level(), "charts/iterations_per_second": speed,
-            }  # fmt: skip
+                "charts/alarm": watch.level(), "charts/iterations_per_second": speed}  # fmt: skip
             for name, number in scalars.items():
                 ok = math.isfinite(number) or not name.startswith("losses/")
                 require(ok, f"{name} is {number} at iteration {iteration}; lower --learning-rate")
@@ -347,8 +339,7 @@ def main(args: Args) -> None:
             writer.add_scalar("charts/normalized_score", scores.mean(), iteration)
             print(f"evaluation at {iteration}: return {returns.mean():.1f} +- {returns.std():.1f}, "
                   f"normalized score {scores.mean():.1f} (D4RL 0-100)")  # fmt: skip
-            # The policy (with its critic, for value studies) and results.json after every
-            # evaluation: an interrupted run keeps them.
+            # policy.pt (its critic too, for value studies), results.json: a cut run keeps them
             policy = {"actor": actor.state_dict(), "act_dim": act_dim, "obs_mean": obs_mean,
                       "obs_std": obs_std, "evaluation": dataset.evaluation,
                       "critic": critic.state_dict()}  # fmt: skip
@@ -359,8 +350,7 @@ def main(args: Args) -> None:
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
                 "iterations_done": iteration, "evaluations": evaluations,
                 "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
-                "wall_time_s": time.time() - start_time, **watch.report(),
-            }  # fmt: skip
+                "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             save_training_state(run_dir, args, parts, results | {"train_time": train_time})
             tick = time.time()

@@ -425,6 +425,11 @@ def main(args: Args) -> None:
     evaluations, train_time = state["evaluations"], state["train_time"]
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
     start_time, tick = time.time() - state["wall_time_s"], time.time()  # resumed: the clocks go on
+    # One iteration: a batch of dataset pairs (s_t, a_t); H steps from each by the one-step model
+    # and the current policy (MVE: model-based value expansion), the rewards lowered by the model's
+    # uncertainty for PQL; the H-step target of them and the critic (TD3+BC) or V (IQL, PQL) at the
+    # last state, clipped to the returns the data allows (the bound, not in the paper:
+    # docs/decisions.md, "Bounded TD targets"); then --algo's updates.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))

@@ -328,6 +328,9 @@ def main(args: Args) -> None:
         save_atomically(training_state, state_path)
 
     start_time, loss_sum, loss_count = time.time(), torch.zeros((), device=device), 0
+    # One iteration: a batch of length-T windows; a diffusion step k and noise for each, the loss on
+    # the entries sampling is not given (s_t, a_t are inpainted), the RTG dropped with --p-uncond
+    # for classifier-free guidance; one Adam step, and every --ema-every the EMA used to sample.
     for iteration in range(start_iteration + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. 1): a batch of windows, the denoising loss, one Adam step
         batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]

@@ -596,6 +596,11 @@ def main(args: Args) -> None:
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
+    # One iteration: a batch of dataset pairs (s_t, a_t); H steps from each by the Transformer, one
+    # token step at a time given g_eval (a return-to-go over the task's RTG scale: hopper's 9.0 is
+    # Decision Transformer's 3600), or read from the rollout cache; --algo's target (Diff-MVE's; its
+    # lambda-return for IQL; penalized for PQL), clipped to the returns the data allows (the bound,
+    # not in the paper: docs/decisions.md, "Bounded TD targets"); then --algo's updates.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. 2, the Transformer's futures): "Sample (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
