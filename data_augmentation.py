@@ -10,10 +10,10 @@ of dwm_td3bc.py and dwm_iql.py do on the real data alone: the comparison differs
     python data_augmentation.py --env hopper-medium-v2 --model-only    # only the transition model
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: the method starts at `# ALGO LOGIC` (`TransitionDiffusion`, its loss, its sampler); the
-`# --- copied block` sections (data, utilities, the target watch, evaluation, resume) are the same
-in every script and can be skipped on a first read; the loop in `__main__` is TD3+BC's and IQL's.
-"""
+Reading map, in the order the code runs: `Args`; `TransitionDiffusion`, its loss and sampler, the
+learners' networks (`# ALGO LOGIC`); `main`, whose loop is TD3+BC's and IQL's; then the copied
+blocks: data, utilities, the target watch (the bound on every TD target, and its alarm),
+evaluation, resume."""
 
 from __future__ import annotations
 
@@ -145,7 +145,7 @@ ARG_INTERVALS = {
 
 
 # ALGO LOGIC: the transition diffusion model (SynthER-type, trained as the DWM), then the learners;
-# the copied blocks after it are the infrastructure.
+# the copied blocks after `main` are the infrastructure.
 
 # Per preset: the denoiser's width and residual blocks, what it predicts, how states are
 # normalized. `paper`: SynthER's denoiser size with the DWM's noise prediction (paper Eq. 1) and

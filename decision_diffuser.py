@@ -11,12 +11,10 @@ which is the cost the paper measures.
     python decision_diffuser.py --dataset-path data/walker2d-medium-local.hdf5 --preset small
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: DD starts at `# ALGO LOGIC`: `DecisionDiffuser` puts the DWM's `TemporalUnet` over
-state sequences and is sampled by the DWM's own `denoise`; `Planner` replans at every step. The
-`# --- copied block` sections (data, the DWM's U-Net and sampler, utilities, the training windows,
-evaluation, resume; the same in every script) can be skipped on a first read; the loop is in
-`__main__`.
-"""
+Reading map, in the order the code runs: `Args`; `DecisionDiffuser` (the DWM's `TemporalUnet`
+over state sequences, sampled by the DWM's own `denoise`) and `Planner`, which replans at every
+step (`# ALGO LOGIC`); `main`, the training loop; then the copied blocks, the same in every script:
+data, the DWM's U-Net and sampler, utilities, the training windows, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -127,8 +125,8 @@ ARG_INTERVALS = {
 }  # fmt: skip
 
 
-# ALGO LOGIC: Decision Diffuser (paper App. D, "MF algorithms"); the copied blocks after it are the
-# infrastructure.
+# ALGO LOGIC: Decision Diffuser (paper App. D, "MF algorithms"); the copied blocks after `main` are
+# the infrastructure.
 
 # U-Net dim and multipliers, prediction target and state normalizer: train_dwm.py's presets, so
 # that DD and the DWM it is compared with have the same network (the paper gives DD no other).

@@ -7,10 +7,10 @@ Alg. C.2, App. E); `--world-model none` trains plain IQL on the dataset's transi
     python dwm_iql.py --env hopper-medium-v2 --horizon 5
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: DWM-IQL starts at `# ALGO LOGIC` (its networks, `lambda_return`, `expectile_loss`); the
-`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
-rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
-the loop in `__main__` quotes each line of the paper's Alg. C.2."""
+Reading map, in the order the code runs: `Args`; DWM-IQL's networks, `lambda_return` and
+`expectile_loss` (`# ALGO LOGIC`); `main`, whose loop quotes each line of Alg. C.2; then the copied
+blocks, the same in every script: data, the DWM's network and sampler, utilities, the target watch
+(the bound on every TD target, and its alarm), the rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -130,7 +130,7 @@ ARG_INTERVALS = {
     "log_every": "[1, inf)"}  # fmt: skip
 
 
-# ALGO LOGIC: DWM-IQL (paper App. C.2); the copied blocks after it are the infrastructure.
+# ALGO LOGIC: DWM-IQL (paper App. C.2); the copied blocks after `main` are the infrastructure.
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.3); for the mazes, where it gives none, 0.3, about the 99th percentile of the

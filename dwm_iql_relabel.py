@@ -11,11 +11,10 @@ lambda-return (0.61 against 0.57 for DWM-IQL without lambda) and leaves it out o
     python dwm_iql_relabel.py --env hopper-medium-v2 --horizon 5
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: DWM-IQL(R) starts at `# ALGO LOGIC` (its networks, `relabelled_rtg`, and the DWM's
-training loss, a copied block); the other `# --- copied block` sections (data, the DWM's network and
-sampler, utilities, the training windows, the target watch, evaluation, resume) are the same in
-every script and can be skipped on a first read; the loop in `__main__` quotes the paper's Alg. C.2.
-"""
+Reading map, in the order the code runs: `Args`; DWM-IQL(R)'s networks and `relabelled_rtg`
+(`# ALGO LOGIC`); `main`, whose loop quotes Alg. C.2; then the copied blocks, the same in every
+script: the DWM's training loss, data, the DWM's network and sampler, utilities, the training
+windows, the target watch (the bound on every TD target, and its alarm), evaluation, resume."""
 
 from __future__ import annotations
 
@@ -137,7 +136,7 @@ ARG_INTERVALS = {
 
 
 # ALGO LOGIC: DWM-IQL(R) (paper App. C.2 and "Ablation: RTG Relabeling"); the copied blocks after
-# it are the infrastructure.
+# `main` are the infrastructure.
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.3); for the mazes, where it gives none, 0.3, about the 99th percentile of the

@@ -8,10 +8,10 @@ same learner on the dataset's transitions.
     python dwm_pql.py --env hopper-medium-v2 --horizon 5
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: DWM-PQL starts at `# ALGO LOGIC` (its networks, `penalized_rewards`, the target); the
-`# --- copied block` sections (data, the DWM's network and sampler, utilities, the target watch, the
-rollout cache, evaluation, resume) are the same in every script and can be skipped on a first read;
-the loop in `__main__` quotes each line of the paper's Alg. C.3."""
+Reading map, in the order the code runs: `Args`; DWM-PQL's networks, `penalized_rewards` and the
+target (`# ALGO LOGIC`); `main`, whose loop quotes each line of Alg. C.3; then the copied blocks,
+the same in every script: data, the DWM's network and sampler, utilities, the target watch (the
+bound on every TD target, and its alarm), the rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -131,7 +131,7 @@ ARG_INTERVALS = {
     "eval_episodes": "[1, inf)", "log_every": "[1, inf)"}  # fmt: skip
 
 
-# ALGO LOGIC: DWM-PQL (paper App. C.3); the copied blocks after it are the infrastructure.
+# ALGO LOGIC: DWM-PQL (paper App. C.3); the copied blocks after `main` are the infrastructure.
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.3); for the mazes, where it gives none, 0.3, about the 99th percentile of the

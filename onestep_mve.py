@@ -9,11 +9,10 @@ compares its per-step prediction error with a DWM's on the same held-out windows
     python onestep_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only   # the model
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: the baseline starts at `# ALGO LOGIC` (`GaussianDynamics`, `imagined_rollout`, the
-three learners); the `# --- copied block` sections (data, utilities, the held-out split of the
-training windows, the target watch, evaluation, resume) can be skipped on a first read; the loop is
-in `__main__`.
-"""
+Reading map, in the order the code runs: `Args`; `GaussianDynamics`, `imagined_rollout` and the
+three learners' networks (`# ALGO LOGIC`); `main`, the model's training and the loop; then the
+copied blocks: data, utilities, the held-out episodes, the target watch (the bound on every TD
+target, and its alarm), evaluation, resume."""
 
 from __future__ import annotations
 
@@ -139,7 +138,7 @@ ARG_INTERVALS = {
 }  # fmt: skip
 
 
-# ALGO LOGIC: OneStep-MVE (paper App. B and C); the copied blocks after it are the infrastructure.
+# ALGO LOGIC: OneStep-MVE (paper App. B and C); after `main`, the copied blocks: the infrastructure.
 
 
 class Transitions(NamedTuple):

@@ -7,12 +7,11 @@ p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 
     python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE, held-out data
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: training starts at `# ALGO LOGIC` (the presets, the normalizers, `diffusion_loss` of
-Alg. 1, `prediction_error`); the DWM itself is the `dwm-network` block (`TemporalUnet`, and
-`DiffusionWorldModel` with its normalizers and inpainting) and the `dwm-sampler` block (Alg. 2),
-which the RL scripts copy; `d4rl-data` and `run-utilities` can be skipped on a first read. The
-training windows and their RTG are in `dwm-windows`, and the loop of Alg. 1 is in `__main__`.
-"""
+Reading map, in the order the code runs: `Args`; the presets, `diffusion_loss` of Alg. 1 (the
+`dwm-loss` block), the normalizers and `prediction_error` (`# ALGO LOGIC`); `main`, whose loop is
+Alg. 1's; then the copied blocks the RL scripts share: data, the DWM itself (`dwm-network`:
+`TemporalUnet`, `DiffusionWorldModel` with its normalizers and inpainting; `dwm-sampler`, Alg. 2),
+utilities, and the training windows with their RTG (`dwm-windows`)."""
 
 from __future__ import annotations
 
@@ -125,8 +124,8 @@ ARG_INTERVALS = {
 }  # fmt: skip
 
 
-# ALGO LOGIC: training the DWM (paper Alg. 1, App. A); the copied blocks after it are the network,
-# the sampler and the data.
+# ALGO LOGIC: training the DWM (paper Alg. 1, App. A); the copied blocks after `main` are
+# the network, the sampler and the data.
 
 # U-Net dim and multipliers, prediction target and state normalizer of each preset. `paper` is the
 # paper's DWM (App. A: as Decision Diffuser); `small` reads the U-Net's output as x0 and

@@ -11,9 +11,10 @@ its per-step prediction error on the held-out windows of the DWM's (paper App. E
     python transformer_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
-Reading map: the method starts at `# ALGO LOGIC` (`TransformerWorldModel`, `sample_futures`, the
-targets); the `# --- copied block` sections (data, utilities, training windows, the target watch,
-the rollout cache, evaluation, resume) can be skipped on a first read; the loop is in `__main__`."""
+Reading map, in the order the code runs: `Args`; `TransformerWorldModel`, `sample_futures`, the
+targets (`# ALGO LOGIC`); `main`, the model's training and the loop; then the copied blocks: data,
+utilities, training windows, the target watch (the bound on every TD target, and its alarm), the
+rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -165,7 +166,7 @@ ARG_INTERVALS = {
 
 
 # ALGO LOGIC: Transformer-MVE (paper App. "Algorithm with Transformer-based World Model"); the
-# copied blocks after it are the infrastructure.
+# copied blocks after `main` are the infrastructure.
 
 # The embedding size of each --preset; 4 layers and 4 heads in both (paper App., after ODT).
 PRESETS = {"paper": 512, "small": 128}
