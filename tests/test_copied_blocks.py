@@ -1,5 +1,7 @@
-"""The blocks copied between the scripts (CleanRL's one-file style) must stay identical."""
+"""The blocks copied between the scripts (CleanRL's one-file style) must stay identical, and every
+script reads in the order it runs: the algorithm and its loop first, the copied infrastructure after."""
 
+import ast
 import re
 
 import pytest
@@ -58,3 +60,21 @@ def test_every_copy_of_a_block_is_identical(script):
         assert text == copied_blocks(source)[name], (
             f"{script}: copied block {name} differs from {source}"
         )
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_every_script_reads_in_the_order_it_runs(script):
+    """The docstring, imports, `Args`, the algorithm (`# ALGO LOGIC`), `main` with the setup and the
+    loop, then the copied blocks (train_dwm.py's own DWM loss, its algorithm, before `main`), and
+    the CLI entry last, which only calls `main`."""
+    text = (ROOT / script).read_text()
+    tree = ast.parse(text)
+    line_of = {node.name: node.lineno for node in tree.body if hasattr(node, "name")}
+    lines = text.splitlines()
+    algorithm = next(i for i, line in enumerate(lines, 1) if line.startswith("# ALGO LOGIC"))
+    blocks = [(i, line.split()[4]) for i, line in enumerate(lines, 1)
+              if line.startswith("# --- copied block: ")]  # fmt: skip
+    infrastructure = [i for i, name in blocks if (script, name) != ("train_dwm.py", "dwm-loss")]
+    assert line_of["Args"] < algorithm < line_of["main"] < min(infrastructure)
+    entry = tree.body[-1]
+    assert ast.unparse(entry) == "if __name__ == '__main__':\n    main(tyro.cli(Args))"
