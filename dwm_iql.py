@@ -133,7 +133,7 @@ ARG_INTERVALS = {
 # ALGO LOGIC: DWM-IQL (paper App. C.2); the copied blocks after `main` are the infrastructure.
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
-# (App. D, Table D.3); for the mazes, where it gives none, 0.3, about the 99th percentile of the
+# (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
 # window RTGs of the umaze build (decision).
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 

@@ -1,6 +1,6 @@
 """T-TD3BC / T-IQL / T-PQL: Diffusion-MVE with a Transformer world model in place of the DWM.
 
-The paper's ablation "Diffusion Model v.s. Transformer" (Sec. 5.3, App. "Algorithm with
+The paper's ablation "Diffusion Model v.s. Transformer" (Sec. 5.4, App. "Algorithm with
 Transformer-based World Model"): a causal Transformer in the style of Online Decision Transformer
 predicts the DWM's future state-reward sequence from (s_t, a_t) and a target RTG, but one step at a
 time. The RL side is the DWM scripts' own (Definition 4.1's target, DWM-IQL's lambda-return,
