@@ -309,7 +309,7 @@ def bad_files(folder, good):
             (
                 f"text-{key}",
                 write(f"text-{key}", {key: np.array([b"x"] * n)}),
-                f"{key} holds |S1 values",
+                f"{key} holds |S1 data, not numbers",
             ),
             (
                 f"short-{key}",
