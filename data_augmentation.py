@@ -407,7 +407,8 @@ def expectile_loss(difference: torch.Tensor, expectile: float) -> torch.Tensor:
 
 
 def iql_reward_scale(dataset: Dataset) -> float:
-    """IQL's reward scale for locomotion: 1000 / (max - min episode return) (Kostrikov et al.)."""
+    """IQL's reward scale, 1000 / (max - min episode return) (Kostrikov et al.'s for locomotion),
+    applied here to every task, the mazes too (docs/decisions.md, "The mazes")."""
     returns = [segment.sum() for segment in np.split(dataset.rewards, dataset.episode_ends[:-1])]
     return 1000.0 / max(max(returns) - min(returns), 1e-6)
 
