@@ -288,11 +288,11 @@ def main(args: Args) -> None:
     writer.add_text("hyperparameters", f"|param|value|\n|-|-|\n{table}")
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
-    # One iteration: a batch of dataset pairs (s_t, a_t); a DWM future of each, sampled given
-    # g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280)
-    # or read from the rollout cache; the target y, the lambda-return of its (scaled) rewards and V
-    # at its states, clipped to the returns the data allows (the bound, not in the paper:
-    # docs/decisions.md, "Bounded TD targets"); V, the critic to y, the actor (advantage-weighted).
+    # One iteration: a batch of dataset pairs (s_t, a_t); a DWM future of each, sampled given g_eval
+    # (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or read from the
+    # rollout cache; the target y, the lambda-return of its (scaled) rewards and V at its states,
+    # clipped to the returns the data allows (the bound, not in the paper: docs/decisions.md,
+    # "Bounded TD targets"); then V, the critic towards y, and the actor (advantage-weighted).
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
