@@ -314,10 +314,10 @@ def main(args: Args) -> None:
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     # One iteration: a batch of dataset pairs (s_t, a_t); m DWM futures of each, sampled given
-    # g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280)
-    # (or read from the rollout cache), the first one's rewards lowered by the m samples' spread;
-    # the H-step target of them and V at s_hat_{t+H}, clipped to the returns the data allows (the
-    # bound, not in the paper: docs/decisions.md, "Bounded TD targets"); V, the critic, the actor.
+    # g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or read from
+    # the rollout cache, the first one's rewards lowered by the m samples' spread (Eq. C.7); the
+    # H-step target of them and V at s_hat_{t+H}, clipped to the returns the data allows (the bound,
+    # not in the paper: docs/decisions.md, "Bounded TD targets"); then V, the critic and the actor.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.3): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
