@@ -1,7 +1,8 @@
-"""DWM-IQL: IQL whose Q targets come from futures imagined by a Diffusion World Model.
+"""DWM-IQL: implicit Q-learning (IQL) on targets from the futures of a Diffusion World Model (DWM).
 
-Q regresses to the lambda-return of Diffusion-MVE through V at the imagined states (paper Alg. 2,
-Alg. C.2, App. E); `--world-model none` trains plain IQL on the dataset's transitions.
+Q regresses to the lambda-return of Diffusion-MVE (model-based value expansion, MVE, over DWM
+futures) through V at the imagined states (paper Alg. 2, Alg. C.2, App. E); `--world-model none`
+trains plain IQL on the dataset's transitions.
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_iql.py --env hopper-medium-v2 --horizon 5
@@ -10,7 +11,7 @@ Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited 
 Reading map, in the order the code runs: `Args`; DWM-IQL's networks, `lambda_return` and
 `expectile_loss` (`# ALGO LOGIC`); `main`, whose loop quotes each line of Alg. C.2; then the copied
 blocks, the same in every script: data, the DWM's network and sampler, utilities, the target watch
-(the bound on every TD target, and its alarm), the rollout cache, evaluation, resume."""
+(a bound on each temporal-difference (TD) target, an alarm), rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -79,7 +80,7 @@ class Args:
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range)"""
+    """g_eval, the return-to-go (RTG) the DWM is conditioned on (None: DEFAULT_RTG's, per task)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -91,10 +92,10 @@ class Args:
     cache_batch_size: int = 4096
     """futures per DWM call while the cache is built (on a GPU: as many as its memory holds)"""
     lam: float = 0.95
-    """lambda of Diff-MVE's lambda-return, DWM-IQL's choice (paper App. E); 1: plain Diff-MVE"""
+    """lambda of the lambda-return (paper App. E); 1: the plain H-step Diffusion-MVE target"""
     # --- IQL (paper App. D, Table D.1) ---
     num_iterations: int = 500_000
-    """RL iterations (paper: 5e5 for DWM methods, 1e6 for model-free ones)"""
+    """reinforcement learning (RL) iterations (paper: 5e5 with a world model, 1e6 without)"""
     batch_size: int = 128
     """dataset pairs per iteration (the paper's value)"""
     gamma: float = 0.99
@@ -102,7 +103,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target network's EMA rate (the paper's w)"""
+    """target network's exponential moving average (EMA) rate (the paper's w)"""
     expectile: float = 0.7
     """expectile of the value loss (the paper's tau)"""
     beta: float = 3.0
@@ -110,7 +111,7 @@ class Args:
     max_weight: float = 100.0
     """clip of the advantage weights (the paper's value)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
+    """`data`: bound TD targets by the data's returns (docs/decisions.md, "Bounded TD targets")"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -134,7 +135,7 @@ ARG_INTERVALS = {
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (decision).
+# window RTGs of the umaze build (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -147,7 +148,7 @@ class Transitions(NamedTuple):  # the dataset's transitions, on the device
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers of 256 ReLU units (the original IQL networks, paper App. D)."""
+    """A multilayer perceptron (MLP), two hidden layers of 256 ReLU units (IQL's, paper App. D)."""
     layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
@@ -162,8 +163,8 @@ class Actor(nn.Module):
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
-        pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
-        and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
+        pulled inside |a| <= 0.999: soft actor-critic policies' data lies on the bound (atanh is
+        infinite), and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the actor's loss."""
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
@@ -185,7 +186,7 @@ class Critic(nn.Module):  # twin Q networks
 
 
 def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch.Tensor:
-    """Diff-MVE's lambda-return (paper App. E, Eq. E.1, as docs/decisions.md reads it).
+    """Diffusion-MVE's lambda-return (paper App. E, Eq. E.1, as docs/decisions.md reads it).
     rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true
     terminal; values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H})
     back to h = 0: Q_{t+h} = r_{t+h} + gamma c_{t+h} ((1 - lam) V(s_hat_{t+h+1}) + lam Q_{t+h+1}).
@@ -247,7 +248,7 @@ def main(args: Args) -> None:
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
 
-    def rollout(batch: Transitions) -> Futures:  # the whole futures (T steps): DWM-TD3BC's too
+    def rollout(batch: Transitions) -> Futures:  # all T steps, whatever H: one cache for every H
         return sample_futures(world_model, *batch[:2], torch.full_like(batch.rewards, rtg),
                               args.guidance, args.sampling_steps, args.temperature)  # fmt: skip
 
@@ -268,13 +269,13 @@ def main(args: Args) -> None:
 
     algorithm, size = ("DWM-IQL" if world_model else "IQL"), len(data.rewards)
     print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: iql
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # plain: iql
     parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
              "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
     start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
-    if world_model and args.futures_per_pair > 0:  # DWM-TD3BC's key too: one file for both
+    if world_model and args.futures_per_pair > 0:  # no learner in the key: any run may share it
         key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
                "temperature": args.temperature}  # fmt: skip
         cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
@@ -390,13 +391,13 @@ D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/of
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
-# normalized score, the RTG scale (paper App. A). Locomotion: D4RL's v2 data, v4 envs (the MuJoCo
-# model of D4RL's gym v3), D4RL's references. maze2d: D4RL's sparse-reward mazes in the point mazes
-# of gymnasium-robotics (the same layouts), evaluated as D4RL does (the goal fixed at the cell
-# marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references are the random
+# normalized score, the return-to-go (RTG) scale (paper App. A). Locomotion: D4RL's v2 data, v4
+# envs (the MuJoCo model of D4RL's gym v3), D4RL's references. maze2d: D4RL's sparse-reward mazes in
+# gymnasium-robotics' point mazes (the same layouts), evaluated as D4RL does (the goal fixed at the
+# cell marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references: the random
 # policy and D4RL's waypoint controller measured on these envs by tools/build_dataset.py (D4RL's
 # own, for its env: 23.85 / 161.86, 13.13 / 277.39, 6.7 / 273.99); RTG scale 100 = 1 / (1 - gamma),
-# the return of a reward at every step (decision). antmaze: the ant's qpos, qvel (D4RL's 29), run
+# a reward at every step (docs/decisions.md, "RTG"). antmaze: the ant's qpos, qvel (D4RL's 29), run
 # as D4RL does, from the reset cell until the goal ends it: the score is the success rate (0 / 1).
 TASKS = {
     "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
@@ -653,8 +654,8 @@ class ResidualBlock(nn.Module):
 class TemporalUnet(nn.Module):
     """Noise predictor eps_theta(x_k, k, g, a_t): Decision Diffuser's temporal U-Net (paper App. A).
 
-    The step k goes through a sinusoidal embedding and a 2-layer MLP, the RTG g and the action a_t
-    through 3-layer MLPs; the three embeddings are concatenated. Classifier-free guidance's null
+    The step k goes through a sinusoidal embedding and 2 linear layers, the RTG g and the action a_t
+    through 3; the three embeddings are concatenated. Classifier-free guidance's null
     condition zeroes the RTG's embedding (as Decision Diffuser does); s_t and a_t are always given.
     """
 
@@ -704,9 +705,9 @@ class DiffusionWorldModel(nn.Module):
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}]:
     a = a_t at h = 0 and zero after (future actions are not modelled, paper App. A); d_{t+h} = 1
-    once the episode has reached a true terminal (decision: Diff-MVE stops bootstrapping there). In
-    the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to
-    [-1, 1], d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
+    once the episode has reached a true terminal (docs/decisions.md, "Episode ends"). States go to
+    [-1, 1] by their marginal cumulative distribution function (CDF) or are standardized, rewards
+    min-max to [-1, 1], d to -1 or 1; the U-Net's output is noise or x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
@@ -733,7 +734,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by their CDF (decision, SynthER's) or z-scores."""
+        """States to the model's space (or back) by CDF (as SynthER; decisions.md) or z-score."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -772,7 +773,7 @@ def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
 
 
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
-    """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
+    """The DWM train_dwm.py wrote (its weights' average); one of other data or sizes is refused."""
     hint = f"`python train_dwm.py {dataset.flags}` (same --output-dir)"
     require(path.exists(), f"no DWM checkpoint at {path}; make it with {hint}")
     try:
@@ -978,9 +979,9 @@ class TargetWatch:
 
 # --- end copied block ---
 # --- copied block: rollout-cache (keep identical in every script) ---
-@torch.random.fork_rng()  # the run's RNG is put back after: it draws the same, cache sampled or not
+@torch.random.fork_rng()  # the run's random state put back: it draws the same, cache or not
 def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args) -> tuple:
-    """M futures per dataset pair for Diff-MVE to reuse (the rollout cache). A DWM future depends on
+    """M futures per pair for Diffusion-MVE to reuse (the rollout cache). A DWM future depends on
     (s_t, a_t, g_eval) alone, never on the policy (paper Sec. 4.2; only the bootstrap at s_hat_{t+H}
     needs the networks): one file, named by a hash of the checkpoint's bytes, the pairs and `key`
     (what else decides them), serves every run of it, rollout's per-pair tensors as (N, M, ...)."""

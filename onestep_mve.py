@@ -533,13 +533,13 @@ D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/of
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
-# normalized score, the RTG scale (paper App. A). Locomotion: D4RL's v2 data, v4 envs (the MuJoCo
-# model of D4RL's gym v3), D4RL's references. maze2d: D4RL's sparse-reward mazes in the point mazes
-# of gymnasium-robotics (the same layouts), evaluated as D4RL does (the goal fixed at the cell
-# marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references are the random
+# normalized score, the return-to-go (RTG) scale (paper App. A). Locomotion: D4RL's v2 data, v4
+# envs (the MuJoCo model of D4RL's gym v3), D4RL's references. maze2d: D4RL's sparse-reward mazes in
+# gymnasium-robotics' point mazes (the same layouts), evaluated as D4RL does (the goal fixed at the
+# cell marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references: the random
 # policy and D4RL's waypoint controller measured on these envs by tools/build_dataset.py (D4RL's
 # own, for its env: 23.85 / 161.86, 13.13 / 277.39, 6.7 / 273.99); RTG scale 100 = 1 / (1 - gamma),
-# the return of a reward at every step (decision). antmaze: the ant's qpos, qvel (D4RL's 29), run
+# a reward at every step (docs/decisions.md, "RTG"). antmaze: the ant's qpos, qvel (D4RL's 29), run
 # as D4RL does, from the reset cell until the goal ends it: the score is the success rate (0 / 1).
 TASKS = {
     "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,

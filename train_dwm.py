@@ -159,7 +159,7 @@ def diffusion_loss(model: DiffusionWorldModel, x0, rtg, p_uncond: float) -> torc
 
     The network sees what sampling will show it: the known entries of x_k are the ones the sampler
     inpaints, built by the same `known_values` from s_t and a_t alone (so no future action of the
-    data ever enters), and they are left out of the loss (decision: they are given, not predicted).
+    data ever enters); they are given, so not in the loss (docs/decisions.md, "Window layout").
     """
     batch = len(x0)
     k = torch.randint(1, len(model.alpha_bar), (batch,), device=x0.device)  # k uniform in 1..K
@@ -370,13 +370,13 @@ D4RL_URL = os.environ.get("D4RL_URL", "http://rail.eecs.berkeley.edu/datasets/of
 D4RL_SPLITS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 D4RL_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
 # Per task: the gymnasium env of the data and its (obs, act) sizes, the reference returns of the
-# normalized score, the RTG scale (paper App. A). Locomotion: D4RL's v2 data, v4 envs (the MuJoCo
-# model of D4RL's gym v3), D4RL's references. maze2d: D4RL's sparse-reward mazes in the point mazes
-# of gymnasium-robotics (the same layouts), evaluated as D4RL does (the goal fixed at the cell
-# marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references are the random
+# normalized score, the return-to-go (RTG) scale (paper App. A). Locomotion: D4RL's v2 data, v4
+# envs (the MuJoCo model of D4RL's gym v3), D4RL's references. maze2d: D4RL's sparse-reward mazes in
+# gymnasium-robotics' point mazes (the same layouts), evaluated as D4RL does (the goal fixed at the
+# cell marked G in D4RL's maze, (row, column) here; 300, 600, 800 steps); the references: the random
 # policy and D4RL's waypoint controller measured on these envs by tools/build_dataset.py (D4RL's
 # own, for its env: 23.85 / 161.86, 13.13 / 277.39, 6.7 / 273.99); RTG scale 100 = 1 / (1 - gamma),
-# the return of a reward at every step (decision). antmaze: the ant's qpos, qvel (D4RL's 29), run
+# a reward at every step (docs/decisions.md, "RTG"). antmaze: the ant's qpos, qvel (D4RL's 29), run
 # as D4RL does, from the reset cell until the goal ends it: the score is the success rate (0 / 1).
 TASKS = {
     "hopper": {"eval_env": "Hopper-v4", "dims": (11, 3), "random": -20.272305, "expert": 3234.3,
@@ -633,8 +633,8 @@ class ResidualBlock(nn.Module):
 class TemporalUnet(nn.Module):
     """Noise predictor eps_theta(x_k, k, g, a_t): Decision Diffuser's temporal U-Net (paper App. A).
 
-    The step k goes through a sinusoidal embedding and a 2-layer MLP, the RTG g and the action a_t
-    through 3-layer MLPs; the three embeddings are concatenated. Classifier-free guidance's null
+    The step k goes through a sinusoidal embedding and 2 linear layers, the RTG g and the action a_t
+    through 3; the three embeddings are concatenated. Classifier-free guidance's null
     condition zeroes the RTG's embedding (as Decision Diffuser does); s_t and a_t are always given.
     """
 
@@ -684,9 +684,9 @@ class DiffusionWorldModel(nn.Module):
 
     A window x is (batch, T, obs_dim + act_dim + 2); step h holds [s_{t+h}, a, r_{t+h}, d_{t+h}]:
     a = a_t at h = 0 and zero after (future actions are not modelled, paper App. A); d_{t+h} = 1
-    once the episode has reached a true terminal (decision: Diff-MVE stops bootstrapping there). In
-    the model's space states are CDF-normalized to [-1, 1] (or standardized), rewards min-max to
-    [-1, 1], d is -1 or 1. The U-Net's output is read as the noise or as x0 (config["prediction"]).
+    once the episode has reached a true terminal (docs/decisions.md, "Episode ends"). States go to
+    [-1, 1] by their marginal cumulative distribution function (CDF) or are standardized, rewards
+    min-max to [-1, 1], d to -1 or 1; the U-Net's output is noise or x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
@@ -713,7 +713,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by their CDF (decision, SynthER's) or z-scores."""
+        """States to the model's space (or back) by CDF (as SynthER; decisions.md) or z-score."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -752,7 +752,7 @@ def default_checkpoint_path(output_dir: str, dataset_name: str) -> Path:
 
 
 def load_dwm_checkpoint(path: Path, dataset: Dataset, device: torch.device) -> DiffusionWorldModel:
-    """The EMA DWM that train_dwm.py wrote; one made for other data or other sizes is refused."""
+    """The DWM train_dwm.py wrote (its weights' average); one of other data or sizes is refused."""
     hint = f"`python train_dwm.py {dataset.flags}` (same --output-dir)"
     require(path.exists(), f"no DWM checkpoint at {path}; make it with {hint}")
     try:

@@ -18,6 +18,7 @@ runs of a dataset may share one rollout cache (`shared_cache`).
     python benchmarks/sweep.py --grid local --output-dir runs/sweep            # Ray on this machine
     python benchmarks/sweep.py --grid paper --address auto --gpus-per-run 0.25  # on a Ray cluster
     python benchmarks/sweep.py --grid local-horizon --output-dir runs/horizon   # records in docs/horizon/
+    python benchmarks/sweep.py --grid protocol-hopper --output-dir runs/protocol  # records in docs/protocol/
 
 The maze grids (`paper-mazes` on D4RL's maze2d files, `local-mazes` on the local ones) run the paper's
 sparse-reward table; `local-mazes` first builds the medium and large files into data/ when missing.
@@ -46,6 +47,8 @@ LOCAL_DATA = {
     "maze2d-umaze-local": ("data/maze2d-umaze-local.hdf5", "PointMaze_UMaze-v3"),
     "maze2d-medium-local": ("data/maze2d-medium-local.hdf5", "PointMaze_Medium-v3"),
     "maze2d-large-local": ("data/maze2d-large-local.hdf5", "PointMaze_Large-v3"),
+    # hopper-medium at D4RL's size (issue 54), too large to ship: docs/datasets.md builds it
+    "hopper-medium-1m-local": ("data/hopper-medium-1m-local.hdf5", "Hopper-v4"),
 }
 # The shipped maze's recipe: D4RL's maze2d controller, 100,000 steps (D4RL's files hold 1-4 million).
 MAZE_BUILD = ("--maze-size", "100000", "--reference-episodes", "10")
@@ -245,6 +248,31 @@ GRIDS = {
         shared_cache=True,
         record_dir="docs/horizon",
     ),
+    # the paper's protocol at its budgets (App. D) on hopper-medium at D4RL's size (issue 54): DWM-TD3BC and
+    # DWM-IQL to 5e5 iterations, OneStep-TD3BC and -IQL to 2e5, TD3+BC and IQL to 1e6, H = 5 for both models
+    # (the README's command), the default g_eval, seeds 1-3, 10 episodes every 25,000 iterations; the models
+    # trained beforehand with their held-out error measured (docs/protocol.md), one rollout cache shared by
+    # the DWM runs, a record per run in docs/protocol/
+    "protocol-hopper": dataclasses.replace(
+        PAPER,
+        datasets=("hopper-medium-1m-local",),
+        dwm_algorithms=("td3bc", "iql"),
+        dwm_horizons=(5,),
+        rtgs={},
+        onestep_algorithms=("td3bc", "iql"),
+        onestep_horizons=(5,),
+        transformer_algorithms=(),
+        decision_diffuser=False,
+        seeds=(1, 2, 3),
+        da_algorithms=(),
+        relabel_horizons=(),
+        rl_flags=("--eval-every", "25000", "--eval-episodes", "10"),
+        futures_per_pair=4,
+        dwm_checkpoints={"hopper-medium-1m-local": "data/hopper-medium-1m-local.dwm.pt"},
+        onestep_checkpoints={"hopper-medium-1m-local": "data/hopper-medium-1m-local.onestep.pt"},
+        shared_cache=True,
+        record_dir="docs/protocol",
+    ),
     # a handful of tiny runs, for the test
     "smoke": Grid(
         datasets=("hopper-medium-local",),
@@ -288,7 +316,7 @@ GRIDS = {
 class Args:
     grid: str = "local"
     """one of GRIDS: paper, paper-long-horizon, paper-mazes, local, local-mazes, local-da, local-relabel,
-    smoke"""
+    local-horizon, protocol-hopper, smoke"""
     output_dir: str = "runs/sweep"
     """where every model and run goes"""
     address: str | None = None
@@ -299,6 +327,8 @@ class Args:
     """CPUs Ray reserves for each task (its torch threads)"""
     gpus_per_run: float = 0.0
     """GPUs Ray reserves for each task: a fraction lets several runs share one GPU"""
+    methods: tuple[str, ...] = ()
+    """only the RL runs of these methods (TD3BC IQL, say, while the models still train); empty: all"""
 
 
 def flag_value(flags: tuple[str, ...], name: str, default: int) -> int:
@@ -569,6 +599,12 @@ def submit(grid: Grid, args: Args) -> list:
                         None,
                     )
                 )
+        methods = ", ".join(dict.fromkeys(run[0] for run in runs))
+        for method in set(args.methods) - {run[0] for run in runs}:
+            sys.exit(
+                f"error: --methods {method} is not a method of this grid; choose from {methods}"
+            )
+        runs = [run for run in runs if not args.methods or run[0] in args.methods]
         queue += [(seed, dataset, data, *run) for run in runs for seed in grid.seeds]
     cache_refs = {}  # dataset: the run that samples its shared cache
     for seed, dataset, data, method, setting, command, iterations, model_ref in sorted(

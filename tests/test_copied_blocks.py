@@ -78,3 +78,27 @@ def test_every_script_reads_in_the_order_it_runs(script):
     assert line_of["Args"] < algorithm < line_of["main"] < min(infrastructure)
     entry = tree.body[-1]
     assert ast.unparse(entry) == "if __name__ == '__main__':\n    main(tyro.cli(Args))"
+
+
+# The abbreviations a learner meets, each spelled out in every script that uses it (issue 55).
+ABBREVIATIONS = {
+    "DWM": "Diffusion World Model", "RTG": "return-to-go", "MVE": "model-based value expansion",
+    "TD": "temporal-difference", "EMA": "exponential moving average", "RL": "reinforcement learning",
+    "AWR": "advantage-weighted regression", "IQL": "implicit Q-learning", "BC": "behavior cloning",
+    "TD3": "twin delayed", "PQL": "pessimistic Q-learning", "SAC": "soft actor-critic",
+    "CDF": "cumulative distribution function", "MLP": "multilayer perceptron",
+    "NLL": "negative log-likelihood", "DD": "Decision Diffuser", "DA": "data augmentation",
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_every_abbreviation_a_script_uses_is_spelled_out_in_it(script):
+    """`full (ABBR)` or `ABBR (full ...`, once, wherever the script first needs it; "Diff-MVE" is
+    not a second name for Diffusion-MVE."""
+    text = (ROOT / script).read_text()
+    assert "Diff-MVE" not in text
+    unexplained = [short for short, full in ABBREVIATIONS.items()
+                   if re.search(rf"(?<![\w-]){re.escape(short)}(?!\w)", text)
+                   and not re.search(rf"{full}[^()]{{0,40}}\({re.escape(short)}\b|"
+                                     rf"\b{re.escape(short)} \({full}", text, re.IGNORECASE)]  # fmt: skip
+    assert not unexplained, f"{script} never spells out {', '.join(unexplained)}"

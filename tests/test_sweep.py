@@ -141,22 +141,29 @@ def test_the_maze_grids_run_the_paper_s_sparse_reward_methods_on_files_the_loade
     assert (ROOT / sweep["LOCAL_DATA"]["maze2d-umaze-local"][0]).exists()  # shipped
 
 
-def test_a_recorded_study_ships_its_models_shares_one_cache_and_resumes_from_its_records(
+def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_and_resumes(
     smoke_sweep, tmp_path, monkeypatch
 ):
-    """The long-horizon study's mechanics on the smoke grid's models: no model task for shipped
-    models, one rollout cache for a dataset's DWM runs (the first samples it, the others load it),
-    a record per finished run, and a later sitting (runs/ gone) that skips every recorded run."""
+    """The protocol grid (issue 54) at its smallest: its six methods on the shipped hopper file with
+    the smoke grid's models and tiny budgets, one seed. No model task for shipped models, one rollout
+    cache for the DWM runs (the first samples it, the other loads it), a record per finished run, and
+    a later sitting (runs/ gone) of two methods only (--methods) that skips their recorded runs."""
     output_dir, _ = smoke_sweep
     for name, value in RAY_ENV.items():
         monkeypatch.setenv(name, value)
     sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
+    protocol, smoke = sweep["GRIDS"]["protocol-hopper"], sweep["GRIDS"]["smoke"]
+    budgets = (
+        protocol.dwm_rl_iterations,
+        protocol.onestep_rl_iterations,
+        protocol.model_free_iterations,
+    )
+    assert budgets == (500_000, 200_000, 1_000_000) and protocol.seeds == (1, 2, 3)  # paper App. D
     models = output_dir / "hopper-medium-local" / "models"
     grid = dataclasses.replace(
-        sweep["GRIDS"]["smoke"], dwm_algorithms=("td3bc", "iql"), dwm_horizons=(1, 3),
-        onestep_algorithms=("td3bc",), onestep_horizons=(1,), transformer_algorithms=(),
-        model_free=("td3bc",), decision_diffuser=False, da_algorithms=(), relabel_horizons=(),
-        futures_per_pair=1, shared_cache=True, record_dir=str(tmp_path / "records"),
+        protocol, datasets=("hopper-medium-local",), dwm_horizons=(3,), seeds=(1,), futures_per_pair=1,
+        dwm_rl_iterations=20, onestep_rl_iterations=20, model_free_iterations=20,
+        rl_flags=smoke.rl_flags, record_dir=str(tmp_path / "records"),
         dwm_checkpoints={"hopper-medium-local": str(models / "dwm-T4.pt")},
         onestep_checkpoints={"hopper-medium-local": str(models / "onestep.pt")},
     )  # fmt: skip
@@ -167,21 +174,26 @@ def test_a_recorded_study_ships_its_models_shares_one_cache_and_resumes_from_its
     try:
         first = ray.get(sweep["submit"](grid, args))
         shutil.rmtree(tmp_path / "runs")  # a later sitting on another machine: the records stay
+        args.methods = ("TD3BC", "IQL")
         again = ray.get(sweep["submit"](grid, args))
     finally:
         ray.shutdown()
     assert [r["status"] for r in first] == ["done"] * 6, [r["log"] for r in first]
     assert not any(r["name"].endswith((" DWM", " model")) for r in first)  # shipped: no task
+    assert sorted(r["name"] for r in again) == [f"hopper-medium-local {m} model-free seed 1"
+                                                 for m in ("IQL", "TD3BC")]  # fmt: skip
     assert {r["status"] for r in again} == {"skipped"}
     records = {path.name: json.loads(path.read_text()) for path in (tmp_path / "records").iterdir()}
-    assert len(records) == 6
+    assert sorted(r["method"] for r in records.values()) == sorted(
+        ["DWM-TD3BC", "DWM-IQL", "OneStep-TD3BC", "OneStep-IQL", "TD3BC", "IQL"]
+    )
     dwm = [r for r in records.values() if r["method"].startswith("DWM-")]
-    assert sorted(r["rollout_cache"]["source"] for r in dwm) == ["loaded"] * 3 + ["sampled"]
-    record = records["hopper-medium-local__OneStep-TD3BC__H1__seed1.json"]
-    assert (record["method"], record["horizon"], record["seed"]) == ("OneStep-TD3BC", 1, 1)
+    assert sorted(r["rollout_cache"]["source"] for r in dwm) == ["loaded", "sampled"]
+    record = records["hopper-medium-local__OneStep-TD3BC__H5__seed1.json"]
+    assert (record["method"], record["horizon"], record["seed"]) == ("OneStep-TD3BC", 5, 1)
     assert [e["iteration"] for e in record["evaluations"]] == [20]
     assert record["cpu_time_s"] >= 0 and record["wall_time_s"] >= record["cpu_time_s"] - 1
-    assert record["command"].startswith("onestep_mve.py --algo td3bc --horizon 1")
+    assert record["command"].startswith("onestep_mve.py --algo td3bc --horizon 5")
     assert records["hopper-medium-local__TD3BC__model-free__seed1.json"]["horizon"] is None
     assert all(set(r) >= {"mean_raw_target", "target_outside_fraction", "warned_at", "diverged"}
                for r in records.values())  # fmt: skip
