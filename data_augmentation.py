@@ -1,10 +1,11 @@
-"""DA-TD3BC / DA-IQL: TD3+BC or IQL on the dataset augmented by a transition diffusion model.
+"""DA-TD3BC / DA-IQL: TD3+BC or IQL on the data plus a transition diffusion model's samples.
 
-The paper's data-augmentation baseline (App. "Additional Baselines: Data Augmentation", after
+The paper's data augmentation (DA) baseline (App. "Additional Baselines: Data Augmentation", after
 SynthER, Lu et al. 2023): an unconditional diffusion model learns the data's single transitions
-(s, a, r, s', d), trained as the DWM is (its preprocessing, K = 5, N = 3 steps); its samples join
-the real transitions, and plain TD3+BC or IQL trains on the union, exactly as the model-free twins
-of dwm_td3bc.py and dwm_iql.py do on the real data alone: the comparison differs only in the data.
+(s, a, r, s', d), trained as the Diffusion World Model (DWM) is (its preprocessing, K = 5, N = 3
+steps); its samples join the real transitions, and plain TD3+BC (twin delayed deep deterministic
+policy gradient (TD3) plus behavior cloning (BC)) or implicit Q-learning (IQL) trains on the union
+as dwm_td3bc.py and dwm_iql.py do on the real data alone: the comparison differs only in the data.
 
     python data_augmentation.py --env hopper-medium-v2 --algo td3bc
     python data_augmentation.py --env hopper-medium-v2 --model-only    # only the transition model
@@ -12,8 +13,8 @@ of dwm_td3bc.py and dwm_iql.py do on the real data alone: the comparison differs
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map, in the order the code runs: `Args`; `TransitionDiffusion`, its loss and sampler, the
 learners' networks (`# ALGO LOGIC`); `main`, whose loop is TD3+BC's and IQL's; then the copied
-blocks: data, utilities, the target watch (the bound on every TD target, and its alarm),
-evaluation, resume."""
+blocks: data, utilities, the target watch (a bound on each temporal-difference (TD) target, an
+alarm), evaluation, resume."""
 
 from __future__ import annotations
 
@@ -98,7 +99,7 @@ class Args:
     algo: Literal["td3bc", "iql"] = "td3bc"
     """DA-TD3BC or DA-IQL"""
     num_iterations: int = 1_000_000
-    """RL iterations (paper: 1e6 for model-free methods)"""
+    """reinforcement learning (RL) iterations (paper: 1e6 for model-free methods)"""
     batch_size: int = 128
     """transitions per iteration (the paper's value)"""
     gamma: float = 0.99
@@ -106,7 +107,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of every network (the paper's value)"""
     tau: float = 0.005
-    """target networks' EMA rate (the paper's w)"""
+    """target networks' exponential moving average (EMA) rate (the paper's w)"""
     policy_noise: float = 0.2
     """TD3+BC: std of the target policy's smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
@@ -122,7 +123,7 @@ class Args:
     max_weight: float = 100.0
     """IQL: clip of the advantage weights (the paper's value)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
+    """`data`: bound TD targets by the data's returns (docs/decisions.md, "Bounded TD targets")"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -147,10 +148,10 @@ ARG_INTERVALS = {
 # ALGO LOGIC: the transition diffusion model (SynthER-type, trained as the DWM), then the learners;
 # the copied blocks after `main` are the infrastructure.
 
-# Per preset: the denoiser's width and residual blocks, what it predicts, how states are
-# normalized. `paper`: SynthER's denoiser size with the DWM's noise prediction (paper Eq. 1) and
-# CDF states (the paper's DA preprocessing); `small`: about the size of train_dwm.py's small
-# preset (1M parameters), with its x0 prediction and standardized states, which learn on a CPU.
+# Per preset: the denoiser's width and residual blocks, what it predicts, how states are normalized.
+# `paper`: SynthER's size, the DWM's noise prediction (paper Eq. 1) and states by their marginal
+# cumulative distribution function (CDF), the DA preprocessing; `small`: about train_dwm.py's small
+# preset (1M parameters), its x0 prediction and standardized states, which learn on a CPU.
 PRESETS = {"paper": (2048, 6, "epsilon", "cdf"), "small": (512, 3, "x0", "gaussian")}
 EMBED_DIM = 128  # the diffusion step's sinusoidal embedding
 
@@ -175,9 +176,9 @@ class TransitionDiffusion(nn.Module):
     """An unconditional diffusion model of single transitions x = [s, a, r, s', d] (SynthER-type).
 
     In the model's space (the DWM's preprocessing, as the paper's DA runs): states by their marginal
-    CDF to [-1, 1] (or standardized), rewards min-max to [-1, 1], d = 1 at a true terminal and -1
-    elsewhere (SynthER models the terminal too). The denoiser is a residual MLP on x_k and an
-    embedding of k (SynthER's); its output is read as the noise or as x0 (config["prediction"]).
+    CDF to [-1, 1] (or standardized), rewards min-max to [-1, 1], d = 1 at a true terminal, else -1
+    (SynthER models the terminal too). The denoiser: SynthER's residual multilayer perceptron (MLP)
+    on x_k and an embedding of k; its output reads as the noise or x0 (config["prediction"]).
     """
 
     def __init__(self, config: dict):
@@ -361,7 +362,7 @@ def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> torch.Tensor
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers of 256 ReLU units (the TD3+BC and IQL networks, paper App. D)."""
+    """Two hidden layers of 256 ReLU units, a linear output (TD3+BC's and IQL's, paper App. D)."""
     layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
@@ -383,8 +384,8 @@ class TanhNormalActor(Actor):  # forward: tanh of the mean, evaluation's action
         self.log_std = nn.Parameter(torch.zeros(act_dim))
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """log pi(a | s) with the tanh change of variables; actions pulled inside |a| <= 0.999,
-        where atanh is finite (SAC policies' data lies on the bound), as dwm_iql.py does."""
+        """log pi(a | s) with the tanh change of variables; actions pulled inside |a| <= 0.999:
+        soft actor-critic policies' data lies on the bound, where atanh is infinite."""
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
@@ -427,7 +428,7 @@ def main(args: Args) -> None:
     data = Transitions(*(torch.as_tensor(column, device=device) for column in columns), continues)
 
     # The transition model: loaded from disk when it exists, else trained and saved; then its
-    # samples (SynthER's generator). With --synthetic-size 0 neither: the model-free twin.
+    # samples (SynthER's generator). With --synthetic-size 0 neither: plain TD3+BC or IQL.
     synthetic_size = len(data.rewards) if args.synthetic_size is None else args.synthetic_size
     model_path = Path(args.model_checkpoint or Path(args.output_dir) / "da" / f"{dataset.name}.pt")
     require(not model_path.is_dir(), f"--model-checkpoint {model_path} is a folder; name the file")
@@ -451,7 +452,7 @@ def main(args: Args) -> None:
     synthetic = synthesize(model, synthetic_size, args) if model else None
     buffer = Transitions(*(torch.cat(pair) for pair in zip(data, synthetic))) if model else data
     real_fraction, model_s = len(data.rewards) / len(buffer.rewards), time.time() - start_time
-    # The learners start from the seed as the twins do: with no synthetic data, the same run.
+    # Reseeded: with no synthetic data the learners repeat the model-free run to the digit.
     seed_everything(args.seed)
 
     obs_mean, obs_std = data.observations.mean(0), data.observations.std(0) + 1e-3  # real data's
@@ -464,7 +465,7 @@ def main(args: Args) -> None:
     reward_scale = 1.0 if args.algo == "td3bc" else iql_reward_scale(dataset)
     bound = args.target_bound == "data"
     watch = TargetWatch(data.rewards * reward_scale, dataset.episode_ends, args.gamma, bound)
-    if args.algo == "td3bc":  # the networks in the twins' order, so that the seed draws the same
+    if args.algo == "td3bc":  # in the model-free scripts' order: one seed draws the same weights
         actor, critic = Actor(obs_dim, act_dim).to(device), Critic(obs_dim, act_dim).to(device)
         actor_target, critic_target = copy.deepcopy(actor), copy.deepcopy(critic)
     else:
@@ -496,10 +497,9 @@ def main(args: Args) -> None:
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     start_time -= state["wall_time_s"]  # a resumed run's clocks go on
     actor_loss = value_loss = torch.zeros((), device=device)  # 0 until first computed
-    # One iteration: a batch of the buffer, the dataset's transitions and the model's synthetic ones
-    # alike (SynthER's augmentation); the one-step TD target, TD3+BC's or IQL's, clipped to the
-    # returns the data allows (the bound, not in the paper: docs/decisions.md, "Bounded TD
-    # targets"); then --algo's updates.
+    # One iteration: a batch of the buffer, real and synthetic transitions alike (SynthER's
+    # augmentation); the one-step TD target, TD3+BC's or IQL's, clipped to the returns the data
+    # allows (not in the paper: docs/decisions.md, "Bounded TD targets"); then --algo's updates.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC: a batch of the augmented buffer, uniform over real and synthetic transitions
         index = torch.randint(len(buffer.rewards), (args.batch_size,), device=device)
@@ -796,7 +796,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

@@ -3,9 +3,10 @@ inverse dynamics.
 
 A return-conditioned diffusion model of T = 32 future states s_t, ..., s_{t+T-1} given s_t, and an
 inverse dynamics model a_t = f(s_t, s_hat_{t+1}); at every environment step DD samples a whole plan
-and takes its first action (Ajay et al. 2023, as the paper configures it in App. D, "MF
-algorithms"; compared in Sec. 5 with DWM-TD3BC). It needs the diffusion model at inference time,
-which is the cost the paper measures.
+and takes its first action (Ajay et al. 2023, configured as in the paper's App. D, "MF algorithms",
+the model-free ones; compared in Sec. 5 with DWM-TD3BC, whose Diffusion World Model (DWM) has the
+same network and sampler). It needs the diffusion model at inference time, which is the cost the
+paper measures.
 
     python decision_diffuser.py --env walker2d-medium-v2
     python decision_diffuser.py --dataset-path data/walker2d-medium-local.hdf5 --preset small
@@ -14,7 +15,8 @@ Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited 
 Reading map, in the order the code runs: `Args`; `DecisionDiffuser` (the DWM's `TemporalUnet`
 over state sequences, sampled by the DWM's own `denoise`) and `Planner`, which replans at every
 step (`# ALGO LOGIC`); `main`, the training loop; then the copied blocks, the same in every script:
-data, the DWM's U-Net and sampler, utilities, the training windows, evaluation, resume."""
+data (episodes also split at seams, as the original implicit Q-learning (IQL) code does),
+the DWM's U-Net and sampler, utilities, the training windows, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -83,7 +85,7 @@ class Args:
     p_uncond: float = 0.25
     """probability of the null return condition in training, for classifier-free guidance"""
     gamma: float = 0.99
-    """discount of the return-to-go (as the DWM)"""
+    """discount of the return-to-go (RTG; as the DWM)"""
     batch_size: int = 64
     """windows per training batch (as the DWM)"""
     learning_rate: float = 1e-4
@@ -91,7 +93,7 @@ class Args:
     num_iterations: int = 2_000_000
     """training iterations of the diffusion and the inverse dynamics models, together (paper)"""
     ema_every: int = 10
-    """update the EMA weights every this many iterations (as the DWM)"""
+    """iterations between updates of the exponential moving average (EMA) weights (as the DWM)"""
     ema_decay: float = 0.995
     """EMA decay (as the DWM)"""
     ema_start: int = 2_000
@@ -132,16 +134,16 @@ ARG_INTERVALS = {
 # that DD and the DWM it is compared with have the same network (the paper gives DD no other).
 PRESETS = {"paper": (128, (1, 4, 8), "epsilon", "cdf"), "small": (32, (1, 2, 4), "x0", "gaussian")}
 # g_eval by default, as the DWM scripts take it, per task (others, medium-expert): the middle of
-# the paper's searched range (App. D); for the mazes, 0.3 (the DWM scripts' decision).
+# the paper's searched range (App. D); for the mazes, 0.3 (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
 class DecisionDiffuser(nn.Module):
     """p(s_{t+1}, ..., s_{t+T-1} | s_t, g): the DWM's U-Net over states alone; the inverse dynamics.
-    A plan x is (batch, T, obs_dim) in the model's space (states CDF-normalized to [-1, 1] or
-    standardized, as the DWM's); s_t is inpainted at every denoising step (Decision Diffuser's
-    conditioning). `unet`, `alpha_bar`, `inpaint` and `estimate_x0` are what the DWM's sampler
-    (`denoise`) uses, so the same code samples both models."""
+    A plan x is (batch, T, obs_dim) in the model's space (states mapped to [-1, 1] by their
+    cumulative distribution function (CDF) or standardized, as the DWM's); s_t is inpainted at every
+    denoising step (Decision Diffuser's conditioning). `unet`, `alpha_bar`, `inpaint` and
+    `estimate_x0` are what the DWM's sampler (`denoise`) uses: the same code samples both models."""
 
     def __init__(self, config: dict):
         super().__init__()
@@ -225,11 +227,11 @@ def diffusion_loss(model: DecisionDiffuser, x0, rtg, p_uncond: float) -> torch.T
 
 
 def inverse_dynamics_loss(model: DecisionDiffuser, states, actions) -> torch.Tensor:
-    """MSE of a_t = f(s_t, s_{t+1}) on the first pair of each window, the pair DD asks it about.
-    states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window starts at
-    a real step, so its first pair is a transition of the data (after a terminal s_{t+1} is the
-    terminal state itself). Decision Diffuser fits every pair of the window; one pair costs about a
-    tenth of the time on a CPU (decision)."""
+    """Mean squared error of a_t = f(s_t, s_{t+1}) on each window's first pair, the pair DD asks
+    it about. states (batch, T, obs_dim) in the model's space, actions (batch, T, act_dim). A window
+    starts at a real step, so its first pair is a transition of the data (after a terminal s_{t+1}
+    is the terminal state itself). Decision Diffuser fits every pair of the window; one pair costs
+    about a tenth of the time on a CPU (docs/decisions.md, "Decision Diffuser")."""
     predicted = model.inverse_dynamics(torch.cat([states[:, 0], states[:, 1]], dim=-1))
     return F.mse_loss(predicted, actions[:, 0])
 
@@ -330,15 +332,15 @@ def main(args: Args) -> None:
     loss_sums, loss_count = torch.zeros(2, device=device), 0
     # One iteration: a batch of length-T windows of states; the denoiser's loss given each window's
     # RTG (dropped with --p-uncond, for classifier-free guidance) and the inverse dynamics' loss on
-    # (s_t, s_{t+1}) -> a_t, one Adam step for both, the EMA copy after. No TD target: DD acts by
-    # planning states given g_eval (a discounted return-to-go over the RTG scale: hopper's 0.7 is
-    # 280) and the inverse dynamics' actions between them.
+    # (s_t, s_{t+1}) -> a_t, one Adam step for both, the EMA copy after. No temporal-difference
+    # target: DD acts by planning states given g_eval (a discounted return-to-go over the RTG scale:
+    # hopper's 0.7 is 280) and the inverse dynamics' actions between them.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
         batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]
         rows = batch[:, None] + offsets
         states = state_rows[rows]  # (batch, T, obs_dim)
-        # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (with CFG)
+        # "diffusion loss on the state sequence, conditioned on s_t and the RTG g_t" (g_t or null)
         state_loss = diffusion_loss(model, states, rtg_rows[rows[:, 0]], args.p_uncond)
         # "inverse dynamics loss on (s_t, s_{t+1}) -> a_t", trained with it in the same step
         action_loss = inverse_dynamics_loss(model, states, action_rows[rows])
@@ -608,7 +610,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

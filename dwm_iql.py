@@ -586,7 +586,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

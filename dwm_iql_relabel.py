@@ -1,11 +1,14 @@
 """DWM-IQL(R): DWM-IQL without the lambda-return, its DWM fine-tuned on relabelled returns-to-go.
 
-The paper's RTG-relabelling ablation (App. "Ablation: RTG Relabeling and Model Fine-tuning", after
-the Q-learning Decision Transformer of Yamagata et al. 2023): Q regresses to the plain H-step
-Diffusion-MVE target through V (Alg. 2, Alg. C.2 with lambda = 1), and after a warm-up of the first
-10% of the iterations the DWM trains on, one step per iteration, with each window's RTG relabelled
-by IQL's V: g~_t = max(g_t, r_t + gamma V(s_{t+1})). The paper finds it of limited use beside the
-lambda-return (0.61 against 0.57 for DWM-IQL without lambda) and leaves it out of DWM-IQL.
+DWM-IQL is implicit Q-learning (IQL) on targets from the futures of a Diffusion World Model (DWM).
+This is the paper's return-to-go (RTG) relabelling ablation (App. "Ablation: RTG Relabeling and
+Model Fine-tuning", after the Q-learning Decision Transformer of Yamagata et al. 2023): Q regresses
+to the plain H-step target of Diffusion-MVE (model-based value expansion, MVE, over DWM futures)
+through V (Alg. 2, Alg. C.2 with lambda = 1), and after a warm-up of the first 10% of the
+iterations the DWM trains on, one step per reinforcement learning (RL) iteration, with each
+window's RTG relabelled by IQL's V: g~_t = max(g_t, r_t + gamma V(s_{t+1})). The paper finds it of
+limited use beside the lambda-return (0.61 against 0.57 for DWM-IQL without lambda) and leaves it
+out of DWM-IQL.
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_iql_relabel.py --env hopper-medium-v2 --horizon 5
@@ -14,7 +17,8 @@ Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited 
 Reading map, in the order the code runs: `Args`; DWM-IQL(R)'s networks and `relabelled_rtg`
 (`# ALGO LOGIC`); `main`, whose loop quotes Alg. C.2; then the copied blocks, the same in every
 script: the DWM's training loss, data, the DWM's network and sampler, utilities, the training
-windows, the target watch (the bound on every TD target, and its alarm), evaluation, resume."""
+windows, the target watch (a bound on each temporal-difference (TD) target, an alarm), evaluation,
+resume."""
 
 from __future__ import annotations
 
@@ -80,7 +84,7 @@ class Args:
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range)"""
+    """g_eval, the RTG the DWM is conditioned on (None: DEFAULT_RTG's, per task)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -106,7 +110,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target network's EMA rate (the paper's w)"""
+    """target network's exponential moving average (EMA) rate (the paper's w)"""
     expectile: float = 0.7
     """expectile of the value loss (the paper's tau)"""
     beta: float = 3.0
@@ -114,7 +118,7 @@ class Args:
     max_weight: float = 100.0
     """clip of the advantage weights (the paper's value)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
+    """`data`: bound TD targets by the data's returns (docs/decisions.md, "Bounded TD targets")"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -140,7 +144,7 @@ ARG_INTERVALS = {
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (decision).
+# window RTGs of the umaze build (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -151,7 +155,7 @@ class Transitions(NamedTuple):  # the dataset's transitions, on the device
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers of 256 ReLU units (the original IQL networks, paper App. D)."""
+    """A multilayer perceptron (MLP), two hidden layers of 256 ReLU units (IQL's, paper App. D)."""
     layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
@@ -165,8 +169,8 @@ class Actor(nn.Module):
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
-        pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
-        and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
+        pulled inside |a| <= 0.999: soft actor-critic policies' data lies on the bound (atanh is
+        infinite), and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the actor's loss."""
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
@@ -187,10 +191,10 @@ class Critic(nn.Module):  # twin Q networks
 
 
 def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H}) (Def. 4.1, Alg. 2).
-    rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the episode in a
-    true terminal: past it nothing more is added, neither reward nor bootstrap. bootstrap (batch,)
-    is V at s_hat_{t+H}: DWM-IQL's target with lambda = 1."""
+    """H-step Diffusion-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_hat_{t+H}) (Def. 4.1,
+    Alg. 2). rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the
+    episode in a true terminal: past it nothing more is added, neither reward nor bootstrap.
+    bootstrap (batch,) is V at s_hat_{t+H}: DWM-IQL's target with lambda = 1."""
     target = bootstrap
     for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
         target = rewards[:, h] + gamma * continues[:, h] * target
@@ -259,8 +263,9 @@ def main(args: Args) -> None:
     critic_optimizer = torch.optim.Adam(critic.parameters(), lr=args.learning_rate)
     value_optimizer = torch.optim.Adam(value.parameters(), lr=args.learning_rate)
 
-    # The DWM's own training windows (its held-out episodes stay out), as train_dwm.py makes them:
-    # the fine-tuning data. The DWM trains on from its checkpoint's weights (decision).
+    # The DWM's own training windows (`build_windows`, its held-out episodes left out): the
+    # fine-tuning data. The DWM trains on from its checkpoint's (EMA) weights, which the sampler
+    # then uses (docs/decisions.md, "RTG relabelling, DWM-IQL(R)").
     windows = build_windows(dataset, T, world_model.config["gamma"])
     heldout = np.isin(windows.episodes, world_model.config["heldout_episodes"])
     starts = torch.as_tensor(windows.starts[~heldout], device=device)
@@ -298,8 +303,9 @@ def main(args: Args) -> None:
     raised_sum = state.get("raised_sum", torch.zeros((), device=device))  # a resumed run's sum
     # One iteration: DWM-IQL's, with the plain H-step target (no lambda-return) of a fresh DWM
     # future given g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is
-    # 280), clipped to the returns the data allows (the bound, not in the paper: docs/decisions.md);
-    # after the warm-up, also one DWM step on windows whose RTG is relabelled by V ("Ablation").
+    # 280), clipped to the returns the data allows (the bound, not in the paper: docs/decisions.md,
+    # "Bounded TD targets"); after the warm-up, also one DWM step on windows whose RTG is relabelled
+    # by V ("Ablation").
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
@@ -652,7 +658,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

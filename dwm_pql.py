@@ -1,8 +1,9 @@
-"""DWM-PQL: pessimistic Q-learning on futures imagined by a Diffusion World Model.
+"""DWM-PQL: pessimistic Q-learning (PQL) on futures imagined by a Diffusion World Model (DWM).
 
-IQL with an MSE value loss whose Q targets are H-step Diffusion-MVE targets over rewards penalized
-by the spread of m DWM samples (paper App. C.3, Alg. C.3, Eq. C.7); `--world-model none` trains the
-same learner on the dataset's transitions.
+Implicit Q-learning (IQL) with a mean squared error (MSE) value loss, whose Q targets are H-step
+Diffusion-MVE targets (model-based value expansion on DWM futures) over rewards penalized by the
+spread of m DWM samples (paper App. C.3, Alg. C.3, Eq. C.7); `--world-model none` trains the same
+learner on the dataset's transitions.
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_pql.py --env hopper-medium-v2 --horizon 5
@@ -10,8 +11,8 @@ same learner on the dataset's transitions.
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map, in the order the code runs: `Args`; DWM-PQL's networks, `penalized_rewards` and the
 target (`# ALGO LOGIC`); `main`, whose loop quotes each line of Alg. C.3; then the copied blocks,
-the same in every script: data, the DWM's network and sampler, utilities, the target watch (the
-bound on every TD target, and its alarm), the rollout cache, evaluation, resume."""
+the same in every script: data, the DWM's network and sampler, utilities, the target watch (a
+bound on each temporal-difference (TD) target, an alarm), the rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -80,7 +81,7 @@ class Args:
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range)"""
+    """g_eval, the return-to-go (RTG) the DWM is conditioned on (None: DEFAULT_RTG's, per task)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -97,7 +98,7 @@ class Args:
     """pessimism coefficient of the penalty (the paper searches 0.01, 0.1, 1.0)"""
     # --- PQL: IQL with an MSE value loss (paper App. C.3, D) ---
     num_iterations: int = 500_000
-    """RL iterations (paper: 5e5 for DWM methods, 1e6 for model-free ones)"""
+    """reinforcement learning (RL) iterations (paper: 5e5 with a world model, 1e6 without)"""
     batch_size: int = 128
     """dataset pairs per iteration (the paper's value)"""
     gamma: float = 0.99
@@ -105,13 +106,13 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target network's EMA rate (the paper's w)"""
+    """target network's exponential moving average rate (the paper's w)"""
     beta: float = 3.0
     """inverse temperature of the advantage weights (the paper's value)"""
     max_weight: float = 100.0
     """clip of the advantage weights (the paper's value)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
+    """`data`: bound TD targets by the data's returns (docs/decisions.md, "Bounded TD targets")"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -135,7 +136,7 @@ ARG_INTERVALS = {
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (decision).
+# window RTGs of the umaze build (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -150,7 +151,7 @@ class Transitions(NamedTuple):
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers of 256 ReLU units (the original IQL networks, paper App. D)."""
+    """Two hidden layers of 256 ReLU units (the original IQL networks, paper App. D)."""
     layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
@@ -165,8 +166,8 @@ class Actor(nn.Module):
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
-        pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
-        and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
+        pulled inside |a| <= 0.999: soft actor-critic policies' data lies on the bound (atanh is
+        infinite), and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the actor's loss."""
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
@@ -190,7 +191,7 @@ class Critic(nn.Module):
 
 
 def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Def. 4.1, Alg. C.3).
+    """H-step Diffusion-MVE target y = sum_h gamma^h r_{t+h} + gamma^H V(s_{t+H}) (Def. 4.1).
     rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the episode in a
     true terminal: past it nothing more is added, neither reward nor bootstrap. bootstrap (batch,)
     is the value at s_{t+H}. With H = 1 and the data's transitions it is the one-step TD target."""
@@ -609,7 +610,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

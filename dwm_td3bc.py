@@ -1,7 +1,8 @@
 """DWM-TD3BC: TD3+BC whose critic learns from futures imagined by a Diffusion World Model (DWM).
 
-The critic regresses to the H-step Diffusion-MVE target (model-based value expansion on DWM futures,
-paper Def. 4.1, Alg. 2, C.1); `--world-model none` trains plain TD3+BC (the model-free twin).
+TD3+BC is TD3 (twin delayed deep deterministic policy gradient) with a behavior cloning (BC) term in
+the actor's loss. Its critic regresses to the H-step Diffusion-MVE target (model-based value
+expansion on DWM futures, paper Def. 4.1, Alg. 2, C.1); `--world-model none` trains plain TD3+BC.
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
     python dwm_td3bc.py --env hopper-medium-v2 --horizon 5
@@ -9,8 +10,8 @@ paper Def. 4.1, Alg. 2, C.1); `--world-model none` trains plain TD3+BC (the mode
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map, in the order the code runs: `Args`; DWM-TD3BC's networks and `diffusion_mve_target`
 (`# ALGO LOGIC`); `main`, whose loop quotes each line of Alg. C.1; then the copied blocks, the same
-in every script: data, the DWM's network and sampler, utilities, the target watch (the bound on
-every TD target, and its alarm), the rollout cache, evaluation, resume."""
+in every script: data, the DWM's network and sampler, utilities, the target watch (a bound on each
+temporal-difference (TD) target, an alarm), the rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -78,7 +79,7 @@ class Args:
     horizon: int = 5
     """H, imagined steps in the target, 1 <= H < T (the paper searches 1, 3, 5, 7)"""
     rtg: float | None = None
-    """g_eval, the RTG the DWM is conditioned on (None: the middle of the paper's searched range)"""
+    """g_eval, the return-to-go (RTG) the DWM is conditioned on (None: DEFAULT_RTG's, per task)"""
     guidance: float = 1.2
     """classifier-free guidance weight omega (Decision Diffuser's 1.2; the paper gives none)"""
     sampling_steps: int = 3
@@ -91,7 +92,7 @@ class Args:
     """futures per DWM call while the cache is built (on a GPU: as many as its memory holds)"""
     # --- TD3+BC (paper App. D, Table D.1) ---
     num_iterations: int = 500_000
-    """RL iterations (paper: 5e5 for DWM methods, 1e6 for model-free ones)"""
+    """reinforcement learning (RL) iterations (paper: 5e5 with a world model, 1e6 without)"""
     batch_size: int = 128
     """dataset pairs per iteration (the paper's value)"""
     gamma: float = 0.99
@@ -99,7 +100,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of the actor and the critics (the paper's value)"""
     tau: float = 0.005
-    """target networks' EMA rate (the paper's w)"""
+    """target networks' exponential moving average rate (the paper's w)"""
     policy_noise: float = 0.2
     """std of the target policy's smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
@@ -109,7 +110,7 @@ class Args:
     alpha: float = 2.5
     """TD3+BC's alpha: lambda = alpha / mean |Q| (the paper's value)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
+    """`data`: bound TD targets by the data's returns (docs/decisions.md, "Bounded TD targets")"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -134,7 +135,7 @@ ARG_INTERVALS = {
 
 # g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (decision).
+# window RTGs of the umaze build (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -147,7 +148,7 @@ class Transitions(NamedTuple):  # the dataset's transitions, on the device
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers of 256 ReLU units (the original TD3+BC networks, paper App. D)."""
+    """Two hidden layers of 256 ReLU units (the original TD3+BC networks, paper App. D)."""
     layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
@@ -172,7 +173,7 @@ class Critic(nn.Module):  # twin Q networks (TD3's clipped double Q-learning)
 
 
 def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (Def. 4.1, Alg. 2).
+    """H-step Diffusion-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (Def. 4.1).
     rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the episode in a
     true terminal: past it nothing more is added, neither reward nor bootstrap. bootstrap (batch,)
     is the value at s_{t+H}. With H = 1 and the data's transitions it is the one-step TD target."""
@@ -183,9 +184,8 @@ def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.T
 
 
 def target_steps(futures: Futures, horizon: int):
-    """r_t..r_{t+H-1}, their continues and s_hat_{t+H} of DWM futures, sampled now or cached. The
-    DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated its continues are 0, so the target never bootstraps through a terminal."""
+    """r_t..r_{t+H-1}, their continues and s_hat_{t+H} of DWM futures, sampled now or cached; once
+    a future's terminal flag d is set its continues are 0: no bootstrap through a terminal."""
     continues = 1.0 - futures.terminals[:, :horizon].float()
     return futures.rewards[:, :horizon], continues, futures.states[:, horizon]
 
@@ -221,7 +221,7 @@ def main(args: Args) -> None:
     def normalize(obs: torch.Tensor) -> torch.Tensor:
         return (obs - obs_mean) / obs_std
 
-    def rollout(batch: Transitions) -> Futures:  # the whole futures (T steps): DWM-IQL's too
+    def rollout(batch: Transitions) -> Futures:  # all T steps, whatever H: one cache for every H
         return sample_futures(world_model, *batch[:2], torch.full_like(batch.rewards, rtg),
                               args.guidance, args.sampling_steps, args.temperature)  # fmt: skip
 
@@ -233,13 +233,13 @@ def main(args: Args) -> None:
 
     algorithm, size = ("DWM-TD3BC" if world_model else "TD3+BC"), len(data.rewards)
     print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # twin: td3bc
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # plain: td3bc
     parts = {"actor": actor, "critic": critic, "actor_target": actor_target, "watch": watch,
              "critic_target": critic_target, "actor_optimizer": actor_optimizer,
              "critic_optimizer": critic_optimizer}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
     start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
-    if world_model and args.futures_per_pair > 0:  # DWM-IQL's key too: one file for both
+    if world_model and args.futures_per_pair > 0:  # no learner in the key: any run may share it
         key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
                "temperature": args.temperature}  # fmt: skip
         cache, cache_report = rollout_cache(rollout, data, checkpoint_path, key, args)
@@ -256,9 +256,9 @@ def main(args: Args) -> None:
     actor_loss = torch.zeros((), device=device)  # logged as 0 until the first delayed actor update
     # One iteration: a batch of dataset pairs (s_t, a_t); a DWM future of each, sampled given g_eval
     # (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or cached; the
-    # H-step Diff-MVE target of its rewards and the target critic at s_hat_{t+H}, clipped to the
-    # data's feasible returns (the bound, not in the paper: docs/decisions.md); a critic step; and
-    # every 2nd iteration an actor step.
+    # H-step Diffusion-MVE target of its rewards and the target critic at s_hat_{t+H}, clipped to
+    # the data's feasible returns (the bound, not in the paper: docs/decisions.md, "Bounded TD
+    # targets"); a critic step; and every 2nd iteration an actor step.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
@@ -561,7 +561,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

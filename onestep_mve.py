@@ -1,9 +1,13 @@
-"""OneStep-TD3BC / -IQL / -PQL: the one-step Gaussian dynamics baseline with standard MVE.
+"""OneStep-TD3BC / -IQL / -PQL: model-based value expansion (MVE) on a one-step Gaussian model.
 
-The dynamics model of the paper's App. B is trained (or loaded from disk); the imagined trajectory
-then alternates it and the current policy from the dataset's (s_t, a_t) (App. C, end), and the
-critic regresses to the H-step MVE target (Feinberg et al. 2018). `benchmarks/prediction_error.py`
-compares its per-step prediction error with a DWM's on the same held-out windows (paper App. E).
+The paper's one-step baseline: the dynamics model of App. B is trained (or loaded from disk); the
+imagined trajectory then alternates it and the current policy from the dataset's (s_t, a_t) (App. C,
+end), and the critic regresses to the H-step MVE target (Feinberg et al. 2018). The offline
+reinforcement learning (RL) algorithms: TD3+BC, TD3 (twin delayed deep deterministic policy
+gradient) with a behavior cloning (BC) term in the actor's loss; implicit Q-learning (IQL); and
+pessimistic Q-learning (PQL), IQL with a mean squared error (MSE) value loss and rewards lowered
+by the model's uncertainty. `benchmarks/prediction_error.py` compares the model's per-step
+prediction error with a Diffusion World Model's (DWM) on the same held-out windows (paper App. E).
 
     python onestep_mve.py --env hopper-medium-v2 --algo iql --horizon 3
     python onestep_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only   # the model
@@ -11,8 +15,8 @@ compares its per-step prediction error with a DWM's on the same held-out windows
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map, in the order the code runs: `Args`; `GaussianDynamics`, `imagined_rollout` and the
 three learners' networks (`# ALGO LOGIC`); `main`, the model's training and the loop; then the
-copied blocks: data, utilities, the held-out episodes, the target watch (the bound on every TD
-target, and its alarm), evaluation, resume."""
+copied blocks: data, utilities, the held-out episodes, the target watch (the bound on every
+temporal-difference (TD) target, and its alarm), evaluation, resume."""
 
 from __future__ import annotations
 
@@ -72,7 +76,7 @@ class Args:
     eval_env: str | None = None
     """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     holdout_fraction: float = 0.0
-    """fraction of episodes the dynamics model does not train on, the same as train_dwm.py's"""
+    """fraction of episodes the dynamics model does not train on (the same ones as the DWM's)"""
     # --- one-step dynamics model (paper App. B) ---
     model_checkpoint: str | None = None
     """one-step model, trained here when missing (None: {output-dir}/onestep/{dataset}.pt)"""
@@ -83,7 +87,7 @@ class Args:
     model_learning_rate: float = 1e-4
     """Adam learning rate of the dynamics model (the paper's value)"""
     model_only: bool = False
-    """train (or find) the dynamics model and stop (benchmarks/sweep.py's first stage)"""
+    """train (or find) the dynamics model and stop (the first stage of a sweep)"""
     # --- offline RL with MVE (paper App. C end, D.3) ---
     algo: Literal["td3bc", "iql", "pql"] = "iql"
     """OneStep-TD3BC, OneStep-IQL or OneStep-PQL"""
@@ -98,7 +102,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target networks' EMA rate (the paper's w)"""
+    """target networks' exponential moving average (EMA) rate (the paper's w)"""
     policy_noise: float = 0.2
     """TD3+BC: std of the target policy's smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
@@ -116,7 +120,7 @@ class Args:
     kappa: float = 0.1
     """PQL: pessimism coefficient of the uncertainty penalty (the paper searches 0.01, 0.1, 1)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
+    """`data`: bound TD targets by the data's returns (docs/decisions.md, "Bounded TD targets")"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -164,8 +168,9 @@ def terminated(task: str, obs: torch.Tensor) -> torch.Tensor:
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256, layers: int = 3) -> nn.Sequential:
-    """`layers` linear layers of `hidden` ReLU units: 3 for actors and critics (the original TD3+BC
-    and IQL networks, paper App. D), 4 for the dynamics model (App. B)."""
+    """A multilayer perceptron (MLP) of `layers` linear layers, the `layers - 1` hidden ones of
+    `hidden` ReLU units: 3 layers (two hidden) for actors and critics (the original TD3+BC and IQL
+    networks, paper App. D), 4 (three hidden) for the dynamics model (App. B)."""
     sizes = [in_dim] + [hidden] * (layers - 1)
     hidden_layers = [m for a, b in itertools.pairwise(sizes) for m in (nn.Linear(a, b), nn.ReLU())]
     return nn.Sequential(*hidden_layers, nn.Linear(sizes[-1], out_dim))
@@ -174,8 +179,8 @@ def mlp(in_dim: int, out_dim: int, hidden: int = 256, layers: int = 3) -> nn.Seq
 class GaussianDynamics(nn.Module):
     """f(s_{t+1}, r_t | s_t, a_t) = N(mu, diag(sigma^2)), mean and variance heads each a 4-layer MLP
     of 256 ReLU units, SoftPlus on the variance (paper App. B, after MOReL). Inputs and targets are
-    standardized with the training data's statistics. Decision: the target is (s_{t+1} - s_t, r_t),
-    the state change, as MOPO and MBPO predict it (the same Gaussian)."""
+    standardized with the training data's statistics. The target is (s_{t+1} - s_t, r_t), the state
+    change, as MOPO and MBPO predict it (the same Gaussian; decisions.md, "One-step model")."""
 
     def __init__(self, config: dict):
         super().__init__()
@@ -201,7 +206,8 @@ class GaussianDynamics(nn.Module):
 
 
 def gaussian_nll(mean, variance, target) -> torch.Tensor:
-    """-log N(target; mean, diag(variance)), averaged over the batch: the model's loss (App. B)."""
+    """The negative log-likelihood (NLL) -log N(target; mean, diag(variance)), averaged over the
+    batch: the model's loss (App. B)."""
     nll = math.log(2 * math.pi) + variance.log() + (target - mean).pow(2) / variance
     return 0.5 * nll.sum(-1).mean()
 
@@ -304,8 +310,8 @@ class TanhNormalActor(DeterministicActor):  # forward: tanh of the mean, evaluat
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
-        pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
-        and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
+        pulled inside |a| <= 0.999: soft actor-critic policies' data lies on the bound (atanh is
+        infinite), and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the actor's loss."""
         return self.distribution(obs).log_prob(action.clamp(-0.999, 0.999)).sum(-1)
 
 
@@ -426,10 +432,10 @@ def main(args: Args) -> None:
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
     start_time, tick = time.time() - state["wall_time_s"], time.time()  # resumed: the clocks go on
     # One iteration: a batch of dataset pairs (s_t, a_t); H steps from each by the one-step model
-    # and the current policy (MVE: model-based value expansion), the rewards lowered by the model's
-    # uncertainty for PQL; the H-step target of them and the critic (TD3+BC) or V (IQL, PQL) at the
-    # last state, clipped to the returns the data allows (the bound, not in the paper:
-    # docs/decisions.md, "Bounded TD targets"); then --algo's updates.
+    # and the current policy (MVE), the rewards lowered by the model's uncertainty for PQL
+    # (decisions.md, "OneStep-PQL's penalty"); the H-step target of them and the critic (TD3+BC) or
+    # V (IQL, PQL) at the last state, clipped to the returns the data allows (the bound, not in the
+    # paper: docs/decisions.md, "Bounded TD targets"); then --algo's updates.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
         batch = Transitions(*(column[index] for column in data))
@@ -728,7 +734,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

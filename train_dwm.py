@@ -1,17 +1,21 @@
 """Train the Diffusion World Model (DWM) on a D4RL dataset: the checkpoint the RL scripts load.
 
-The DWM is a conditional diffusion model of a length-T window of the future,
-p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 4.1, Alg. 1, A).
+The DWM is a conditional diffusion model of a length-T window of the future given the return-to-go
+(RTG) g_t: p(r_t, s_{t+1}, r_{t+1}, ..., s_{t+T-1}, r_{t+T-1} | s_t, a_t, g_t) (paper Sec. 4.1,
+Alg. 1, A). The reinforcement learning (RL) scripts sample futures from its checkpoint: an
+exponential moving average (EMA) of the trained weights.
 
     python train_dwm.py --env hopper-medium-v2
     python train_dwm.py --env hopper-medium-v2 --prediction-error   # per-step MSE, held-out data
 
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map, in the order the code runs: `Args`; the presets, `diffusion_loss` of Alg. 1 (the
-`dwm-loss` block), the normalizers and `prediction_error` (`# ALGO LOGIC`); `main`, whose loop is
-Alg. 1's; then the copied blocks the RL scripts share: data, the DWM itself (`dwm-network`:
-`TemporalUnet`, `DiffusionWorldModel` with its normalizers and inpainting; `dwm-sampler`, Alg. 2),
-utilities, and the training windows with their RTG (`dwm-windows`)."""
+`dwm-loss` block), the normalizers (states by their cumulative distribution function (CDF) or by
+mean and std) and `prediction_error` (`# ALGO LOGIC`); `main`, whose loop is Alg. 1's; then the
+copied blocks the RL scripts share: data (cut into episodes, at seams too, as the code of
+implicit Q-learning (IQL) does), the DWM itself (`dwm-network`: `TemporalUnet`,
+`DiffusionWorldModel` with its normalizers and inpainting; `dwm-sampler`, Alg. 2), utilities, and
+the training windows with their RTG (`dwm-windows`)."""
 
 from __future__ import annotations
 
@@ -565,7 +569,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

@@ -1,11 +1,16 @@
 """T-TD3BC / T-IQL / T-PQL: Diffusion-MVE with a Transformer world model in place of the DWM.
 
 The paper's ablation "Diffusion Model v.s. Transformer" (Sec. 5.4, App. "Algorithm with
-Transformer-based World Model"): a causal Transformer in the style of Online Decision Transformer
-predicts the DWM's future state-reward sequence from (s_t, a_t) and a target RTG, but one step at a
-time. The RL side is the DWM scripts' own (Definition 4.1's target, DWM-IQL's lambda-return,
-DWM-PQL's penalty), so that only the world model differs. `benchmarks/prediction_error.py` gives
-its per-step prediction error on the held-out windows of the DWM's (paper App. E).
+Transformer-based World Model"): a causal Transformer in the style of Decision Transformer (DT) and
+Online DT (ODT) predicts the future state-reward sequence of a Diffusion World Model (DWM) from
+(s_t, a_t) and a target RTG (return-to-go), but one step at a time. Its reinforcement learning (RL)
+side is the paper's DWM methods', so that only the world model differs: Diffusion-MVE, the H-step
+target of model-based value expansion (MVE) over the world model's futures (Def. 4.1), DWM-IQL's
+lambda-return, DWM-PQL's penalty. The learners: TD3+BC, TD3 (twin delayed deep deterministic policy
+gradient) with a behavior cloning (BC) term in the actor's loss; implicit Q-learning (IQL); and
+pessimistic Q-learning (PQL), IQL with a mean squared error (MSE) value loss and rewards penalized
+by the spread of m futures. `benchmarks/prediction_error.py` gives the model's per-step prediction
+error on the held-out windows of the DWM's (paper App. E).
 
     python transformer_mve.py --env hopper-medium-v2 --algo td3bc --horizon 5
     python transformer_mve.py --env hopper-medium-v2 --holdout-fraction 0.05 --model-only
@@ -13,8 +18,8 @@ its per-step prediction error on the held-out windows of the DWM's (paper App. E
 Paper: Ding, Zhang, Tian, Zheng (2024), https://arxiv.org/abs/2402.03570 (cited as "paper").
 Reading map, in the order the code runs: `Args`; `TransformerWorldModel`, `sample_futures`, the
 targets (`# ALGO LOGIC`); `main`, the model's training and the loop; then the copied blocks: data,
-utilities, training windows, the target watch (the bound on every TD target, and its alarm), the
-rollout cache, evaluation, resume."""
+utilities, training windows, the target watch (the bound on every temporal-difference (TD) target,
+and its alarm), the rollout cache, evaluation, resume."""
 
 from __future__ import annotations
 
@@ -74,7 +79,7 @@ class Args:
     eval_env: str | None = None
     """gymnasium env of the data (None: from --env, e.g. Hopper-v4)"""
     holdout_fraction: float = 0.0
-    """fraction of episodes the Transformer does not train on, the same as train_dwm.py's"""
+    """fraction of episodes the Transformer does not train on (the same ones as the DWM's)"""
     # --- the Transformer world model (paper App., after ODT) ---
     model_checkpoint: str | None = None
     """the Transformer, trained here when missing (None: {output-dir}/transformer/{dataset}.pt)"""
@@ -83,7 +88,7 @@ class Args:
     sequence_length: int = 8
     """T, steps of a training window: the DWM's, so that both models learn the same windows"""
     model_iterations: int = 100_000
-    """training iterations of the Transformer (Decision Transformer's 10 x 10,000, decision)"""
+    """training iterations (DT's 10 x 10,000; decisions.md, "Transformer world model")"""
     model_batch_size: int = 256
     """windows per Transformer batch (ODT's value)"""
     model_learning_rate: float = 1e-4
@@ -97,7 +102,7 @@ class Args:
     grad_clip: float = 0.25
     """gradient-norm clip of the Transformer (ODT's value)"""
     model_only: bool = False
-    """train (or find) the Transformer and stop (benchmarks/sweep.py's first stage)"""
+    """train (or find) the Transformer and stop (the first stage of a sweep)"""
     # --- Diffusion-MVE with the Transformer's futures (paper Alg. 2, App. D.3) ---
     algo: Literal["td3bc", "iql", "pql"] = "td3bc"
     """T-TD3BC, T-IQL or T-PQL"""
@@ -110,9 +115,9 @@ class Args:
     cache_batch_size: int = 4096
     """futures per Transformer rollout while the cache is built (on a GPU: as many as fit)"""
     lam: float = 0.95
-    """T-IQL: lambda of the lambda-return, DWM-IQL's (paper App. E); 1: plain Diff-MVE"""
+    """T-IQL: lambda of the lambda-return (paper App. E); 1: the plain Diffusion-MVE target"""
     num_samples: int = 4
-    """T-PQL: m, futures per pair for the uncertainty penalty (DWM-PQL's 4)"""
+    """T-PQL: m, futures per pair for the uncertainty penalty (MOReL's ensemble size, as DWM-PQL)"""
     kappa: float = 0.1
     """T-PQL: pessimism coefficient of the penalty (the paper searches 0.01, 0.1, 1.0)"""
     # --- offline RL (paper App. D, Table D.1) ---
@@ -125,7 +130,7 @@ class Args:
     learning_rate: float = 3e-4
     """Adam learning rate of the actor, the critics and the value network (the paper's value)"""
     tau: float = 0.005
-    """target networks' EMA rate (the paper's w)"""
+    """target networks' exponential moving average (EMA) rate (the paper's w)"""
     policy_noise: float = 0.2
     """TD3+BC: std of the target policy's smoothing noise (the paper's value)"""
     noise_clip: float = 0.5
@@ -141,7 +146,7 @@ class Args:
     max_weight: float = 100.0
     """IQL and PQL: clip of the advantage weights (the paper's value)"""
     target_bound: Literal["data", "none"] = "data"
-    """`data`: clip TD targets to the returns the data's rewards allow (decision); `none`: don't"""
+    """`data`: bound TD targets by the data's returns (docs/decisions.md, "Bounded TD targets")"""
     # --- evaluation and logging ---
     eval_every: int = 5_000
     """evaluate the policy every this many iterations"""
@@ -198,8 +203,9 @@ class TransformerWorldModel(nn.Module):
     for the first one are masked out as zeros"), and the reward with the DWM's terminal flag d. Each
     has its own linear embedding plus a learned embedding of h, then a LayerNorm (DT and ODT). As
     ODT predicts the next state from the action's token, the output at a_{t+h} gives a Gaussian over
-    (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and the logit of d_{t+h} (decision: PQL
-    needs the spread of several samples, Diff-MVE the terminal flag that the DWM models)."""
+    (s_{t+h+1} - s_{t+h}, r_{t+h}) in standardized units and the logit of d_{t+h} (decisions.md,
+    "Transformer world model": T-PQL needs the spread of several samples, Diffusion-MVE the
+    terminal flag that the DWM models)."""
 
     def __init__(self, config: dict):
         super().__init__()
@@ -255,11 +261,12 @@ class TransformerWorldModel(nn.Module):
 
 
 def world_model_loss(model: TransformerWorldModel, window: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Gaussian NLL of (s_{t+h+1} - s_{t+h}, r_{t+h}) and BCE of d_{t+h} at every step, teacher
-    forced (paper App.: "state and reward prediction loss", not DT's action loss). window: "rtg"
-    (batch, T), "states" (batch, T, obs_dim), "actions" (batch, T, act_dim), "rewards" (batch, T),
-    "terminated" (batch, T), dataset units. Only a_t enters, as in `sample_futures`; the window's
-    last step has no next state, so it trains the reward and the flag alone."""
+    """Gaussian negative log-likelihood of (s_{t+h+1} - s_{t+h}, r_{t+h}) and binary cross-entropy
+    of d_{t+h} at every step, teacher forced (paper App.: "state and reward prediction loss", not
+    DT's action loss). window: "rtg" (batch, T), "states" (batch, T, obs_dim), "actions" (batch, T,
+    act_dim), "rewards" (batch, T), "terminated" (batch, T), dataset units. Only a_t enters, as in
+    `sample_futures`; the window's last step has no next state, so it trains the reward and the flag
+    alone."""
     states = model.normalize_states(window["states"])
     rewards = model.normalize_rewards(window["rewards"])
     terminated = window["terminated"].float()
@@ -314,7 +321,7 @@ def window_batch(steps: dict, starts: np.ndarray, length: int) -> dict:
 
 def train_world_model(dataset: Dataset, windows: Windows, train, heldout, args: Args, device):
     """Fit the Transformer to the training windows with ODT's optimizer settings (AdamW for its
-    LAMB, decision)."""
+    LAMB; decisions.md, "Transformer world model")."""
     config = {"dataset": dataset.name, "obs_dim": dataset.observations.shape[1],
               "act_dim": dataset.actions.shape[1], "sequence_length": args.sequence_length,
               "embed_dim": PRESETS[args.preset], "layers": 4, "heads": 4, "dropout": args.dropout,
@@ -379,7 +386,8 @@ def load_world_model(path: Path, dataset: Dataset, device: torch.device) -> Tran
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int = 256) -> nn.Sequential:
-    """Three linear layers of 256 ReLU units (the original TD3+BC and IQL networks, App. D)."""
+    """A multilayer perceptron: two hidden layers of 256 ReLU units, three linear layers in all
+    (the original TD3+BC and IQL networks, App. D)."""
     layers = [nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
@@ -404,8 +412,8 @@ class TanhNormalActor(DeterministicActor):  # forward: tanh of the mean, evaluat
 
     def log_prob(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """log pi(a | s) of dataset actions, with the tanh change of variables. Actions are first
-        pulled inside |a| <= 0.999: SAC policies' data lies on the bound, where atanh is infinite,
-        and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the AWR loss."""
+        pulled inside |a| <= 0.999: soft actor-critic policies' data lies on the bound (atanh is
+        infinite), and at 1 - 1e-6 (atanh 7.25) a few actions would dominate the actor's loss."""
         std = self.log_std.clamp(-5, 2).exp()  # unvalidated: a check is a GPU sync per call
         normal = torch.distributions.Normal(self.net(obs), std, validate_args=False)
         pi = TransformedDistribution(normal, TanhTransform(cache_size=1), validate_args=False)
@@ -425,10 +433,10 @@ class Critic(nn.Module):
 
 
 def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.Tensor:
-    """H-step Diff-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (Def. 4.1, Alg. 2).
-    rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the episode in a
-    true terminal: past it nothing more is added, neither reward nor bootstrap. bootstrap (batch,)
-    is the value at s_{t+H}."""
+    """H-step Diffusion-MVE target y = sum_h gamma^h r_{t+h} + gamma^H Q(s_{t+H}) (Def. 4.1,
+    Alg. 2). rewards and continues are (batch, H), continues[:, h] = 0 when step t+h ends the
+    episode in a true terminal: past it nothing more is added, neither reward nor bootstrap.
+    bootstrap (batch,) is the value at s_{t+H}."""
     target = bootstrap
     for h in reversed(range(rewards.shape[1])):  # y_h = r_h + gamma * c_h * y_{h+1}
         target = rewards[:, h] + gamma * continues[:, h] * target
@@ -436,9 +444,9 @@ def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.T
 
 
 def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch.Tensor:
-    """Diff-MVE's lambda-return, T-IQL's target as DWM-IQL's (paper App. E, Eq. E.1, as
-    docs/decisions.md reads it). rewards, continues: (batch, H); values: (batch, H), values[:, h] =
-    V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
+    """Diffusion-MVE's lambda-return, T-IQL's target as it is DWM-IQL's (paper App. E, Eq. E.1;
+    docs/decisions.md, "The lambda-return"). rewards, continues: (batch, H); values: (batch, H),
+    values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
     Q_{t+h} = r_{t+h} + gamma c_{t+h} ((1 - lam) V(s_hat_{t+h+1}) + lam Q_{t+h+1})."""
     target = values[:, -1]
     for h in reversed(range(rewards.shape[1])):
@@ -450,8 +458,8 @@ def penalized_rewards(rewards, next_states, terminals, kappa: float) -> torch.Te
     """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2)
     (paper Eq. C.7). rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals
     (batch, m, H) of m futures, the states in the learner's normalized units; returns (batch, H).
-    As in DWM-PQL, the mean and the max at step h run over the futures still running there (not
-    terminated before h)."""
+    The mean and the max at step h run over the futures still running there (not terminated
+    before h), as for DWM-PQL (docs/decisions.md, "PQL")."""
     running = F.pad(~terminals[:, :, :-1], (1, 0), value=True).float()  # (batch, m, H)
     mean = (rewards * running).sum(1) / running.sum(1).clamp(min=1)
     reward_gaps = (rewards[:, :, None] - rewards[:, None]).pow(2)  # (batch, m, m, H)
@@ -464,8 +472,8 @@ def imagined_rollout(model, batch: Transitions, rtg: float, args: Args, normaliz
     """Transformer futures of the dataset's (s_t, a_t): rewards r_t..r_{t+H-1} (scaled as the
     learner sees them, penalized for T-PQL), continues and s_hat_{t+1..t+H} (normalized), of shapes
     (batch, H), (batch, H), (batch, H, obs_dim). T-PQL samples m futures per pair and keeps the
-    first one's states and terminals (as DWM-PQL); once a future has terminated its continues are 0:
-    the target never bootstraps through it."""
+    first one's states and terminals (as Alg. C.3 writes); once a future has terminated its
+    continues are 0: the target never bootstraps through it."""
     pql = args.algo == "pql"
     size, m = len(batch.actions), args.num_samples if pql else 1
     g_eval = torch.full((size * m,), rtg, device=batch.actions.device)
@@ -600,7 +608,7 @@ def main(args: Args) -> None:
     actor_loss, value_loss = torch.zeros((), device=device), torch.zeros((), device=device)
     # One iteration: a batch of dataset pairs (s_t, a_t); H steps from each by the Transformer, one
     # token step at a time given g_eval (a return-to-go over the task's RTG scale: hopper's 9.0 is
-    # Decision Transformer's 3600), or read from the rollout cache; --algo's target (Diff-MVE's; its
+    # DT's 3600), or read from the rollout cache; --algo's target (Diffusion-MVE's; its
     # lambda-return for IQL; penalized for PQL), clipped to the returns the data allows (the bound,
     # not in the paper: docs/decisions.md, "Bounded TD targets"); then --algo's updates.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
@@ -617,7 +625,7 @@ def main(args: Args) -> None:
             else:
                 rewards, continues, future_obs = rollout(batch)
             last_obs = future_obs[:, -1]
-            # the DWM scripts' bounded targets: H-step Diff-MVE (TD3+BC, PQL), lambda-return (IQL)
+            # the DWM methods' targets: H-step Diffusion-MVE (TD3+BC, PQL), lambda-return (IQL)
             if args.algo == "td3bc":  # target policy smoothing (TD3)
                 noise = torch.randn_like(batch.actions) * args.policy_noise
                 noise = noise.clamp(-args.noise_clip, args.noise_clip)
@@ -915,7 +923,7 @@ def load_dataset(env: str | None, dataset_path: str | None, data_dir: str, eval_
     obs, next_obs = arrays["observations"], arrays["next_observations"]
     # Episodes end at a terminal or a timeout (D4RL's qlearning_dataset drops timeout steps; we keep
     # those with a next observation), and where a row does not continue the one before (a seam,
-    # such as the join of medium-expert's two parts; the original IQL code splits there too).
+    # such as the join of medium-expert's two parts: the implicit Q-learning code splits there too).
     flagged = np.flatnonzero(arrays["terminals"].astype(bool) | arrays["timeouts"].astype(bool))
     seams = np.flatnonzero(np.linalg.norm(obs[1:] - next_obs[:-1], axis=1) > 1e-6)
     ends = np.union1d(np.union1d(flagged + 1, seams + 1), [len(obs)])

@@ -25,6 +25,7 @@ sparse-reward table; `local-mazes` first builds the medium and large files into 
 """
 
 import dataclasses
+import hashlib
 import json
 import os
 import subprocess
@@ -34,6 +35,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import h5py
 import ray
 import torch
 import tyro
@@ -384,6 +386,11 @@ def write_record(record: dict, command: list[str], wall: float, cpu: float) -> N
     shown = [Path(part).relative_to(ROOT).as_posix() if part.startswith(str(ROOT)) else part
              for part in command[1:]]  # fmt: skip
     entry |= {"wall_time_s": round(wall), "cpu_time_s": round(cpu), "command": " ".join(shown)}
+    if "--dataset-path" in command:  # the file the run read, by its size and hash
+        data = Path(command[command.index("--dataset-path") + 1])
+        with h5py.File(data, "r") as file:
+            entry["transitions"] = len(file["rewards"])
+        entry["dataset_sha256"] = hashlib.sha256(data.read_bytes()).hexdigest()
     path = Path(record["path"])
     path.parent.mkdir(parents=True, exist_ok=True)
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")

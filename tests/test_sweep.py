@@ -1,6 +1,7 @@
 """benchmarks/sweep.py: the smoke grid end to end through a real local Ray, resumption, and a failing run."""
 
 import dataclasses
+import hashlib
 import json
 import os
 import runpy
@@ -195,6 +196,10 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     assert record["cpu_time_s"] >= 0 and record["wall_time_s"] >= record["cpu_time_s"] - 1
     assert record["command"].startswith("onestep_mve.py --algo td3bc --horizon 5")
     assert records["hopper-medium-local__TD3BC__model-free__seed1.json"]["horizon"] is None
+    shipped = hashlib.sha256((ROOT / "data" / "hopper-medium-local.hdf5").read_bytes()).hexdigest()
+    assert {(r["transitions"], r["dataset_sha256"]) for r in records.values()} == {
+        (20_000, shipped)
+    }
     assert all(set(r) >= {"mean_raw_target", "target_outside_fraction", "warned_at", "diverged"}
                for r in records.values())  # fmt: skip
 
