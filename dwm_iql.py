@@ -210,9 +210,8 @@ def iql_reward_scale(dataset: Dataset) -> float:
 
 
 def target_steps(futures: Futures, horizon: int, reward_scale: float):
-    """r_t..r_{t+H-1} (scaled), continues, s_hat_{t+1..t+H} of DWM futures, sampled now or cached.
-    The DWM flags true terminals (train_dwm.py models a terminal flag d): once a sampled future has
-    terminated its continues are 0, so the target never bootstraps through a terminal."""
+    """r_t..r_{t+H-1} (scaled), continues, s_hat_{t+1..t+H} of DWM futures, sampled now or cached;
+    once a future's terminal flag d is set its continues are 0: no bootstrap through a terminal."""
     rewards = futures.rewards[:, :horizon] * reward_scale
     return rewards, 1.0 - futures.terminals[:, :horizon].float(), futures.states[:, 1 : horizon + 1]
 
@@ -323,7 +322,8 @@ def main(args: Args) -> None:
         q1, q2 = critic(obs, batch.actions)
         critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
-        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
+        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped
+        # (C.5), Q the online critics as Alg. C.2 has it (CORL's: the target ones; see decisions.md)
         weights = torch.exp(args.beta * (torch.min(q1, q2) - v).detach()).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
 

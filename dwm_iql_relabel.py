@@ -334,7 +334,8 @@ def main(args: Args) -> None:
         q1, q2 = critic(obs, batch.actions)
         critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
-        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped (C.5)
+        # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped
+        # (C.5), Q the online critics as Alg. C.2 has it (CORL's: the target ones; see decisions.md)
         with torch.no_grad():
             weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
