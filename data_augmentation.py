@@ -262,7 +262,7 @@ def diffusion_loss(model: TransitionDiffusion, x0: torch.Tensor) -> torch.Tensor
 
 @torch.no_grad()
 def sample_rows(model: TransitionDiffusion, count: int, sampling_steps: int, temperature: float):
-    """`count` rows of the model's space by the DWM's stride sampler (paper App. A, Eq. A.1): N of
+    """`count` rows of the model's space by the DWM's stride sampler (paper App. A, Eq. A.2): N of
     the K steps, the posterior q(x_{k'} | x_k, x0) over each stride, noise scaled by alpha."""
     device, diffusion_steps = model.alpha_bar.device, len(model.alpha_bar) - 1
     x = torch.randn(count, model.dim, device=device)  # x_K ~ N(0, I)

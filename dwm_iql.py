@@ -133,9 +133,9 @@ ARG_INTERVALS = {
 
 # ALGO LOGIC: DWM-IQL (paper App. C.2); the copied blocks after `main` are the infrastructure.
 
-# g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
+# g_eval by default, per task (most files, medium-expert files): the middle of the paper's range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (docs/decisions.md, "The mazes").
+# RTGs of maze2d-umaze-local's windows (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -186,7 +186,7 @@ class Critic(nn.Module):  # twin Q networks
 
 
 def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch.Tensor:
-    """Diffusion-MVE's lambda-return (paper App. E, Eq. E.1, as docs/decisions.md reads it).
+    """Diffusion-MVE's lambda-return (paper App. E, Eq. E.2, as docs/decisions.md reads it).
     rewards, continues: (batch, H), continues[:, h] = 0 when step t+h ends the episode in a true
     terminal; values: (batch, H), values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H})
     back to h = 0: Q_{t+h} = r_{t+h} + gamma c_{t+h} ((1 - lam) V(s_hat_{t+h+1}) + lam Q_{t+h+1}).
@@ -273,7 +273,7 @@ def main(args: Args) -> None:
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
              "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None
     if world_model and args.futures_per_pair > 0:  # no learner in the key: any run may share it
         key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
                "temperature": args.temperature}  # fmt: skip
@@ -289,9 +289,9 @@ def main(args: Args) -> None:
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     # One iteration: a batch of dataset pairs (s_t, a_t); a DWM future of each, sampled given g_eval
-    # (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or read from the
-    # rollout cache; the target y, the lambda-return of its (scaled) rewards and V at its states,
-    # clipped to the returns the data allows (the bound, not in the paper: docs/decisions.md,
+    # (a return-to-go, gamma 0.99, divided by the task's RTG scale: hopper's 0.7 is 280 in reward
+    # units) or cached; the target y, the lambda-return of its (IQL-scaled) rewards and V at its
+    # states, clipped to the returns the data allows (the bound, not in the paper: decisions.md,
     # "Bounded TD targets"); then V, the critic towards y, and the actor (advantage-weighted).
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.2): "Sample state-action pair (s_t, a_t) from D_offline"
@@ -323,7 +323,7 @@ def main(args: Args) -> None:
         critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped
-        # (C.5), Q the online critics as Alg. C.2 has it (CORL's: the target ones; see decisions.md)
+        # (C.5), Q the online critics as Alg. C.2 has it (CORL's IQL: the target ones; decisions.md)
         weights = torch.exp(args.beta * (torch.min(q1, q2) - v).detach()).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
 
@@ -734,7 +734,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by CDF (as SynthER; decisions.md) or z-score."""
+        """States to the model's space (or back) by CDF (SynthER, Lu et al. 2023) or z-score."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -810,7 +810,7 @@ def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int
 
 
 def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
-    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.1; Ho et al. eq. 7)."""
+    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.2; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
     mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
     return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()

@@ -142,9 +142,9 @@ ARG_INTERVALS = {
 # ALGO LOGIC: DWM-IQL(R) (paper App. C.2 and "Ablation: RTG Relabeling"); the copied blocks after
 # `main` are the infrastructure.
 
-# g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
+# g_eval by default, per task (most files, medium-expert files): the middle of the paper's range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (docs/decisions.md, "The mazes").
+# RTGs of maze2d-umaze-local's windows (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -302,7 +302,7 @@ def main(args: Args) -> None:
     finetune_loss = raised = torch.zeros((), device=device)  # 0 until the warm-up ends
     raised_sum = state.get("raised_sum", torch.zeros((), device=device))  # a resumed run's sum
     # One iteration: DWM-IQL's, with the plain H-step target (no lambda-return) of a fresh DWM
-    # future given g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is
+    # future given g_eval (a return-to-go, gamma 0.99, over the task's RTG scale: hopper's 0.7 is
     # 280), clipped to the returns the data allows (the bound, not in the paper: docs/decisions.md,
     # "Bounded TD targets"); after the warm-up, also one DWM step on windows whose RTG is relabelled
     # by V ("Ablation").
@@ -335,7 +335,7 @@ def main(args: Args) -> None:
         critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped
-        # (C.5), Q the online critics as Alg. C.2 has it (CORL's: the target ones; see decisions.md)
+        # (C.5), Q the online critics as Alg. C.2 has it (CORL's IQL: the target ones; decisions.md)
         with torch.no_grad():
             weights = torch.exp(args.beta * (torch.min(q1, q2) - v)).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
@@ -807,7 +807,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by CDF (as SynthER; decisions.md) or z-score."""
+        """States to the model's space (or back) by CDF (SynthER, Lu et al. 2023) or z-score."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -883,7 +883,7 @@ def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int
 
 
 def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
-    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.1; Ho et al. eq. 7)."""
+    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.2; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
     mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
     return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()

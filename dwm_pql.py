@@ -2,7 +2,7 @@
 
 Implicit Q-learning (IQL) with a mean squared error (MSE) value loss, whose Q targets are H-step
 Diffusion-MVE targets (model-based value expansion on DWM futures) over rewards penalized by the
-spread of m DWM samples (paper App. C.3, Alg. C.3, Eq. C.7); `--world-model none` trains the same
+spread of m DWM samples (paper App. C.3, Alg. C.3, Eq. C.8); `--world-model none` trains the same
 learner on the dataset's transitions.
 
     python train_dwm.py --env hopper-medium-v2          # once: the DWM checkpoint
@@ -134,9 +134,9 @@ ARG_INTERVALS = {
 
 # ALGO LOGIC: DWM-PQL (paper App. C.3); the copied blocks after `main` are the infrastructure.
 
-# g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
+# g_eval by default, per task (most files, medium-expert files): the middle of the paper's range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (docs/decisions.md, "The mazes").
+# RTGs of maze2d-umaze-local's windows (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -203,7 +203,7 @@ def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.T
 
 def penalized_rewards(rewards, states, terminals, kappa: float) -> torch.Tensor:
     """r~_t' = mean_i r^i_t' - kappa max_{i,j} (|r^i_t' - r^j_t'|^2 + ||s^i_t'+1 - s^j_t'+1||^2)
-    (paper Eq. C.7). rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals
+    (paper Eq. C.8). rewards (batch, m, T), states (batch, m, T, obs_dim) and terminals
     (batch, m, T) of m samples; returns (batch, T - 1): every step but the window's last, which has
     no next state. Decisions: distances in the learner's normalized units; the mean and the max at
     step t' run over the samples still running there (not terminated before t'), so that a sample
@@ -298,7 +298,7 @@ def main(args: Args) -> None:
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
              "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None
     if world_model and args.futures_per_pair > 0:  # the penalty's settings key a cache of its own
         key = {"rtg": rtg, "kappa": args.kappa, "guidance": args.guidance, "horizon": args.horizon,
                "sampling_steps": args.sampling_steps, "temperature": args.temperature,
@@ -315,8 +315,8 @@ def main(args: Args) -> None:
 
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     # One iteration: a batch of dataset pairs (s_t, a_t); m DWM futures of each, sampled given
-    # g_eval (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or read from
-    # the rollout cache, the first one's rewards lowered by the m samples' spread (Eq. C.7); the
+    # g_eval (a return-to-go, gamma 0.99, divided by the task's RTG scale: hopper's 0.7 is 280) or
+    # cached, the first one's rewards lowered by the m samples' spread (Eq. C.8); the
     # H-step target of them and V at s_hat_{t+H}, clipped to the returns the data allows (the bound,
     # not in the paper: docs/decisions.md, "Bounded TD targets"); then V, the critic and the actor.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
@@ -327,7 +327,7 @@ def main(args: Args) -> None:
 
         with torch.no_grad():
             # "Sample m subtrajectories ~ p_theta(. | s_t, a_t, g_eval)"; "Modify the rewards of the
-            # first subtrajectory as in Eq. C.7" (inside imagined_rollout)
+            # first subtrajectory as in Eq. C.8" (inside imagined_rollout)
             if cache:  # one of the M cached futures of each pair
                 choice = torch.randint(args.futures_per_pair, (args.batch_size,), device=device)
                 rewards, continues, last_obs = (x[index, choice] for x in cache)
@@ -350,7 +350,7 @@ def main(args: Args) -> None:
         critic_loss = update(critic_optimizer, F.mse_loss(q1, target) + F.mse_loss(q2, target))
 
         # "update the actor": advantage-weighted regression, exp(beta (min_i Q_i - V)) clipped
-        # (C.5), Q the online critics as Alg. C.3 has it (CORL's: the target ones; see decisions.md)
+        # (C.5), Q the online critics as Alg. C.3 has it (CORL's IQL: the target ones; decisions.md)
         weights = torch.exp(args.beta * (torch.min(q1, q2) - v).detach()).clamp(max=args.max_weight)
         actor_loss = update(actor_optimizer, -(weights * actor.log_prob(obs, batch.actions)).mean())
 
@@ -759,7 +759,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by CDF (as SynthER; decisions.md) or z-score."""
+        """States to the model's space (or back) by CDF (SynthER, Lu et al. 2023) or z-score."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -835,7 +835,7 @@ def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int
 
 
 def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
-    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.1; Ho et al. eq. 7)."""
+    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.2; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
     mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
     return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()

@@ -133,9 +133,9 @@ ARG_INTERVALS = {
 
 # ALGO LOGIC: DWM-TD3BC (paper App. C.1); after `main`, the copied blocks: the infrastructure.
 
-# g_eval by default, per task (others, medium-expert): the middle of the paper's searched range
+# g_eval by default, per task (most files, medium-expert files): the middle of the paper's range
 # (App. D, Table D.2); for the mazes, where it gives none, 0.3, about the 99th percentile of the
-# window RTGs of the umaze build (docs/decisions.md, "The mazes").
+# RTGs of maze2d-umaze-local's windows (docs/decisions.md, "The mazes").
 DEFAULT_RTG = {"hopper": (0.7, 0.8), "walker2d": (0.7, 0.9), "halfcheetah": (0.5, 0.7)}
 
 
@@ -238,7 +238,7 @@ def main(args: Args) -> None:
              "critic_target": critic_target, "actor_optimizer": actor_optimizer,
              "critic_optimizer": critic_optimizer}  # fmt: skip
     run_dir, state = start_run(args, f"{dataset.name}__{exp_name}__{args.seed}", parts, device)
-    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None  # resumed: on
+    start_time, cache, cache_report = time.time() - state["wall_time_s"], None, None
     if world_model and args.futures_per_pair > 0:  # no learner in the key: any run may share it
         key = {"rtg": rtg, "guidance": args.guidance, "sampling_steps": args.sampling_steps,
                "temperature": args.temperature}  # fmt: skip
@@ -255,10 +255,10 @@ def main(args: Args) -> None:
     evaluations, train_time, tick = state["evaluations"], state["train_time"], time.time()
     actor_loss = torch.zeros((), device=device)  # logged as 0 until the first delayed actor update
     # One iteration: a batch of dataset pairs (s_t, a_t); a DWM future of each, sampled given g_eval
-    # (a discounted return-to-go over the task's RTG scale: hopper's 0.7 is 280) or cached; the
-    # H-step Diffusion-MVE target of its rewards and the target critic at s_hat_{t+H}, clipped to
-    # the data's feasible returns (the bound, not in the paper: docs/decisions.md, "Bounded TD
-    # targets"); a critic step; and every 2nd iteration an actor step.
+    # (a return-to-go, gamma 0.99, divided by the task's RTG scale: hopper's 0.7 is 280 in reward
+    # units) or cached; the H-step Diffusion-MVE target of its rewards and the target critic at
+    # s_hat_{t+H}, clipped to the data's feasible returns (a bound not in the paper: decisions.md,
+    # "Bounded TD targets"); a critic step; and every 2nd iteration an actor step.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC (paper Alg. C.1): "Sample state-action pair (s_t, a_t) from D_offline"
         index = torch.randint(len(data.rewards), (args.batch_size,), device=device)
@@ -709,7 +709,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by CDF (as SynthER; decisions.md) or z-score."""
+        """States to the model's space (or back) by CDF (SynthER, Lu et al. 2023) or z-score."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -785,7 +785,7 @@ def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int
 
 
 def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
-    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.1; Ho et al. eq. 7)."""
+    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.2; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
     mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
     return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()

@@ -717,7 +717,7 @@ class DiffusionWorldModel(nn.Module):
         self.register_buffer("x0_high", torch.ones(transition_dim))
 
     def normalize_states(self, states: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-        """States to the model's space (or back) by CDF (as SynthER; decisions.md) or z-score."""
+        """States to the model's space (or back) by CDF (SynthER, Lu et al. 2023) or z-score."""
         if self.state_normalizer == "gaussian":
             mean, std = self.state_mean, self.state_std
             return states * std + mean if inverse else (states - mean) / std
@@ -793,7 +793,7 @@ def stride_schedule(diffusion_steps: int, sampling_steps: int) -> list[tuple[int
 
 
 def posterior(x_k, x0, alpha_bar, alpha_bar_prev):
-    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.1; Ho et al. eq. 7)."""
+    """Mean and std of q(x_{k-1} | x_k, x0) over a strided step (paper Eq. A.2; Ho et al. eq. 7)."""
     beta = 1 - alpha_bar / alpha_bar_prev
     mean = alpha_bar_prev.sqrt() * beta * x0 + (1 - beta).sqrt() * (1 - alpha_bar_prev) * x_k
     return mean / (1 - alpha_bar), (beta * (1 - alpha_bar_prev) / (1 - alpha_bar)).sqrt()

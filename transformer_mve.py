@@ -444,7 +444,7 @@ def diffusion_mve_target(rewards, continues, bootstrap, gamma: float) -> torch.T
 
 
 def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch.Tensor:
-    """Diffusion-MVE's lambda-return, T-IQL's target as it is DWM-IQL's (paper App. E, Eq. E.1;
+    """Diffusion-MVE's lambda-return, T-IQL's target as it is DWM-IQL's (paper App. E, Eq. E.2;
     docs/decisions.md, "The lambda-return"). rewards, continues: (batch, H); values: (batch, H),
     values[:, h] = V(s_hat_{t+h+1}). From Q_{t+H} = V(s_hat_{t+H}) back to h = 0:
     Q_{t+h} = r_{t+h} + gamma c_{t+h} ((1 - lam) V(s_hat_{t+h+1}) + lam Q_{t+h+1})."""
@@ -456,7 +456,7 @@ def lambda_return(rewards, continues, values, gamma: float, lam: float) -> torch
 
 def penalized_rewards(rewards, next_states, terminals, kappa: float) -> torch.Tensor:
     """r~_h = mean_i r^i_h - kappa max_{i,j} (|r^i_h - r^j_h|^2 + ||s^i_{h+1} - s^j_{h+1}||^2)
-    (paper Eq. C.7). rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals
+    (paper Eq. C.8). rewards (batch, m, H), next_states (batch, m, H, obs_dim) and terminals
     (batch, m, H) of m futures, the states in the learner's normalized units; returns (batch, H).
     The mean and the max at step h run over the futures still running there (not terminated
     before h), as for DWM-PQL (docs/decisions.md, "PQL")."""

@@ -1,5 +1,5 @@
 """The compounding-error study: per-step prediction error of the DWM, the one-step model and the Transformer on the
-same held-out windows (paper App. E, "World Modeling: Prediction Error Analysis", Table E.1).
+same held-out windows (paper App. E, "World Modeling: Prediction Error Analysis", Table E.2).
 
 Each model is given a held-out window's s_t and its true a_t (the DWM and the Transformer also its RTG) and predicts
 the window's T steps; the error per step is the MSE against the data, in dataset units. The DWM predicts the window

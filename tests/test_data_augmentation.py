@@ -57,7 +57,7 @@ def test_the_clip_range_decodes_to_the_datas_range_in_its_units(dataset):
 
 
 def test_the_last_sampling_step_returns_the_clipped_x0_estimate(dataset, monkeypatch):
-    """At k' = 0 (alpha_bar = 1) the posterior has no noise and its mean is x0 (Eq. A.1)."""
+    """At k' = 0 (alpha_bar = 1) the posterior has no noise and its mean is x0 (Eq. A.2)."""
     model, _ = tiny_model(dataset, "cdf")
     constant = torch.linspace(-3, 3, model.dim)
     monkeypatch.setattr(model, "forward", lambda x, k: constant.expand(len(x), -1))
