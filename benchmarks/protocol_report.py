@@ -28,7 +28,14 @@ from horizon_report import best, cells, cost, family_of, gain, last_three  # the
 from report import bootstrap  # rliable's stratified bootstrap, seeded as the other reports
 
 # The paper's hopper-medium-v2 row (its main table, x 100; ../METHOD.md section 6 of the team's notes)
-PAPER = {"OneStep-TD3BC": 39, "OneStep-IQL": 45, "DWM-TD3BC": 65, "DWM-IQL": 54, "TD3BC": 58, "IQL": 48}
+PAPER = {
+    "OneStep-TD3BC": 39,
+    "OneStep-IQL": 45,
+    "DWM-TD3BC": 65,
+    "DWM-IQL": 54,
+    "TD3BC": 58,
+    "IQL": 48,
+}
 METHODS = ("DWM-TD3BC", "OneStep-TD3BC", "TD3BC", "DWM-IQL", "OneStep-IQL", "IQL")
 SEEDS = (1, 2, 3)
 
@@ -47,17 +54,23 @@ def final(record: dict) -> float:
     return float(record["evaluations"][-1]["normalized_mean"])
 
 
+def estimate(func, *scores: np.ndarray, sign: str = "") -> str:
+    """rliable's point estimate of func and its 95% interval, as `point [low, high]`."""
+    point, (low, high) = (float(np.ravel(x)[0]) for x in bootstrap(func, *scores))
+    return f"{point:{sign}.1f} [{low:{sign}.1f}, {high:{sign}.1f}]"
+
+
 def interval(scores: list[float]) -> str:
     """The seeds' mean ± std [rliable's 95% interval of the mean]."""
-    point, (low, high) = bootstrap(lambda x: x.mean(), np.array(scores)[:, None])
-    del point
-    return (f"{np.mean(scores):.1f} ± {np.std(scores):.1f} [{float(np.ravel(low)[0]):.1f}, "
-            f"{float(np.ravel(high)[0]):.1f}]")  # fmt: skip
+    mean = estimate(lambda x: x.mean(), np.array(scores)[:, None])
+    return f"{mean.split()[0]} ± {np.std(scores):.1f} {' '.join(mean.split()[1:])}"
 
 
 def table(grouped: dict[tuple, list[dict]]) -> list[str]:
-    lines = ["| method | H | seeds | best | last three | final | paper | mean raw target | outside | "
-             "warned, diverged |", "| --- " * 10 + "|"]  # fmt: skip
+    head = (
+        "method | H | seeds | best | last three | final | paper | mean raw target | outside | alarm"
+    )
+    lines = [f"| {head} (warned, diverged) |", "| --- " * 10 + "|"]
     for (_, method, horizon), runs in sorted(grouped.items(), key=lambda i: METHODS.index(i[0][1])):
         target = np.mean([r["mean_raw_target"] for r in runs])
         outside = np.mean([r["target_outside_fraction"] for r in runs])
@@ -84,15 +97,17 @@ def comparisons(grouped: dict[tuple, list[dict]]) -> list[str]:
                 cells_ += ["(not yet)", f"{PAPER[f'DWM-{family}'] - PAPER[other]:+d}"]
                 continue
             a, b = (np.array([[last_three(r)] for r in side]) for side in (dwm, runs))
-            point, (low, high) = bootstrap(lambda x, y: x.mean() - y.mean(), a, b)
-            cells_ += [f"{float(np.ravel(point)[0]):+.1f} [{float(np.ravel(low)[0]):+.1f}, "
-                       f"{float(np.ravel(high)[0]):+.1f}]", f"{PAPER[f'DWM-{family}'] - PAPER[other]:+d}"]  # fmt: skip
+            difference = estimate(lambda x, y: x.mean() - y.mean(), a, b, sign="+")
+            cells_ += [difference, f"{PAPER[f'DWM-{family}'] - PAPER[other]:+d}"]
         lines.append(f"| {family} | {' | '.join(cells_)} |")
     return lines
 
 
 def hours(grouped: dict[tuple, list[dict]]) -> list[str]:
-    lines = ["| method | CPU hours a run | wall hours a run | CPU hours, all seeds |", "| --- " * 4 + "|"]
+    lines = [
+        "| method | CPU hours a run | wall hours a run | CPU hours, all seeds |",
+        "| --- " * 4 + "|",
+    ]
     for (_, method, _), runs in sorted(grouped.items(), key=lambda i: METHODS.index(i[0][1])):
         cpu = [r["cpu_time_s"] / 3600 for r in runs]
         wall = np.mean([r["wall_time_s"] / 3600 for r in runs])
@@ -111,7 +126,9 @@ def draw(grouped: dict[tuple, list[dict]], path: Path) -> None:
     for (_, method, _), runs in sorted(grouped.items(), key=lambda i: METHODS.index(i[0][1])):
         ax = axes[("TD3BC", "IQL").index(family_of(method))]
         steps = [e["iteration"] for e in runs[0]["evaluations"]]
-        curves = np.array([[e["normalized_mean"] for e in r["evaluations"]][: len(steps)] for r in runs])
+        curves = np.array(
+            [[e["normalized_mean"] for e in r["evaluations"]][: len(steps)] for r in runs]
+        )
         color = colors.get(method.split("-")[0], "gray")
         ax.plot(steps, curves.mean(0), color=color, label=f"{method} ({len(runs)} seeds)")
         ax.fill_between(steps, curves.min(0), curves.max(0), color=color, alpha=0.15)
@@ -128,7 +145,7 @@ def draw(grouped: dict[tuple, list[dict]], path: Path) -> None:
     figure.savefig(path, dpi=110)
 
 
-def report(records: list[dict], folder: Path) -> str:
+def report(records: list[dict], folder: str) -> str:
     grouped = cells(records)
     dataset = records[0]["dataset"]
     found = {(r["method"], r["seed"]) for r in records}
@@ -137,7 +154,7 @@ def report(records: list[dict], folder: Path) -> str:
     named = ", ".join(f"{n:,} transitions, SHA-256 {h[:8]}...{h[-8:]}" for n, h in data if h)
     status = (f"complete: all {len(records)} runs" if not missing
               else f"partial: {len(records)} of {len(METHODS) * len(SEEDS)} runs; missing {', '.join(missing)}")  # fmt: skip
-    parts = [f"{dataset} ({named}), records in {folder.relative_to(ROOT).as_posix()}/: {status}.",
+    parts = [f"{dataset} ({named}), records in {folder}/: {status}.",
              "", "Normalized scores, the seeds' mean ± std [95% interval of the mean]:", "",
              *table(grouped), "", "The DWM against its model-free twin and the one-step model (last three):",
              "", *comparisons(grouped), "", *gain(grouped, 5), "", *hours(grouped), "", *cost(grouped)]  # fmt: skip
@@ -149,8 +166,10 @@ if __name__ == "__main__":
     folder = ROOT / args.records
     records = [json.loads(path.read_text()) for path in sorted(folder.glob("*__seed*.json"))]
     if not records:
-        sys.exit(f"error: no records in {folder}; run `python benchmarks/sweep.py --grid protocol-hopper`")
-    text = report(records, folder)
+        sys.exit(
+            f"error: no records in {folder}; run `python benchmarks/sweep.py --grid protocol-hopper`"
+        )
+    text = report(records, args.records)
     print(text)
     if args.output:
         (ROOT / args.output).write_text(text)

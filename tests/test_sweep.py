@@ -202,6 +202,14 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     }
     assert all(set(r) >= {"mean_raw_target", "target_outside_fraction", "warned_at", "diverged"}
                for r in records.values())  # fmt: skip
+    # the report from these records: a partial grid says what is missing
+    protocol_report = runpy.run_path(str(ROOT / "benchmarks" / "protocol_report.py"))
+    text = protocol_report["report"](list(records.values()), "records")
+    assert "partial: 6 of 18 runs; missing DWM-TD3BC seed 2, DWM-TD3BC seed 3," in text
+    assert all(f"| {method} | " in text for method in protocol_report["METHODS"])
+    assert "| TD3BC | " in text and "The DWM's gain over the one-step model" in text
+    protocol_report["draw"](protocol_report["cells"](list(records.values())), tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 0
 
 
 def test_a_study_of_two_files_queues_its_runs_seed_by_seed_behind_every_cache(tmp_path):
