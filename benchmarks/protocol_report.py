@@ -56,7 +56,8 @@ def final(record: dict) -> float:
 
 def estimate(func, *scores: np.ndarray, sign: str = "") -> str:
     """rliable's point estimate of func and its 95% interval, as `point [low, high]`."""
-    point, (low, high) = (float(np.ravel(x)[0]) for x in bootstrap(func, *scores))
+    point, (low, high) = bootstrap(func, *scores)
+    point, low, high = (float(np.ravel(x)[0]) for x in (point, low, high))
     return f"{point:{sign}.1f} [{low:{sign}.1f}, {high:{sign}.1f}]"
 
 
@@ -135,7 +136,6 @@ def draw(grouped: dict[tuple, list[dict]], path: Path) -> None:
         ax.axhline(PAPER[method], color=color, ls=":", lw=1)
     for ax, family in zip(axes, ("TD3BC", "IQL")):
         ax.set(title=f"{family} family (dotted: the paper's score)", xlabel="RL iterations")
-        ax.set_xscale("linear")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("normalized score (seeds' mean, lowest to highest)")
