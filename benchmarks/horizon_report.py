@@ -46,6 +46,15 @@ class Args:
     """the figure to write ('' for none)"""
 
 
+def load_records(records: str, grid: str) -> list[dict]:
+    """A study's records (the sweep's one JSON file a finished run), or a one-line error naming its grid."""
+    folder = ROOT / records
+    found = [json.loads(path.read_text()) for path in sorted(folder.glob("*__seed*.json"))]
+    if not found:
+        sys.exit(f"error: no records in {folder}; run `python benchmarks/sweep.py --grid {grid}`")
+    return found
+
+
 def last_three(record: dict) -> float:
     return float(np.mean([e["normalized_mean"] for e in record["evaluations"][-3:]]))
 
@@ -218,14 +227,9 @@ def draw(grouped: dict[tuple, list[dict]], path: Path) -> None:
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    folder = ROOT / args.records
-    records = [json.loads(path.read_text()) for path in sorted(folder.glob("*__seed*.json"))]
-    if not records:
-        sys.exit(
-            f"error: no records in {folder}; run `python benchmarks/sweep.py --grid local-horizon`"
-        )
+    records = load_records(args.records, "local-horizon")
     grouped = cells(records)
-    print(f"{len(records)} runs recorded in {folder}\n")
+    print(f"{len(records)} runs recorded in {ROOT / args.records}\n")
     print(
         "\n".join(table(grouped))
         + "\n\n"

@@ -14,7 +14,6 @@ the runs still missing named.
     python benchmarks/protocol_report.py --records DIR --output DIR/report.md --figure DIR/curves.png
 """
 
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,10 +23,18 @@ import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
-from horizon_report import best, cells, cost, family_of, gain, last_three  # the same statistics
+from horizon_report import (  # the same statistics
+    best,
+    cells,
+    cost,
+    family_of,
+    gain,
+    last_three,
+    load_records,
+)
 from report import bootstrap  # rliable's stratified bootstrap, seeded as the other reports
 
-# The paper's hopper-medium-v2 row (its main table, x 100; ../METHOD.md section 6 of the team's notes)
+# The paper's hopper-medium-v2 row (its main table of D4RL results, x 100)
 PAPER = {
     "OneStep-TD3BC": 39,
     "OneStep-IQL": 45,
@@ -163,12 +170,7 @@ def report(records: list[dict], folder: str) -> str:
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
-    folder = ROOT / args.records
-    records = [json.loads(path.read_text()) for path in sorted(folder.glob("*__seed*.json"))]
-    if not records:
-        sys.exit(
-            f"error: no records in {folder}; run `python benchmarks/sweep.py --grid protocol-hopper`"
-        )
+    records = load_records(args.records, "protocol-hopper")
     text = report(records, args.records)
     print(text)
     if args.output:
