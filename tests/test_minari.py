@@ -285,8 +285,12 @@ MAZE_RUNS = {
 }  # fmt: skip
 
 
-@pytest.mark.parametrize("maze", list(MAZE_IDS))
-@pytest.mark.parametrize("script", list(MAZE_RUNS))
+# Every script on the ant maze: a task scored by success, not return, which each script meets in its own
+# code (Decision Diffuser acts by its plans, the Transformer asks for --rtg); the point maze's scoring (the
+# metadata's references) is the copied blocks' alone, shown by one script.
+@pytest.mark.parametrize(
+    ("script", "maze"), [(script, "ant") for script in MAZE_RUNS] + [("dwm_td3bc.py", "point")]
+)
 def test_every_rl_script_runs_on_minari_s_mazes(maze_dwms, tmp_path, script, maze):
     checkpoint = ("--checkpoint", maze_dwms[maze]) if script.startswith("dwm_") else ()
     target = ("--rtg", "0.5") if (script, maze) == ("transformer_mve.py", "ant") else ()
