@@ -333,8 +333,8 @@ def main(args: Args) -> None:
     # One iteration: a batch of length-T windows of states; the denoiser's loss given each window's
     # RTG (dropped with --p-uncond, for classifier-free guidance) and the inverse dynamics' loss on
     # (s_t, s_{t+1}) -> a_t, one Adam step for both, the EMA copy after. No temporal-difference
-    # target: DD acts by planning states given g_eval (a discounted return-to-go over the RTG scale:
-    # hopper's 0.7 is 280) and the inverse dynamics' actions between them.
+    # target: DD acts by planning states given g_eval (a discounted return-to-go divided by the
+    # task's RTG scale: hopper's 0.7 is 280) and the inverse dynamics' actions between them.
     for iteration in range(state["iterations_done"] + 1, args.num_iterations + 1):
         # ALGO LOGIC: a batch of length-T windows of the data, states in the model's space
         batch = starts[torch.randint(len(starts), (args.batch_size,), device=device)]

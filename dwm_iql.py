@@ -268,7 +268,7 @@ def main(args: Args) -> None:
 
     algorithm, size = ("DWM-IQL" if world_model else "IQL"), len(data.rewards)
     print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # plain: iql
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # no DWM: iql
     parts = {"actor": actor, "critic": critic, "value": value, "critic_target": critic_target,
              "actor_optimizer": actor_optimizer, "critic_optimizer": critic_optimizer,
              "value_optimizer": value_optimizer, "watch": watch}  # fmt: skip

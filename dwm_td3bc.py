@@ -233,7 +233,7 @@ def main(args: Args) -> None:
 
     algorithm, size = ("DWM-TD3BC" if world_model else "TD3+BC"), len(data.rewards)
     print(f"{algorithm} on {dataset.name} ({size} transitions), {setting}, device {device}")
-    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # plain: td3bc
+    exp_name = args.exp_name if world_model else args.exp_name.removeprefix("dwm_")  # no DWM: td3bc
     parts = {"actor": actor, "critic": critic, "actor_target": actor_target, "watch": watch,
              "critic_target": critic_target, "actor_optimizer": actor_optimizer,
              "critic_optimizer": critic_optimizer}  # fmt: skip

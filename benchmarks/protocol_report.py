@@ -61,17 +61,16 @@ def final(record: dict) -> float:
     return float(record["evaluations"][-1]["normalized_mean"])
 
 
-def estimate(func, *scores: np.ndarray, sign: str = "") -> str:
-    """rliable's point estimate of func and its 95% interval, as `point [low, high]`."""
+def estimate(func, *scores: np.ndarray) -> tuple[float, float, float]:
+    """rliable's point estimate of func and its 95% stratified-bootstrap interval."""
     point, (low, high) = bootstrap(func, *scores)
-    point, low, high = (float(np.ravel(x)[0]) for x in (point, low, high))
-    return f"{point:{sign}.1f} [{low:{sign}.1f}, {high:{sign}.1f}]"
+    return tuple(float(np.ravel(x)[0]) for x in (point, low, high))
 
 
 def interval(scores: list[float]) -> str:
     """The seeds' mean ± std [rliable's 95% interval of the mean]."""
-    mean = estimate(lambda x: x.mean(), np.array(scores)[:, None])
-    return f"{mean.split()[0]} ± {np.std(scores):.1f} {' '.join(mean.split()[1:])}"
+    mean, low, high = estimate(lambda x: x.mean(), np.array(scores)[:, None])
+    return f"{mean:.1f} ± {np.std(scores):.1f} [{low:.1f}, {high:.1f}]"
 
 
 def table(grouped: dict[tuple, list[dict]]) -> list[str]:
@@ -98,16 +97,15 @@ def comparisons(grouped: dict[tuple, list[dict]]) -> list[str]:
     lines = ["| family | DWM - model-free [95% CI] | paper | DWM - one-step [95% CI] | paper |",
              "| --- " * 5 + "|"]  # fmt: skip
     for family in ("TD3BC", "IQL"):
-        cells_ = []
+        row, dwm = [], by_method.get(f"DWM-{family}")
         for other in (family, f"OneStep-{family}"):
-            dwm, runs = by_method.get(f"DWM-{family}"), by_method.get(other)
-            if not dwm or not runs:
-                cells_ += ["(not yet)", f"{PAPER[f'DWM-{family}'] - PAPER[other]:+d}"]
-                continue
-            a, b = (np.array([[last_three(r)] for r in side]) for side in (dwm, runs))
-            difference = estimate(lambda x, y: x.mean() - y.mean(), a, b, sign="+")
-            cells_ += [difference, f"{PAPER[f'DWM-{family}'] - PAPER[other]:+d}"]
-        lines.append(f"| {family} | {' | '.join(cells_)} |")
+            runs, shown = by_method.get(other), "(not yet)"
+            if dwm and runs:
+                a, b = (np.array([[last_three(r)] for r in side]) for side in (dwm, runs))
+                point, low, high = estimate(lambda x, y: x.mean() - y.mean(), a, b)
+                shown = f"{point:+.1f} [{low:+.1f}, {high:+.1f}]"
+            row += [shown, f"{PAPER[f'DWM-{family}'] - PAPER[other]:+d}"]
+        lines.append(f"| {family} | {' | '.join(row)} |")
     return lines
 
 

@@ -606,11 +606,11 @@ def submit(grid: Grid, args: Args) -> list:
                         None,
                     )
                 )
-        methods = ", ".join(dict.fromkeys(run[0] for run in runs))
-        for method in set(args.methods) - {run[0] for run in runs}:
-            sys.exit(
-                f"error: --methods {method} is not a method of this grid; choose from {methods}"
-            )
+        methods = dict.fromkeys(run[0] for run in runs)  # the grid's, in its order
+        unknown = set(args.methods) - set(methods)
+        if unknown:
+            sys.exit(f"error: --methods {min(unknown)} is not a method of this grid; choose from "
+                     f"{', '.join(methods)}")  # fmt: skip
         runs = [run for run in runs if not args.methods or run[0] in args.methods]
         queue += [(seed, dataset, data, *run) for run in runs for seed in grid.seeds]
     cache_refs = {}  # dataset: the run that samples its shared cache
