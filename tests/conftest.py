@@ -1,11 +1,15 @@
 """Shared fixtures: tiny D4RL-format HDF5 files written from real gymnasium MuJoCo rollouts, tiny world models."""
 
+import contextlib
 import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import tempfile
+import threading
 from pathlib import Path
 
 import gymnasium as gym
@@ -107,16 +111,55 @@ def hopper_file(made_once) -> Path:
     return made_once("data", write) / "hopper-tiny-v2.hdf5"
 
 
+class PreloadedPython:
+    """This worker's tests/preloaded_python.py: started at the first script run, kept for the rest."""
+
+    process: subprocess.Popen | None = None
+
+    @classmethod
+    def run(cls, request: dict, timeout: float) -> int:
+        if cls.process is None or cls.process.poll() is not None:
+            cls.process = subprocess.Popen(
+                [sys.executable, str(ROOT / "tests" / "preloaded_python.py")],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT,
+            )  # fmt: skip
+        expired = threading.Event()
+
+        def kill(pid: int) -> None:
+            expired.set()
+            with contextlib.suppress(ProcessLookupError):  # it may end as the time does
+                os.killpg(pid, signal.SIGKILL)
+
+        try:
+            cls.process.stdin.write(json.dumps(request) + "\n")
+            cls.process.stdin.flush()
+            timer = threading.Timer(
+                timeout, kill, (json.loads(cls.process.stdout.readline())["pid"],)
+            )
+            timer.start()
+            returncode = json.loads(cls.process.stdout.readline())["returncode"]
+            timer.cancel()
+        except BaseException:  # an interrupted test: the next run starts a fresh one
+            cls.process.kill()
+            cls.process = None
+            raise
+        if expired.is_set():
+            raise subprocess.TimeoutExpired(request["args"], timeout)
+        return returncode
+
+
 def run_script(script: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    """Run one of the project's scripts as a user would, returning its output."""
-    return subprocess.run(
-        [sys.executable, str(ROOT / script), *map(str, args)],
-        check=False,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-    )
+    """Run one of the project's scripts as a user would (`python script args`), returning its output.
+
+    It runs in a fork of tests/preloaded_python.py, which has imported torch and the other libraries
+    once for this worker: the script's own `__main__`, argv, environment, exit code and output."""
+    with tempfile.TemporaryDirectory() as folder:
+        out, err = Path(folder, "stdout"), Path(folder, "stderr")
+        request = {"script": str(ROOT / script), "args": list(map(str, args)), "cwd": str(ROOT),
+                   "env": dict(os.environ), "stdout": str(out), "stderr": str(err)}  # fmt: skip
+        returncode = PreloadedPython.run(request, timeout)
+        command = [sys.executable, str(ROOT / script), *request["args"]]
+        return subprocess.CompletedProcess(command, returncode, out.read_text(), err.read_text())
 
 
 @pytest.fixture(scope="session")
