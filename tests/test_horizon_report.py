@@ -2,10 +2,8 @@
 hand-made records whose numbers are known."""
 
 import json
-import subprocess
-import sys
 
-from conftest import ROOT
+from conftest import run_script
 
 
 def record(method: str, horizon, seed: int, last_three: float) -> dict:
@@ -34,10 +32,7 @@ def test_the_report_gives_the_table_the_gain_at_the_best_h_and_the_figure(tmp_pa
             path = folder / f"walker2d-medium-local__{method}__H{horizon}__seed{seed}.json"
             path.write_text(json.dumps(record(method, horizon, seed, value)))
     figure = tmp_path / "figure.png"
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "horizon_report.py"), "--records", str(folder),
-         "--figure", str(figure)], capture_output=True, text=True, cwd=ROOT, check=False,
-    )  # fmt: skip
+    result = run_script("benchmarks/horizon_report.py", "--records", folder, "--figure", figure)
     assert result.returncode == 0, result.stderr
     out = result.stdout
     assert "12 runs recorded" in out

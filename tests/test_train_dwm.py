@@ -2,15 +2,12 @@
 
 import json
 import math
-import os
-import subprocess
-import sys
 
 import h5py
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT, run_script, write_d4rl_file
+from conftest import run_script, write_d4rl_file
 
 import train_dwm as dwm
 
@@ -575,18 +572,17 @@ def test_download_failure_says_where_to_put_the_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []  # no half-written file left behind
 
 
-def test_a_mirror_in_d4rl_url_serves_d4rl_s_files(hopper_file, tmp_path):
+def test_a_mirror_in_d4rl_url_serves_d4rl_s_files(hopper_file, tmp_path, monkeypatch):
     """D4RL_URL, a template whose {file} stands for D4RL's own path, replaces D4RL's server: a run
     downloads hopper-medium-v2 through a file:// mirror into --data-dir and trains on it."""
     mirror = tmp_path / "mirror" / "gym_mujoco_v2" / "hopper_medium-v2.hdf5"
     mirror.parent.mkdir(parents=True)
     mirror.write_bytes(hopper_file.read_bytes())
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "train_dwm.py"), "--env", "hopper-medium-v2",
-         "--data-dir", str(tmp_path / "cache"), "--output-dir", str(tmp_path / "runs"),
-         "--preset", "small", "--sequence-length", "4", "--num-iterations", "2"],
-        cwd=ROOT, capture_output=True, text=True, check=False,
-        env=os.environ | {"D4RL_URL": f"file://{tmp_path}/mirror/{{file}}"},
+    monkeypatch.setenv("D4RL_URL", f"file://{tmp_path}/mirror/{{file}}")
+    result = run_script(
+        "train_dwm.py", "--env", "hopper-medium-v2", "--data-dir", tmp_path / "cache",
+        "--output-dir", tmp_path / "runs", "--preset", "small", "--sequence-length", "4",
+        "--num-iterations", "2",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr
     assert f"file://{mirror}" in result.stdout  # the download's progress names the mirror
