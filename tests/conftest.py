@@ -133,9 +133,8 @@ class PreloadedPython:
         try:
             cls.process.stdin.write(json.dumps(request) + "\n")
             cls.process.stdin.flush()
-            timer = threading.Timer(
-                timeout, kill, (json.loads(cls.process.stdout.readline())["pid"],)
-            )
+            pid = json.loads(cls.process.stdout.readline())["pid"]  # the script's, forked
+            timer = threading.Timer(timeout, kill, (pid,))
             timer.start()
             returncode = json.loads(cls.process.stdout.readline())["returncode"]
             timer.cancel()
