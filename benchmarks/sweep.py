@@ -425,7 +425,7 @@ def run_task(
         return {"name": name, "status": "skipped", "seconds": 0.0, "log": ""}
     log_path, start = Path(log), time.time()
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    with log_path.open("w") as out:
+    with log_path.open("a") as out:  # a resumed run's log keeps its earlier sittings
         out.write(" ".join(command) + "\n")
         out.flush()
         env = os.environ | {"OMP_NUM_THREADS": str(threads)}

@@ -275,3 +275,8 @@ def test_a_run_cut_mid_way_goes_on_with_resume_and_a_finished_one_is_skipped(tmp
     assert finished[1]  # skipped
     others = [command for name, (command, _) in queued.items() if "model-free" not in name]
     assert others and not any("--resume" in command for command in others)
+
+    log = runs / "log.txt"  # a resumed run's log keeps what the cut sitting printed
+    log.write_text("true\nthe first sitting's output\n")
+    assert sweep["run_task"]._function("run", ["echo", "resumed"], str(log), False, 1, None)
+    assert log.read_text() == "true\nthe first sitting's output\necho resumed\nresumed\n"
