@@ -143,13 +143,13 @@ def test_the_maze_grids_run_the_paper_s_sparse_reward_methods_on_files_the_loade
 
 
 def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_and_resumes(
-    smoke_sweep, tmp_path, monkeypatch
+    hopper_file, dwm_checkpoint, onestep_checkpoint, tmp_path, monkeypatch
 ):
-    """The protocol grid (issue 54) at its smallest: its six methods on the shipped hopper file with
-    the smoke grid's models and tiny budgets, one seed. No model task for shipped models, one rollout
-    cache for the DWM runs (the first samples it, the other loads it), a record per finished run, and
-    a later sitting (runs/ gone) of two methods only (--methods) that skips their recorded runs."""
-    output_dir, _ = smoke_sweep
+    """The protocol grid (issue 54) at its smallest: its six methods on the tiny hopper file with the
+    suite's models of it (given to the grid as shipped ones) and tiny budgets, one seed. No model task
+    for shipped models, one rollout cache for the DWM runs (the first samples it, the other loads
+    it), a record per finished run, and a later sitting (runs/ gone) of two methods only (--methods)
+    that skips their recorded runs."""
     for name, value in RAY_ENV.items():
         monkeypatch.setenv(name, value)
     sweep = runpy.run_path(str(ROOT / "benchmarks" / "sweep.py"))
@@ -160,13 +160,14 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
         protocol.model_free_iterations,
     )
     assert budgets == (500_000, 200_000, 1_000_000) and protocol.seeds == (1, 2, 3)  # paper App. D
-    models = output_dir / "hopper-medium-local" / "models"
+    assert protocol.dwm_horizons == protocol.onestep_horizons == (5,)  # the README's command
+    sweep["LOCAL_DATA"]["hopper-tiny-v2"] = (str(hopper_file), "Hopper-v4")
     grid = dataclasses.replace(
-        protocol, datasets=("hopper-medium-local",), dwm_horizons=(3,), seeds=(1,), futures_per_pair=1,
+        protocol, datasets=("hopper-tiny-v2",), seeds=(1,), futures_per_pair=1,
         dwm_rl_iterations=20, onestep_rl_iterations=20, model_free_iterations=20,
         rl_flags=smoke.rl_flags, record_dir=str(tmp_path / "records"),
-        dwm_checkpoints={"hopper-medium-local": str(models / "dwm-T4.pt")},
-        onestep_checkpoints={"hopper-medium-local": str(models / "onestep.pt")},
+        dwm_checkpoints={"hopper-tiny-v2": str(dwm_checkpoint)},
+        onestep_checkpoints={"hopper-tiny-v2": str(onestep_checkpoint)},
     )  # fmt: skip
     # a relative --output-dir, as a user gives it (the runs' cwd is the repository, as this test's)
     args = sweep["Args"](grid="smoke", output_dir=os.path.relpath(tmp_path / "runs", ROOT))
@@ -181,7 +182,7 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
         ray.shutdown()
     assert [r["status"] for r in first] == ["done"] * 6, [r["log"] for r in first]
     assert not any(r["name"].endswith((" DWM", " model")) for r in first)  # shipped: no task
-    assert sorted(r["name"] for r in again) == [f"hopper-medium-local {m} model-free seed 1"
+    assert sorted(r["name"] for r in again) == [f"hopper-tiny-v2 {m} model-free seed 1"
                                                  for m in ("IQL", "TD3BC")]  # fmt: skip
     assert {r["status"] for r in again} == {"skipped"}
     records = {path.name: json.loads(path.read_text()) for path in (tmp_path / "records").iterdir()}
@@ -190,16 +191,14 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     )
     dwm = [r for r in records.values() if r["method"].startswith("DWM-")]
     assert sorted(r["rollout_cache"]["source"] for r in dwm) == ["loaded", "sampled"]
-    record = records["hopper-medium-local__OneStep-TD3BC__H5__seed1.json"]
+    record = records["hopper-tiny-v2__OneStep-TD3BC__H5__seed1.json"]
     assert (record["method"], record["horizon"], record["seed"]) == ("OneStep-TD3BC", 5, 1)
     assert [e["iteration"] for e in record["evaluations"]] == [20]
     assert record["cpu_time_s"] >= 0 and record["wall_time_s"] >= record["cpu_time_s"] - 1
     assert record["command"].startswith("onestep_mve.py --algo td3bc --horizon 5")
-    assert records["hopper-medium-local__TD3BC__model-free__seed1.json"]["horizon"] is None
-    shipped = hashlib.sha256((ROOT / "data" / "hopper-medium-local.hdf5").read_bytes()).hexdigest()
-    assert {(r["transitions"], r["dataset_sha256"]) for r in records.values()} == {
-        (20_000, shipped)
-    }
+    assert records["hopper-tiny-v2__TD3BC__model-free__seed1.json"]["horizon"] is None
+    tiny = hashlib.sha256(hopper_file.read_bytes()).hexdigest()
+    assert {(r["transitions"], r["dataset_sha256"]) for r in records.values()} == {(1500, tiny)}
     assert all(set(r) >= {"mean_raw_target", "target_outside_fraction", "warned_at", "diverged"}
                for r in records.values())  # fmt: skip
     # the report from these records: a partial grid says what is missing
