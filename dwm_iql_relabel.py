@@ -405,6 +405,7 @@ def main(args: Args) -> None:
                 "relabelled_fraction": raised_sum.item() / max(iteration - warmup_iterations, 1),
                 "iterations_done": iteration, "evaluations": evaluations,
                 "iterations_per_second": iteration / train_time,
+                "cpu_time_s": state["cpu_time_s"] + time.process_time(),  # all sittings' CPU
                 "wall_time_s": time.time() - start_time, **watch.report(),
             }  # fmt: skip
             save_atomically(results, run_dir / "results.json")
@@ -1188,7 +1189,8 @@ def start_run(args, prefix: str, parts: dict, device: torch.device) -> tuple[Pat
     """A new run folder, {output-dir}/{prefix}__{unix time}, or with --resume the newest {prefix}__*
     there, its parts and random states put back if the same flags made it (a finished one stops)."""
     if not args.resume:
-        new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0}
+        new = {"iterations_done": 0, "evaluations": [], "train_time": 0.0, "wall_time_s": 0.0,
+               "cpu_time_s": 0.0}  # fmt: skip
         return Path(args.output_dir) / f"{prefix}__{int(time.time())}", new
     paths = sorted(Path(args.output_dir).glob(f"{prefix}__*/resume.pt"), key=os.path.getmtime)
     require(bool(paths), f"--resume but no run {prefix}__* in {args.output_dir}; start anew")

@@ -372,9 +372,10 @@ def dwm_done(checkpoint: Path, iterations: int) -> bool:
     )
 
 
-def write_record(record: dict, command: list[str], wall: float, cpu: float) -> None:
+def write_record(record: dict, command: list[str]) -> None:
     """A finished run's record (`record`: its path, run folder, dataset, method, H and seed), from its
-    results.json, written atomically: what the study's tables read once runs/ is gone."""
+    results.json, written atomically: what the study's tables read once runs/ is gone. Its clocks
+    are the script's, every sitting's to the end (a sitting's own would miss those cut before)."""
     results_path = max(Path(record["folder"]).glob("*/results.json"), key=os.path.getmtime)
     results = json.loads(results_path.read_text())
     keys = ("mean_raw_target", "target_outside_fraction", "target_bound", "warned_at", "diverged",
@@ -385,7 +386,8 @@ def write_record(record: dict, command: list[str], wall: float, cpu: float) -> N
     entry["rollout_cache"] = {key: cache[key] for key in ("source", "seconds")} if cache else None
     shown = [Path(part).relative_to(ROOT).as_posix() if part.startswith(str(ROOT)) else part
              for part in command[1:]]  # fmt: skip
-    entry |= {"wall_time_s": round(wall), "cpu_time_s": round(cpu), "command": " ".join(shown)}
+    clocks = {key: round(results[key]) for key in ("wall_time_s", "cpu_time_s")}
+    entry |= clocks | {"command": " ".join(shown)}
     if "--dataset-path" in command:  # the file the run read, by its size and hash
         data = Path(command[command.index("--dataset-path") + 1])
         with h5py.File(data, "r") as file:
@@ -430,10 +432,9 @@ def run_task(
         out.flush()
         env = os.environ | {"OMP_NUM_THREADS": str(threads)}
         child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
-        _, exit_status, usage = os.wait4(child.pid, 0)  # its own CPU time, whatever runs beside it
-    status = "done" if os.waitstatus_to_exitcode(exit_status) == 0 else "failed"
+    status = "done" if child.wait() == 0 else "failed"
     if status == "done" and record:
-        write_record(record, command, time.time() - start, usage.ru_utime + usage.ru_stime)
+        write_record(record, command)
     tail = "\n".join(log_path.read_text().splitlines()[-5:]) if status == "failed" else ""
     return {"name": name, "status": status, "seconds": time.time() - start, "log": tail}
 

@@ -190,6 +190,7 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
         "evaluations",
         "iterations_per_second",
         "wall_time_s",
+        "cpu_time_s",
         "dwm_checkpoint",
     } <= results.keys()
     watch = {
@@ -207,6 +208,7 @@ def run_rl_script(script: str, hopper_file: Path, output_dir: Path, *args: str) 
         }  # fmt: skip
         assert all(math.isfinite(value) for value in evaluation.values())
     assert results["iterations_per_second"] > 0 and results["wall_time_s"] > 0
+    assert results["cpu_time_s"] > 0  # the process's CPU seconds
     assert results["iterations_done"] == results["config"]["num_iterations"]
     assert (
         "normalized score" in result.stdout

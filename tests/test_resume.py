@@ -40,6 +40,8 @@ def uninterrupted_and_resumed(script: str, hopper_file: Path, folder: Path, *fla
         json.loads(path.read_text()) for path in (folder / "whole").glob("*/results.json")
     )
     (again,) = (json.loads(path.read_text()) for path in cut.glob("*/results.json"))
+    for clock in ("cpu_time_s", "wall_time_s"):  # they go on from the cut sitting's, not from 0
+        assert again[clock] > state[clock] > 0, clock
     return results, again, resumed
 
 

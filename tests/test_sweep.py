@@ -194,7 +194,7 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     record = records["hopper-tiny-v2__OneStep-TD3BC__H5__seed1.json"]
     assert (record["method"], record["horizon"], record["seed"]) == ("OneStep-TD3BC", 5, 1)
     assert [e["iteration"] for e in record["evaluations"]] == [20]
-    assert record["cpu_time_s"] >= 0 and record["wall_time_s"] >= record["cpu_time_s"] - 1
+    assert record["cpu_time_s"] > 0 and record["wall_time_s"] > 0  # the script's clocks
     assert record["command"].startswith("onestep_mve.py --algo td3bc --horizon 5")
     assert records["hopper-tiny-v2__TD3BC__model-free__seed1.json"]["horizon"] is None
     tiny = hashlib.sha256(hopper_file.read_bytes()).hexdigest()
