@@ -579,10 +579,9 @@ def main(args: Args) -> None:
                       "obs_std": obs_std, "evaluation": dataset.evaluation}  # fmt: skip
             save_atomically(policy, run_dir / "policy.pt")
             results = {
-                "algorithm": algorithm, "dataset": dataset.name, "config": vars(args),
-                "evaluation": dataset.evaluation,
+                "algorithm": algorithm, "dataset": dataset.name, "evaluation": dataset.evaluation,
                 "model_checkpoint": str(model_path) if model else None, "dwm_checkpoint": None,
-                "synthetic_size": len(buffer.rewards) - len(data.rewards),
+                "config": vars(args), "synthetic_size": len(buffer.rewards) - len(data.rewards),
                 "real_fraction": real_fraction, "model_s": model_s, "iterations_done": iteration,
                 "evaluations": evaluations, "iterations_per_second": iteration / train_time,
                 "cpu_time_s": state["cpu_time_s"] + time.process_time(),  # all sittings' CPU
@@ -592,8 +591,7 @@ def main(args: Args) -> None:
             tick = time.time()
 
     writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    print(f"final normalized score {scores.mean():.1f}; wrote {run_dir / 'results.json'}")
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---

@@ -346,19 +346,17 @@ def main(args: Args) -> None:
             save_atomically(policy, run_dir / "policy.pt")
             results = {
                 "algorithm": algorithm, "dataset": dataset.name, "evaluation": dataset.evaluation,
-                "config": vars(args) | {"rtg": rtg},
+                "config": vars(args) | {"rtg": rtg}, "iterations_done": iteration,
                 "dwm_checkpoint": str(checkpoint_path) if checkpoint_path else None,
-                "iterations_done": iteration, "evaluations": evaluations,
+                "evaluations": evaluations, "cpu_time_s": state["cpu_time_s"] + time.process_time(),
                 "iterations_per_second": iteration / train_time, "rollout_cache": cache_report,
-                "cpu_time_s": state["cpu_time_s"] + time.process_time(),  # all sittings' CPU
                 "wall_time_s": time.time() - start_time, **watch.report()}  # fmt: skip
             save_atomically(results, run_dir / "results.json")
             save_training_state(run_dir, args, parts, results | {"train_time": train_time})
             tick = time.time()
 
     writer.close()
-    final_score = evaluations[-1]["normalized_mean"]
-    print(f"final normalized score {final_score:.1f}; wrote {run_dir / 'results.json'}")
+    print(f"final normalized score {scores.mean():.1f}; wrote {run_dir / 'results.json'}")
 
 
 # --- copied block: d4rl-data (keep identical in every script) ---

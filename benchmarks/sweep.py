@@ -432,7 +432,7 @@ def run_task(
         out.flush()
         env = os.environ | {"OMP_NUM_THREADS": str(threads)}
         child = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
-    status = "done" if child.wait() == 0 else "failed"
+        status = "done" if child.wait() == 0 else "failed"
     if status == "done" and record:
         write_record(record, command)
     tail = "\n".join(log_path.read_text().splitlines()[-5:]) if status == "failed" else ""
