@@ -159,7 +159,8 @@ def report(records: list[dict], folder: str) -> str:
     named = ", ".join(f"{n:,} transitions, SHA-256 {h[:8]}...{h[-8:]}" for n, h in data if h)
     status = (f"complete: all {len(records)} runs" if not missing
               else f"partial: {len(records)} of {len(METHODS) * len(SEEDS)} runs; missing {', '.join(missing)}")  # fmt: skip
-    parts = [f"{dataset} ({named}), records in {folder}/: {status}.",
+    machines = "; ".join(sorted({r.get("machine") or "not recorded" for r in records}))
+    parts = [f"{dataset} ({named}), records in {folder}/: {status}.", f"Machine(s) the runs ended on: {machines}.",
              "", "Normalized scores, the seeds' mean ± std [95% interval of the mean]:", "",
              *table(grouped), "", "The DWM against its model-free twin and the one-step model (last three):",
              "", *comparisons(grouped), "", *gain(grouped, 5), "", *hours(grouped), "", *cost(grouped)]  # fmt: skip

@@ -28,6 +28,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import platform
 import subprocess
 import sys
 import tempfile
@@ -387,7 +388,9 @@ def write_record(record: dict, command: list[str]) -> None:
     shown = [Path(part).relative_to(ROOT).as_posix() if part.startswith(str(ROOT)) else part
              for part in command[1:]]  # fmt: skip
     clocks = {key: round(results[key]) for key in ("wall_time_s", "cpu_time_s")}
-    entry |= clocks | {"command": " ".join(shown)}
+    gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"  # the run's view
+    machine = f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {gpu}"
+    entry |= clocks | {"command": " ".join(shown), "machine": machine}
     if "--dataset-path" in command:  # the file the run read, by its size and hash
         data = Path(command[command.index("--dataset-path") + 1])
         with h5py.File(data, "r") as file:

@@ -4,6 +4,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import platform
 import runpy
 import shutil
 import subprocess
@@ -196,6 +197,7 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     assert [e["iteration"] for e in record["evaluations"]] == [20]
     assert record["cpu_time_s"] > 0 and record["wall_time_s"] > 0  # the script's clocks
     assert record["command"].startswith("onestep_mve.py --algo td3bc --horizon 5")
+    assert record["machine"].startswith(f"{platform.machine()}, {os.cpu_count()} CPUs, torch ")
     assert records["hopper-tiny-v2__TD3BC__model-free__seed1.json"]["horizon"] is None
     tiny = hashlib.sha256(hopper_file.read_bytes()).hexdigest()
     assert {(r["transitions"], r["dataset_sha256"]) for r in records.values()} == {(1500, tiny)}
@@ -207,6 +209,7 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     assert "partial: 6 of 18 runs; missing DWM-TD3BC seed 2, DWM-TD3BC seed 3," in text
     assert all(f"| {method} | " in text for method in protocol_report["METHODS"])
     assert "| TD3BC | " in text and "The DWM's gain over the one-step model" in text
+    assert f"Machine(s) the runs ended on: {record['machine']}." in text
     protocol_report["draw"](protocol_report["cells"](list(records.values())), tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 0
 
