@@ -1089,8 +1089,7 @@ class TargetWatch:
 
     def alarm(self) -> str:
         """What the progress line says once the alarm has gone off."""
-        warned = self.warned_at is not None
-        text = f" | WARNING at {self.warned_at}: {self.warning}" if warned else ""
+        text = f" | WARNING at {self.warned_at}: {self.warning}" * (self.warned_at is not None)
         if self.diverged_at is not None:
             text += f" | DIVERGED at {self.diverged_at}: raw mean target left"
             text += f" [{self.low:.1f}, {self.high:.1f}]"
@@ -1098,13 +1097,11 @@ class TargetWatch:
 
     def report(self) -> dict:
         mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
-        return {
-            "mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
-            "feasible_target_range": [self.low, self.high], "target_tolerance": self.tolerance,
-            "data_return_max": self.data_return_max,
-            "warned": self.warned_at is not None, "warned_at": self.warned_at,
-            "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at,
-        }  # fmt: skip
+        return {"mean_raw_target": mean, "target_outside_fraction": outside,
+                "target_bound": self.bound, "feasible_target_range": [self.low, self.high],
+                "target_tolerance": self.tolerance, "data_return_max": self.data_return_max,
+                "warned": self.warned_at is not None, "diverged": self.diverged_at is not None,
+                "warned_at": self.warned_at, "diverged_at": self.diverged_at}  # fmt: skip
 
 
 # --- end copied block ---

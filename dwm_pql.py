@@ -983,8 +983,7 @@ class TargetWatch:
 
     def alarm(self) -> str:
         """What the progress line says once the alarm has gone off."""
-        warned = self.warned_at is not None
-        text = f" | WARNING at {self.warned_at}: {self.warning}" if warned else ""
+        text = f" | WARNING at {self.warned_at}: {self.warning}" * (self.warned_at is not None)
         if self.diverged_at is not None:
             text += f" | DIVERGED at {self.diverged_at}: raw mean target left"
             text += f" [{self.low:.1f}, {self.high:.1f}]"
@@ -992,13 +991,11 @@ class TargetWatch:
 
     def report(self) -> dict:
         mean, outside = (self.sums[1] / max(self.batches[1], 1)).tolist()  # over the run, raw
-        return {
-            "mean_raw_target": mean, "target_outside_fraction": outside, "target_bound": self.bound,
-            "feasible_target_range": [self.low, self.high], "target_tolerance": self.tolerance,
-            "data_return_max": self.data_return_max,
-            "warned": self.warned_at is not None, "warned_at": self.warned_at,
-            "diverged": self.diverged_at is not None, "diverged_at": self.diverged_at,
-        }  # fmt: skip
+        return {"mean_raw_target": mean, "target_outside_fraction": outside,
+                "target_bound": self.bound, "feasible_target_range": [self.low, self.high],
+                "target_tolerance": self.tolerance, "data_return_max": self.data_return_max,
+                "warned": self.warned_at is not None, "diverged": self.diverged_at is not None,
+                "warned_at": self.warned_at, "diverged_at": self.diverged_at}  # fmt: skip
 
 
 # --- end copied block ---
@@ -1014,8 +1011,7 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
     digest = hashlib.sha256(b"".join(parts + [x.cpu().numpy().tobytes() for x in data])).hexdigest()
     sampler = f"{device.type}-{args.cache_batch_size}"  # they change the samples too, not the seed
     path = Path(args.output_dir) / "rollout_cache" / f"{checkpoint.stem}-{digest[:16]}-{sampler}.pt"
-    torch.manual_seed(int(digest[:15], 16))  # the cache's own seed, apart from the run's
-    one = rollout(Transitions(*(column[:1] for column in data)))
+    start, source, one = time.time(), "sampled", rollout(Transitions(*(x[:1] for x in data)))
     needed = 2 * num_pairs * m * sum(x.nbytes for x in one)  # the chunks, then their concatenation
     meminfo = Path("/proc/meminfo").read_text().split() if Path("/proc/meminfo").exists() else []
     # the GPU's free memory, or Linux's MemAvailable (free and reclaimable); unchecked without it
@@ -1023,18 +1019,22 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
     free = torch.cuda.mem_get_info(device)[0] if device.type == "cuda" else free
     size = f"needs {needed / 2**30:.2f} GiB and {device} has {free / 2**30:.1f} GiB free"
     require(needed <= free, f"the rollout cache of --futures-per-pair {m} {size}; lower it, or 0")
-    start, source, chunks = time.time(), "loaded" if path.exists() else "sampled", []
     try:  # a file cut short (a full disk, a copy that stopped) is sampled again, never half read
-        futures = source == "loaded" and torch.load(path, device, weights_only=True)["futures"]
+        saved = torch.load(path, device, weights_only=True) if path.exists() else {}
+        chunks, earlier = saved.get("chunks", []), saved.get("seconds", 0.0)  # none: another format
     except Exception as error:  # noqa: BLE001 - a broken zip fails in any unpickling step
         print(f"warning: the rollout cache {path} cannot be read ({error}); sampling it again")
-        futures, source = [], "sampled again"
-    if not futures:
-        for index in torch.arange(num_pairs, device=device).split(args.cache_batch_size // m or 1):
-            chunks.append(rollout(Transitions(*(x[index].repeat_interleave(m, 0) for x in data))))
-            print(f"\rcaching futures: {index[-1] + 1}/{num_pairs} pairs", end="")
-        futures = [torch.cat(pieces).unflatten(0, (num_pairs, m)) for pieces in zip(*chunks)]
-        save_atomically({"key": key | {"M": m}, "futures": futures}, path)
+        chunks, earlier, source = [], 0.0, "sampled again"
+    batches = torch.arange(num_pairs, device=device).split(args.cache_batch_size // m or 1)
+    source, start = ("loaded", start) if len(chunks) == len(batches) else (source, start - earlier)
+    for index in batches[len(chunks) :]:  # a build cut short goes on after its last saved chunk
+        torch.manual_seed(int(digest[:15], 16) + len(chunks))  # a seed a chunk: resumed, the same
+        chunks += [tuple(rollout(Transitions(*(x[index].repeat_interleave(m, 0) for x in data))))]
+        print(f"\rcaching futures: {index[-1] + 1}/{num_pairs} pairs", end="")
+        if len(chunks) % 100 == 0 or len(chunks) == len(batches):  # to disk every 100 chunks
+            saved = {"key": key | {"M": m}, "chunks": chunks, "seconds": time.time() - start}
+            save_atomically(saved, path)
+    futures = [torch.cat(pieces).unflatten(0, (num_pairs, m)) for pieces in zip(*chunks)]
     print(f"\r{source} {m} futures per pair in {time.time() - start:.1f} s ({size}): {path}")
     return tuple(futures), {"path": str(path), "source": source, "seconds": time.time() - start}
 

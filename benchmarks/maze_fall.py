@@ -113,7 +113,9 @@ def imagined(args: Args, data_path: str) -> dict:
         print(f"g_eval {rtg}: {record['dwm'][f'g_eval {rtg}']}")
     for cache in (Path(args.output_dir) / "rollout_cache").glob(f"{checkpoint.stem}-*.pt"):
         saved = torch.load(cache, map_location="cpu", weights_only=True)
-        rewards = saved["futures"][1][pairs, :, : args.horizon].flatten(1).numpy()  # M futures
+        rewards = torch.cat([chunk[1] for chunk in saved["chunks"]])  # (N M, T), pair by pair
+        rewards = rewards.unflatten(0, (-1, saved["key"]["M"]))[pairs, :, : args.horizon]
+        rewards = rewards.flatten(1).numpy()  # M futures
         record["dwm"][f"cache {saved['key']}"] = rates_by_distance(rewards, distance)
     # How long the data stays once it is paid: the controller lingers, then leaves for its next
     # goal. The discounted return from each paid row along the stream (the local build's rows are

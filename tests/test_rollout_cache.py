@@ -171,5 +171,38 @@ def test_a_cache_cut_short_on_disk_is_sampled_again_in_its_place(tmp_path, capsy
     assert printed.startswith(f"warning: the rollout cache {path} cannot be read (")
     assert "sampling it again" in printed and "Traceback" not in printed
     assert report["source"] == "sampled again" and torch.equal(again, sampled)  # its own seed
-    assert path.read_bytes() == whole  # replaced by the whole file, which later runs load
-    assert dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)[1]["source"] == "loaded"
+    (loaded,), report = dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)
+    assert report["source"] == "loaded" and torch.equal(loaded, sampled)  # the whole file again
+
+
+def test_a_build_cut_short_goes_on_from_its_last_saved_chunk_to_the_same_futures(tmp_path):
+    """Every 100th chunk the build is on disk; a run cut after it samples only the chunks after it,
+    with the seeds the uninterrupted build would have used, and its clock counts the earlier part."""
+    calls, cut_at = [], [151]  # the probe, 149 chunks, then a cut in the middle of the second 100
+
+    def rollout(batch):
+        calls.append(len(batch.rewards))
+        if cut_at and len(calls) == cut_at[0]:
+            cut_at.clear()
+            raise KeyboardInterrupt
+        return (torch.rand(len(batch.rewards)), torch.randn(len(batch.rewards), 3))
+
+    data, checkpoint = tiny_data(250), tmp_path / "model.pt"
+    checkpoint.write_bytes(b"a checkpoint")
+    args = dwm_td3bc.Args(futures_per_pair=2, cache_batch_size=2, output_dir=str(tmp_path / "cut"))
+    with pytest.raises(KeyboardInterrupt):  # one pair (two futures) a chunk: 250 chunks
+        dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)
+    (path,) = (tmp_path / "cut" / "rollout_cache").glob("*.pt")
+    saved = torch.load(path, weights_only=True)
+    assert len(saved["chunks"]) == 100 and saved["seconds"] > 0  # the last save before the cut
+    calls.clear()
+    resumed, report = dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)
+    assert calls == [1] + [2] * 150  # the probe, then only the 150 chunks after the saved ones
+    assert report["source"] == "sampled" and report["seconds"] >= saved["seconds"]
+    args.output_dir = str(tmp_path / "whole")
+    whole, _ = dwm_td3bc.rollout_cache(rollout, data, checkpoint, {}, args)
+    assert len(calls) == 1 + 150 + 1 + 250 and len(whole) == 2
+    for cut, uncut in zip(resumed, whole):
+        assert cut.shape == uncut.shape and torch.equal(cut, uncut)
+    assert not torch.equal(whole[1][0], whole[1][1])  # a pair's two futures differ,
+    assert not torch.equal(whole[0][0], whole[0][1])  # and two chunks' (their seeds differ)
