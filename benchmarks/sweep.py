@@ -383,8 +383,10 @@ def write_record(record: dict, command: list[str]) -> None:
             "diverged_at", "data_return_max", "iterations_per_second")  # fmt: skip
     entry = {key: record[key] for key in ("dataset", "method", "horizon", "seed")}
     entry |= {"evaluations": results["evaluations"], **{key: results.get(key) for key in keys}}
-    cache = results.get("rollout_cache")  # its path is the machine's, not the record's
+    cache = results.get("rollout_cache")  # its path is the machine's, not the record's; its size
     entry["rollout_cache"] = {key: cache[key] for key in ("source", "seconds")} if cache else None
+    if cache and Path(cache["path"]).exists():
+        entry["rollout_cache"]["bytes"] = Path(cache["path"]).stat().st_size
     shown = [Path(part).relative_to(ROOT).as_posix() if part.startswith(str(ROOT)) else part
              for part in command[1:]]  # fmt: skip
     clocks = {key: round(results[key]) for key in ("wall_time_s", "cpu_time_s")}

@@ -192,6 +192,8 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     )
     dwm = [r for r in records.values() if r["method"].startswith("DWM-")]
     assert sorted(r["rollout_cache"]["source"] for r in dwm) == ["loaded", "sampled"]
+    shared = {r["rollout_cache"]["bytes"] for r in dwm}.pop()  # the one file's size, in both
+    assert [r["rollout_cache"]["bytes"] for r in dwm] == [shared, shared] and shared > 1500 * 4 * 8
     record = records["hopper-tiny-v2__OneStep-TD3BC__H5__seed1.json"]
     assert (record["method"], record["horizon"], record["seed"]) == ("OneStep-TD3BC", 5, 1)
     assert [e["iteration"] for e in record["evaluations"]] == [20]
@@ -210,6 +212,7 @@ def test_the_protocol_study_s_smallest_form_ships_its_models_shares_one_cache_an
     assert all(f"| {method} | " in text for method in protocol_report["METHODS"])
     assert "| TD3BC | " in text and "The DWM's gain over the one-step model" in text
     assert f"Machine(s) the runs ended on: {record['machine']}." in text
+    assert f", {shared / 2**30:.2f} GiB, loaded 0x |" in text  # the cache's size in the cost table
     protocol_report["draw"](protocol_report["cells"](list(records.values())), tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 0
 
