@@ -1003,7 +1003,7 @@ def rollout_cache(rollout, data: Transitions, checkpoint: Path, key: dict, args)
     batches = torch.arange(num_pairs, device=device).split(args.cache_batch_size // m or 1)
     source, start = ("loaded", start) if len(chunks) == len(batches) else (source, start - earlier)
     for index in batches[len(chunks) :]:  # a build cut short goes on after its last saved chunk
-        torch.manual_seed(int(digest[:15], 16) + len(chunks))  # a seed a chunk: resumed, the same
+        torch.manual_seed(int(digest[:15], 16) + len(chunks))  # a seed per chunk: resumes exactly
         chunks += [tuple(rollout(Transitions(*(x[index].repeat_interleave(m, 0) for x in data))))]
         print(f"\rcaching futures: {index[-1] + 1}/{num_pairs} pairs", end="")
         if len(chunks) % 100 == 0 or len(chunks) == len(batches):  # to disk every 100 chunks

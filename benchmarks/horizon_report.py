@@ -177,10 +177,8 @@ def cost(grouped: dict[tuple, list[dict]]) -> list[str]:
         cpu = np.mean([r["cpu_time_s"] for r in runs])
         caches = [r["rollout_cache"] for r in runs if r.get("rollout_cache")]
         sampled = [c["seconds"] for c in caches if c["source"] != "loaded"]
-        sizes = [
-            f", {c['bytes'] / 2**30:.2f} GiB" for c in caches if "bytes" in c
-        ]  # records since 12-24
-        cache = f"sampled in {sampled[0]:.0f} s{sizes[0] if sizes else ''}, loaded {len(caches) - len(sampled)}x" if sampled else (
+        size = next((f", {c['bytes'] / 2**30:.2f} GiB" for c in caches if "bytes" in c), "")
+        cache = f"sampled in {sampled[0]:.0f} s{size}, loaded {len(caches) - len(sampled)}x" if sampled else (
             f"loaded {len(caches)}x" if caches else "-")  # fmt: skip
         lines.append(
             f"| {dataset} | {method} | {horizon or '-'} | {speed:.1f} | {cpu:.0f} | {cache} |"
