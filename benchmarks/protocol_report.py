@@ -136,12 +136,18 @@ def draw(grouped: dict[tuple, list[dict]], path: Path) -> None:
             [[e["normalized_mean"] for e in r["evaluations"]][: len(steps)] for r in runs]
         )
         color = colors.get(method.split("-")[0], "gray")
-        ax.plot(steps, curves.mean(0), color=color, label=f"{method} ({len(runs)} seeds)")
+        ax.plot(
+            steps,
+            curves.mean(0),
+            color=color,
+            label=f"{method} ({len(runs)} seed{'s' * (len(runs) > 1)})",
+        )
         ax.fill_between(steps, curves.min(0), curves.max(0), color=color, alpha=0.15)
         ax.axhline(PAPER[method], color=color, ls=":", lw=1)
     for ax, family in zip(axes, ("TD3BC", "IQL")):
         ax.set(title=f"{family} family (dotted: the paper's score)", xlabel="RL iterations")
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:  # a partial grid may have no run of a family yet
+            ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].set_ylabel("normalized score (seeds' mean, lowest to highest)")
     figure.suptitle("hopper-medium at D4RL's size, the paper's budgets")
