@@ -120,12 +120,17 @@ def mse_curves(
     true_states: torch.Tensor,
     true_rewards: torch.Tensor,
 ):
-    """Per-step mean and std over windows of the observation and reward MSE; states (windows, T, obs_dim)."""
+    """Per-step mean, std and median over windows of the observation and reward MSE, and each window's observation
+    MSE; states (windows, T, obs_dim). The median says whether the typical window compounds as the mean does: a few
+    windows can carry the mean."""
     observation_mse = ((states - true_states) ** 2).mean(-1)  # (windows, T)
     reward_mse = (rewards - true_rewards) ** 2
     return {
         "observation_mse": observation_mse.mean(0).tolist(), "observation_mse_std": observation_mse.std(0).tolist(),
+        "observation_mse_median": observation_mse.quantile(0.5, dim=0).tolist(),
+        "observation_mse_windows": observation_mse.tolist(),  # (windows, T): any other statistic
         "reward_mse": reward_mse.mean(0).tolist(), "reward_mse_std": reward_mse.std(0).tolist(),
+        "reward_mse_median": reward_mse.quantile(0.5, dim=0).tolist(),
     }  # fmt: skip
 
 
@@ -214,10 +219,15 @@ def plot_onestep_against_dwm(report: dict, path: Path) -> None:
         curves += (
             [("dwm_short", f"DWM, T = {report['dwm_short']['T']}")] if "dwm_short" in report else []
         )
+        # step 1's observation is s_t itself: no error to draw
+        first = int(key == "observation_mse")
         for name, label in curves:
-            steps = report["steps"][: len(report[name][key])]
-            axis.plot(steps, report[name][key], marker="o", markersize=3, label=label)
-        axis.set(xlabel="prediction step", ylabel=title, title=f"{title}, {report['dataset']}")
+            steps = report["steps"][first : len(report[name][key])]
+            mean, median = report[name][key][first:], report[name][f"{key}_median"][first:]
+            (line,) = axis.plot(steps, mean, marker="o", markersize=3, label=f"{label}, mean")
+            axis.plot(steps, median, ls="--", color=line.get_color(), label="median")
+        axis.set(xlabel="prediction step", ylabel=f"{title} (log axis)", yscale="log",
+                 title=f"{title}, {report['dataset']}")  # fmt: skip
         axis.legend()
     figure.tight_layout()
     handle, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")

@@ -8,6 +8,8 @@ import torch
 from conftest import run_script
 from test_bad_input import SAMPLER, run_in_process
 
+from benchmarks import prediction_error
+
 SCRIPT = "benchmarks/prediction_error.py"
 # these tests write their studies beside the session's shared models (conftest's made_once)
 pytestmark = pytest.mark.xdist_group("beside-models")
@@ -186,3 +188,14 @@ def test_the_dwm_is_required(hopper_file, places, capsys):
     assert (
         code == 2 and "--dwm-checkpoint" in printed
     )  # tyro's usage error for a missing required flag
+
+
+def test_the_curves_give_the_typical_window_beside_the_mean():
+    # three windows of one step, one observation dimension: squared errors 0, 1 and 100 (one outlier)
+    states = torch.tensor([[[0.0]], [[1.0]], [[10.0]]])
+    rewards = torch.tensor([[0.0], [2.0], [3.0]])
+    curves = prediction_error.mse_curves(states, rewards, torch.zeros(3, 1, 1), torch.zeros(3, 1))
+    assert curves["observation_mse"] == pytest.approx([101 / 3])  # the outlier carries the mean
+    assert curves["observation_mse_median"] == [1.0]  # not the median
+    assert curves["observation_mse_windows"] == [[0.0], [1.0], [100.0]]
+    assert curves["reward_mse"] == pytest.approx([13 / 3]) and curves["reward_mse_median"] == [4.0]
