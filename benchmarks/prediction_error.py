@@ -128,7 +128,7 @@ def mse_curves(
     return {
         "observation_mse": observation_mse.mean(0).tolist(), "observation_mse_std": observation_mse.std(0).tolist(),
         "observation_mse_median": observation_mse.quantile(0.5, dim=0).tolist(),
-        "observation_mse_windows": observation_mse.tolist(),  # (windows, T): any other statistic
+        "observation_mse_windows": observation_mse.tolist(),  # (windows, T): for any other statistic
         "reward_mse": reward_mse.mean(0).tolist(), "reward_mse_std": reward_mse.std(0).tolist(),
         "reward_mse_median": reward_mse.quantile(0.5, dim=0).tolist(),
     }  # fmt: skip
@@ -205,7 +205,8 @@ def transformer_rollouts(model, windows: train_dwm.Windows, args: Args) -> dict:
 
 
 def plot_onestep_against_dwm(report: dict, path: Path) -> None:
-    """Both models' per-step MSE curves, observation and reward, as a PNG written atomically."""
+    """Both models' per-step MSE curves, observation and reward, mean and median (dashed) on a log axis, as a PNG
+    written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -136,12 +136,7 @@ def draw(grouped: dict[tuple, list[dict]], path: Path) -> None:
             [[e["normalized_mean"] for e in r["evaluations"]][: len(steps)] for r in runs]
         )
         color = colors.get(method.split("-")[0], "gray")
-        ax.plot(
-            steps,
-            curves.mean(0),
-            color=color,
-            label=f"{method} ({len(runs)} seed{'s' * (len(runs) > 1)})",
-        )
+        ax.plot(steps, curves.mean(0), color=color, label=f"{method} (seeds: {len(runs)})")
         ax.fill_between(steps, curves.min(0), curves.max(0), color=color, alpha=0.15)
         ax.axhline(PAPER[method], color=color, ls=":", lw=1)
     for ax, family in zip(axes, ("TD3BC", "IQL")):

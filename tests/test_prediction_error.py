@@ -196,6 +196,6 @@ def test_the_curves_give_the_typical_window_beside_the_mean():
     rewards = torch.tensor([[0.0], [2.0], [3.0]])
     curves = prediction_error.mse_curves(states, rewards, torch.zeros(3, 1, 1), torch.zeros(3, 1))
     assert curves["observation_mse"] == pytest.approx([101 / 3])  # the outlier carries the mean
-    assert curves["observation_mse_median"] == [1.0]  # not the median
+    assert curves["observation_mse_median"] == [1.0]  # ... but not the median
     assert curves["observation_mse_windows"] == [[0.0], [1.0], [100.0]]
     assert curves["reward_mse"] == pytest.approx([13 / 3]) and curves["reward_mse_median"] == [4.0]
