@@ -389,7 +389,7 @@ def write_record(record: dict, command: list[str]) -> None:
         entry["rollout_cache"]["bytes"] = Path(cache["path"]).stat().st_size
     shown = [Path(part).relative_to(ROOT).as_posix() if part.startswith(str(ROOT)) else part
              for part in command[1:]]  # fmt: skip
-    clocks = {key: round(results[key]) for key in ("wall_time_s", "cpu_time_s")}
+    clocks = {key: round(results[key], 1) for key in ("wall_time_s", "cpu_time_s")}
     gpu = torch.cuda.get_device_name() if torch.cuda.is_available() else "no GPU"  # the run's view
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {gpu}"
     entry |= clocks | {"command": " ".join(shown), "machine": machine}
